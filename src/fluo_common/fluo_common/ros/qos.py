@@ -1,0 +1,29 @@
+"""QoS profiles for the contract's topics."""
+
+from __future__ import annotations
+
+from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from fluo_common.topics import QosSpec, topic
+
+__all__ = ["qos_for", "qos_profile"]
+
+
+def qos_profile(spec: QosSpec) -> QoSProfile:
+    if spec.reliability not in ("reliable", "best_effort"):
+        raise ValueError(f"reliability must be 'reliable' or 'best_effort', got {spec.reliability!r}")
+    if spec.durability not in ("volatile", "transient_local"):
+        raise ValueError(f"durability must be 'volatile' or 'transient_local', got {spec.durability!r}")
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=spec.depth,
+        reliability=ReliabilityPolicy.RELIABLE if spec.reliability == "reliable" else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL
+        if spec.durability == "transient_local"
+        else DurabilityPolicy.VOLATILE,
+    )
+
+
+def qos_for(topic_name: str) -> QoSProfile:
+    """The contract's QoS profile for ``topic_name``."""
+    return qos_profile(topic(topic_name).qos)

@@ -1,0 +1,1 @@
+"""MCAP recording and playback cores (no rclpy)."""

@@ -1,0 +1,1 @@
+"""Phantom session generator with ground truth (issue 3)."""

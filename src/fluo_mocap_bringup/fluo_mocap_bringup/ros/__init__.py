@@ -1,0 +1,1 @@
+"""ROS-side tools: runner, recorder, bag player."""
