@@ -1,0 +1,42 @@
+"""Shared test fixtures.
+
+Real third-party files are read from ``../shared/data`` next to the repository (or ``FLUO_SHARED_DATA``);
+tests that need them skip with the reason when the folder is absent.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def _shared_data_dir() -> Path:
+    env = os.environ.get("FLUO_SHARED_DATA")
+    if env:
+        return Path(env)
+    return REPO_ROOT.parent / "shared" / "data"
+
+
+@pytest.fixture(scope="session")
+def repo_root() -> Path:
+    return REPO_ROOT
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    """The folder of real third-party files; skips the test when it is absent."""
+    d = _shared_data_dir()
+    if not d.is_dir():
+        pytest.skip(f"real test data not found at {d} (set FLUO_SHARED_DATA)")
+    return d
+
+
+def shared_file(shared_data: Path, rel: str) -> Path:
+    p = shared_data / rel
+    if not p.is_file():
+        pytest.skip(f"real test file {rel} not found under {shared_data}")
+    return p
