@@ -11,7 +11,7 @@ CONSOLE_SCRIPTS = [
 setup(
     name=PACKAGE,
     version="0.1.0",
-    description="Shared contract: topics, QoS, message conversions, rigid transforms, camera conventions, session schema.",
+    description="Shared contract: topics, QoS, message conversions, rigid transforms, camera model, session schema.",
     packages=find_packages(exclude=["test", "tests"]),
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
