@@ -11,7 +11,7 @@ CONSOLE_SCRIPTS = [
 setup(
     name=PACKAGE,
     version="0.1.0",
-    description="X-ray camera calibration: intrinsics, PnP extrinsics, tube-cluster updates, sync and projection checks.",
+    description="X-ray camera calibration: intrinsics, PnP, tube-cluster updates, sync and projection checks.",
     packages=find_packages(exclude=["test", "tests"]),
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),

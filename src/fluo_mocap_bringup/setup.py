@@ -12,7 +12,7 @@ CONSOLE_SCRIPTS = [
 setup(
     name=PACKAGE,
     version="0.1.0",
-    description="Session readers, phantom generator, replay, sync, MCAP recorder and player, graph runner, the fluo command.",
+    description="Session readers, phantom generator, replay, sync, MCAP recorder and player, runner, fluo CLI.",
     packages=find_packages(exclude=["test", "tests"]),
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
