@@ -1,0 +1,333 @@
+"""``fluo info``: what a C3D trial, a DICOM fluoroscopy series, a bone volume or a session holds.
+
+Examples::
+
+    fluo info trial.c3d                                   markers, rates, occlusion, analog channels
+    fluo info trial.c3d --pulse-channel XRAY_SYNC --json  also the exposure pulses found on that channel
+    fluo info fluoro/            (or one multi-frame .dcm) frames, size, timing, SID, pixel spacing
+    fluo info bone/femur.nii.gz  (or a DICOM CT folder)    shape, spacing, extent in the bone frame
+    fluo info SESSION_DIR        (or its session.yaml)     the session and a summary of each of its files
+
+With ``--json`` one JSON object is printed. Its keys, by ``kind``:
+
+* ``"c3d"``: ``point_rate_hz``, ``frames``, ``first_frame``, ``labels``, ``marker_labels``,
+  ``analog_rate_hz`` (null without analog data), ``analog_labels``, ``start_s``, ``duration_s``,
+  ``occluded_fraction``; with ``--pulse-channel`` a ``pulses`` object: ``channel``, ``count``,
+  ``times_s`` (MoCap clock, s), ``mean_interval_ms``.
+* ``"dicom"``: ``frames``, ``rows``, ``columns``, ``frame_time_ms``, ``sid_mm``, ``pixel_spacing_mm``
+  ([row, col] mm), ``source_to_patient_mm`` (each null when the file does not say), ``timing_source``,
+  ``bits_stored``, ``transfer_syntax``, ``modality``, ``missing_frames`` (acquisition indices absent).
+* ``"volume"``: ``shape``, ``spacing_mm``, ``dtype``, ``extent_mm``, ``value_range``, ``nonzero_voxels``.
+* ``"session"``: the validated session.yaml fields, ``has_truth``, ``files`` (the three summaries above
+  under ``c3d``, ``fluoro``, ``bone``), the pulses of the session's pulse channel (or
+  ``--pulse-channel``) and ``warnings`` (e.g. pulses vs frames, SID in the yaml vs the DICOM).
+
+Units: times in seconds (``_s``) or milliseconds (``_ms``), lengths in mm. Patient tags are never shown.
+A bad file exits with status 2 and one line naming the file and the problem.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["describe", "main"]
+
+_VOLUME_SUFFIXES = (".nii", ".nii.gz")
+_C3D_SUFFIXES = (".c3d",)
+_SESSION_SUFFIXES = (".yaml", ".yml")
+_VOLUME_MODALITIES = {"CT", "MR", "PT", "NM", "SEG"}
+
+
+def build_parser(prog: str = "fluo info") -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0],
+                                epilog=__doc__.split("\n\n", 1)[1],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("path", type=Path, help="a .c3d file, a DICOM file or folder, a .nii/.nii.gz volume, "
+                                           "a session folder or session.yaml")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    p.add_argument("--pulse-channel", metavar="NAME", default=None,
+                   help="C3D analog channel with the exposure pulses (default for a session: its "
+                        "pulse_channel; for a C3D file: none, no pulse detection)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    info = describe(args.path, pulse_channel=args.pulse_channel)
+    if args.json:
+        print(json.dumps(info, indent=2))
+    else:
+        print(_text(info))
+    return 0
+
+
+def describe(path: str | Path, *, pulse_channel: str | None = None) -> dict[str, Any]:
+    """The summary ``fluo info --json`` prints (a JSON-ready dict)."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{path}: no such file or folder")
+    kind = _kind(path)
+    if pulse_channel is not None and kind not in ("c3d", "session"):
+        raise ValueError(f"{path}: --pulse-channel applies to a C3D file or a session, not to a {kind}")
+    if kind == "c3d":
+        return c3d_summary(path, pulse_channel=pulse_channel)
+    if kind == "dicom":
+        return dicom_summary(path)
+    if kind == "volume":
+        return volume_summary(path)
+    return session_summary(path, pulse_channel=pulse_channel)
+
+
+def _kind(path: Path) -> str:
+    name = path.name.lower()
+    if path.is_dir():
+        if (path / "session.yaml").is_file():
+            return "session"
+        first = next((p for p in sorted(path.iterdir()) if p.is_file() and _is_dicom(p)), None)
+        if first is None:
+            raise ValueError(f"{path}: neither a session folder (no session.yaml) nor a folder of DICOM files")
+        return "volume" if _dicom_modality(first) in _VOLUME_MODALITIES else "dicom"
+    if name.endswith(_C3D_SUFFIXES):
+        return "c3d"
+    if name.endswith(_VOLUME_SUFFIXES):
+        return "volume"
+    if name.endswith(_SESSION_SUFFIXES):
+        return "session"
+    if name.endswith((".dcm", ".dicom", ".ima")) or _is_dicom(path):
+        return "dicom"
+    with path.open("rb") as f:
+        head = f.read(2)
+    if len(head) == 2 and head[1] == 0x50:
+        return "c3d"
+    raise ValueError(f"{path}: unknown file type (expected .c3d, DICOM, .nii/.nii.gz, a session folder or "
+                     f"session.yaml)")
+
+
+def _is_dicom(p: Path) -> bool:
+    try:
+        with p.open("rb") as f:
+            f.seek(128)
+            return f.read(4) == b"DICM"
+    except OSError:
+        return False
+
+
+def _dicom_modality(p: Path) -> str:
+    import pydicom
+
+    try:
+        return str(pydicom.dcmread(p, stop_before_pixels=True, specific_tags=["Modality"]).get("Modality", ""))
+    except Exception:  # an unreadable file is reported properly by the reader that follows
+        return ""
+
+
+def c3d_summary(path: Path, *, pulse_channel: str | None = None) -> dict[str, Any]:
+    from .io.c3d import read_c3d
+    from .io.pulses import pulse_times_from_c3d
+
+    trial = read_c3d(path)
+    markers = [n for n, k in enumerate(trial.kinds) if k == "marker"]
+    occluded = float(1.0 - trial.visible[:, markers].mean()) if markers and trial.n_frames else 0.0
+    out: dict[str, Any] = {
+        "kind": "c3d",
+        "path": str(path),
+        "point_rate_hz": trial.point_rate_hz,
+        "frames": trial.n_frames,
+        "first_frame": trial.first_frame,
+        "start_s": round(trial.first_frame / trial.point_rate_hz, 9),
+        "duration_s": round(trial.duration_s, 6),
+        "labels": trial.labels,
+        "marker_labels": trial.marker_labels,
+        "occluded_fraction": round(occluded, 6),
+        "analog_rate_hz": trial.analog_rate_hz,
+        "analog_labels": trial.analog_labels,
+    }
+    if pulse_channel is not None:
+        times = pulse_times_from_c3d(trial, pulse_channel)
+        out["pulses"] = _pulses(pulse_channel, times)
+    return out
+
+
+def _pulses(channel: str, times_ns: np.ndarray) -> dict[str, Any]:
+    d = np.diff(times_ns) / 1e6
+    return {
+        "channel": channel,
+        "count": int(times_ns.size),
+        "times_s": [round(float(t) / 1e9, 9) for t in times_ns],
+        "mean_interval_ms": round(float(d.mean()), 4) if d.size else None,
+    }
+
+
+def dicom_summary(path: Path) -> dict[str, Any]:
+    from .io.dicom import read_fluoro
+
+    s = read_fluoro(path)
+    return {
+        "kind": "dicom",
+        "path": str(path),
+        "frames": s.n_frames,
+        "rows": s.rows,
+        "columns": s.columns,
+        "frame_time_ms": s.frame_time_ms,
+        "timing_source": s.timing_source,
+        "sid_mm": s.sid_mm,
+        "pixel_spacing_mm": list(s.pixel_spacing_mm) if s.pixel_spacing_mm is not None else None,
+        "source_to_patient_mm": s.source_to_patient_mm,
+        "bits_stored": s.bits_stored,
+        "transfer_syntax": s.transfer_syntax,
+        "modality": s.modality,
+        "first_acquisition_index": int(s.acquisition_indices[0]) if s.n_frames else None,
+        "missing_frames": [int(i) for i in s.missing_indices],
+    }
+
+
+def volume_summary(path: Path) -> dict[str, Any]:
+    from .io.volume import read_volume
+
+    v = read_volume(path)
+    return {
+        "kind": "volume",
+        "path": str(path),
+        "shape": list(v.shape),
+        "spacing_mm": [float(x) for x in v.spacing_mm],
+        "dtype": str(v.data.dtype),
+        "extent_mm": [round(float(x), 4) for x in v.extent_mm],
+        "value_range": [_num(v.data.min()), _num(v.data.max())] if v.data.size else None,
+        "nonzero_voxels": int(np.count_nonzero(v.data)),
+    }
+
+
+def session_summary(path: Path, *, pulse_channel: str | None = None) -> dict[str, Any]:
+    from fluo_common.session import load_session
+
+    s = load_session(path)
+    channel = pulse_channel or s.pulse_channel
+    c3d = c3d_summary(s.c3d_path, pulse_channel=channel)
+    fluoro = dicom_summary(s.fluoro_path)
+    files: dict[str, Any] = {"c3d": c3d, "fluoro": fluoro}
+    if s.bone_path is not None:
+        files["bone"] = volume_summary(s.bone_path)
+    warnings = []
+    n_pulses = c3d["pulses"]["count"]
+    n_expected = fluoro["frames"] + len(fluoro["missing_frames"])
+    if n_pulses != n_expected:
+        warnings.append(f"{n_pulses} pulses on {channel!r} but {n_expected} acquired frames "
+                        f"({fluoro['frames']} present)")
+    if fluoro["sid_mm"] is not None and abs(fluoro["sid_mm"] - s.sid_mm) > 0.5:
+        warnings.append(f"sid_mm is {s.sid_mm:g} in session.yaml, {fluoro['sid_mm']:g} in the DICOM")
+    if fluoro["pixel_spacing_mm"] is not None and not np.allclose(fluoro["pixel_spacing_mm"],
+                                                                  s.pixel_spacing_mm, rtol=1e-3):
+        warnings.append(f"pixel_spacing_mm is {list(s.pixel_spacing_mm)} in session.yaml, "
+                        f"{fluoro['pixel_spacing_mm']} in the DICOM")
+    missing_labels = [m for m in s.tube_markers if m not in c3d["labels"]]
+    if missing_labels:
+        warnings.append(f"tube markers not in the C3D: {', '.join(missing_labels)}")
+    return {
+        "kind": "session",
+        "path": str(path),
+        "session_kind": s.kind,
+        "subject": s.subject,
+        "trial": s.trial,
+        "leg": s.leg,
+        "view": s.view,
+        "sid_mm": s.sid_mm,
+        "pixel_spacing_mm": list(s.pixel_spacing_mm),
+        "pulse_channel": channel,
+        "calibration_file": str(s.calibration_file) if s.calibration_file else None,
+        "box_session": str(s.box_session) if s.box_session else None,
+        "tube_markers": list(s.tube_markers),
+        "has_truth": s.has_truth,
+        "pulses": c3d["pulses"],
+        "files": files,
+        "warnings": warnings,
+    }
+
+
+def _num(x) -> float | int:
+    x = x.item() if hasattr(x, "item") else x
+    return x if isinstance(x, int) else float(x)
+
+
+# --- text ----------------------------------------------------------------------------------------------
+
+
+def _short_list(items: list, n: int = 12) -> str:
+    if not items:
+        return "none"
+    s = ", ".join(str(i) for i in items[:n])
+    return s + (f", ... ({len(items)} in all)" if len(items) > n else "")
+
+
+def _text(info: dict[str, Any], indent: str = "") -> str:
+    k = info["kind"]
+    lines = []
+    if k == "c3d":
+        lines += [
+            f"{info['path']}: C3D trial",
+            f"  points: {len(info['labels'])} ({len(info['marker_labels'])} markers) at {info['point_rate_hz']:g} Hz,"
+            f" {info['frames']} frames from frame {info['first_frame']} (t = {info['start_s']:.3f} s),"
+            f" {info['duration_s']:.3f} s",
+            f"  markers: {_short_list(info['marker_labels'])}",
+            f"  occluded: {100 * info['occluded_fraction']:.1f} % of marker samples",
+        ]
+        if info["analog_rate_hz"] is None:
+            lines.append("  analog: none")
+        else:
+            lines.append(f"  analog: {len(info['analog_labels'])} channels at {info['analog_rate_hz']:g} Hz: "
+                         f"{_short_list(info['analog_labels'])}")
+        if "pulses" in info:
+            lines.append(_pulse_line(info["pulses"]))
+    elif k == "dicom":
+        sp = info["pixel_spacing_mm"]
+        lines += [
+            f"{info['path']}: DICOM {info['modality'] or 'image'} series ({info['transfer_syntax']})",
+            f"  frames: {info['frames']} of {info['rows']} x {info['columns']} px, {info['bits_stored']} bits",
+            f"  frame time: {_opt(info['frame_time_ms'], 'ms')}; frame times from "
+            f"{info['timing_source'] or 'nothing (all at 0)'}",
+            f"  SID: {_opt(info['sid_mm'], 'mm')}; pixel spacing: "
+            f"{f'{sp[0]:g} x {sp[1]:g} mm' if sp else 'absent'}; source to patient: "
+            f"{_opt(info['source_to_patient_mm'], 'mm')}",
+        ]
+        if info["missing_frames"]:
+            lines.append(f"  missing acquisition frames: {_short_list(info['missing_frames'])}")
+    elif k == "volume":
+        sh, sp = info["shape"], info["spacing_mm"]
+        lines += [
+            f"{info['path']}: volume (RAS, bone frame at its centre)",
+            f"  shape: {sh[0]} x {sh[1]} x {sh[2]} voxels of {sp[0]:g} x {sp[1]:g} x {sp[2]:g} mm, {info['dtype']}",
+            f"  extent: {' x '.join(f'{e:g}' for e in info['extent_mm'])} mm; values {info['value_range']}, "
+            f"{info['nonzero_voxels']} non-zero voxels",
+        ]
+    else:
+        lines += [
+            f"{info['path']}: {info['session_kind']} session, subject {info['subject']}, trial {info['trial']}, "
+            f"{info['leg']} leg, {info['view']} view",
+            f"  SID {info['sid_mm']:g} mm, pixel spacing {info['pixel_spacing_mm']} mm, pulses on "
+            f"{info['pulse_channel']!r}; calibration: {info['calibration_file'] or 'none'}; "
+            f"truth: {'yes' if info['has_truth'] else 'no'}",
+        ]
+        for key in ("c3d", "fluoro", "bone"):
+            if key in info["files"]:
+                lines.append(_text(info["files"][key], "  "))
+        lines += [f"  warning: {w}" for w in info["warnings"]]
+    return "\n".join(indent + line for line in lines)
+
+
+def _pulse_line(p: dict[str, Any]) -> str:
+    first = f", first at {p['times_s'][0]:.4f} s" if p["count"] else ""
+    mean = f", mean interval {p['mean_interval_ms']:.2f} ms" if p["mean_interval_ms"] is not None else ""
+    return f"  pulses on {p['channel']!r}: {p['count']}{first}{mean}"
+
+
+def _opt(v, unit: str) -> str:
+    return "absent" if v is None else f"{v:g} {unit}"
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,170 @@
+"""session.yaml validation: every problem names the file and the field (fluo_common.session)."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import pytest
+import yaml
+from conftest import REPO_ROOT
+
+from fluo_common.session import Session, SessionError, load_session
+
+FIX = REPO_ROOT / "bags" / "fixtures"
+
+
+def _base() -> dict:
+    return {
+        "format": "fluo-session/1",
+        "kind": "walk",
+        "subject": "P001",
+        "trial": "walk01",
+        "leg": "left",
+        "view": "lateral",
+        "sid_mm": 1100.0,
+        "pixel_spacing_mm": 0.5,
+        "pulse_channel": "XRAY_SYNC",
+        "files": {"c3d": "trial.c3d", "fluoro": "fluoro.dcm", "bone": "bone/femur.nii.gz"},
+        "calibration": {"file": "../box/calibration.yaml", "box_session": "../box",
+                        "tube_markers": ["TUBE1", "TUBE2", "TUBE3", "TUBE4"]},
+    }
+
+
+@pytest.fixture
+def session_dir(tmp_path) -> Path:
+    d = tmp_path / "walk"
+    (d / "bone").mkdir(parents=True)
+    shutil.copy(FIX / "tiny_walk.c3d", d / "trial.c3d")
+    shutil.copy(FIX / "tiny_fluoro.dcm", d / "fluoro.dcm")
+    shutil.copy(FIX / "tiny_femur.nii.gz", d / "bone" / "femur.nii.gz")
+    return d
+
+
+def _write(d: Path, raw) -> Path:
+    p = d / "session.yaml"
+    p.write_text(raw if isinstance(raw, str) else yaml.safe_dump(raw, sort_keys=False))
+    return p
+
+
+def _fails(d: Path, raw, field: str | None, message: str) -> SessionError:
+    p = _write(d, raw)
+    with pytest.raises(SessionError) as exc:
+        load_session(d)
+    e = exc.value
+    assert isinstance(e, ValueError)  # the fluo dispatcher prints ValueError as one line
+    assert e.field == field
+    text = str(e)
+    assert str(p) in text, text
+    if field:
+        assert f"field '{field}'" in text, text
+    assert message in text, text
+    return e
+
+
+def test_fixture_session_loads():
+    s = load_session(FIX / "session")
+    assert isinstance(s, Session)
+    assert (s.kind, s.subject, s.trial, s.leg, s.view) == ("walk", "P001", "tiny_walk", "left", "lateral")
+    assert s.sid_mm == 1100.0 and s.pixel_spacing_mm == (0.5, 0.5)
+    assert s.pulse_channel == "XRAY_SYNC"
+    assert s.c3d_path == (FIX / "tiny_walk.c3d").resolve() and s.c3d_path.is_file()
+    assert s.fluoro_path.is_file() and s.bone_path is not None and s.bone_path.is_file()
+    assert s.tube_markers == ("TUBE1", "TUBE2", "TUBE3", "TUBE4")
+    assert s.calibration_file is None and s.box_session is None
+    assert s.has_truth is False and s.leg_prefix == "L"
+
+
+def test_full_session_loads(session_dir):
+    _write(session_dir, _base())
+    s = load_session(session_dir / "session.yaml")
+    assert s.root == session_dir.resolve()
+    assert s.calibration_file == (session_dir.parent / "box" / "calibration.yaml").resolve()
+    assert s.box_session == (session_dir.parent / "box").resolve()
+
+
+def test_pixel_spacing_pair(session_dir):
+    raw = _base() | {"pixel_spacing_mm": [0.3, 0.4]}
+    _write(session_dir, raw)
+    assert load_session(session_dir).pixel_spacing_mm == (0.3, 0.4)
+
+
+def test_box_session_needs_no_bone(session_dir):
+    raw = _base() | {"kind": "box"}
+    del raw["files"]["bone"]
+    _write(session_dir, raw)
+    assert load_session(session_dir).bone_path is None
+
+
+@pytest.mark.parametrize("key", ["kind", "subject", "trial", "leg", "view", "sid_mm", "pixel_spacing_mm",
+                                 "pulse_channel", "files"])
+def test_missing_field(session_dir, key):
+    raw = _base()
+    del raw[key]
+    _fails(session_dir, raw, key, "is missing")
+
+
+@pytest.mark.parametrize("key", ["c3d", "fluoro", "bone"])
+def test_missing_file_entry(session_dir, key):
+    raw = _base()
+    del raw["files"][key]
+    _fails(session_dir, raw, f"files.{key}", "is missing")
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "message"),
+    [
+        ("format", "fluo-session/0", "must be 'fluo-session/1'"),
+        ("kind", "run", "must be one of walk, box, pendulum"),
+        ("leg", "middle", "must be one of left, right"),
+        ("view", "oblique", "must be one of lateral, ap"),
+        ("subject", "", "must be a non-empty string"),
+        ("trial", 7, "must be a non-empty string, got 7"),
+        ("pulse_channel", ["A"], "must be a non-empty string"),
+        ("sid_mm", "1100", "must be a number, got '1100'"),
+        ("sid_mm", -5.0, "must be positive"),
+        ("sid_mm", True, "must be a number"),
+        ("pixel_spacing_mm", [0.3, 0.3, 0.3], "must be a number or [row, column]"),
+        ("pixel_spacing_mm", [0.3, "x"], "must be a number"),
+        ("pixel_spacing_mm", 0, "must be positive"),
+        ("files", ["trial.c3d"], "must be a mapping"),
+        ("calibration", "box", "must be a mapping"),
+    ],
+)
+def test_mistyped_field(session_dir, key, value, message):
+    _fails(session_dir, _base() | {key: value}, key, message)
+
+
+def test_missing_format_is_named(session_dir):
+    raw = _base()
+    del raw["format"]
+    _fails(session_dir, raw, "format", "got None")
+
+
+def test_mistyped_tube_markers(session_dir):
+    raw = _base()
+    raw["calibration"]["tube_markers"] = "TUBE1 TUBE2"
+    _fails(session_dir, raw, "calibration.tube_markers", "must be a list of marker labels")
+
+
+def test_mistyped_file_entry(session_dir):
+    raw = _base()
+    raw["files"]["c3d"] = 12
+    _fails(session_dir, raw, "files.c3d", "must be a relative path string")
+
+
+@pytest.mark.parametrize("key", ["c3d", "fluoro", "bone"])
+def test_referenced_file_missing(session_dir, key):
+    raw = _base()
+    raw["files"][key] = f"nothere/{key}.bin"
+    _fails(session_dir, raw, f"files.{key}", "which does not exist")
+
+
+def test_not_yaml_or_not_a_mapping(session_dir):
+    _fails(session_dir, "kind: [walk\n", None, "is not valid YAML")
+    _fails(session_dir, "- walk\n- box\n", None, "must be a YAML mapping")
+
+
+def test_no_session_file(tmp_path):
+    with pytest.raises(SessionError, match=r"session\.yaml: no such session file"):
+        load_session(tmp_path)
