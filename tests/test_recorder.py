@@ -21,6 +21,7 @@ import rclpy
 import yaml
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
+from rclpy.duration import Duration
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rosbags.highlevel import AnyReader
@@ -199,6 +200,8 @@ def _publish_frames(ctx, n: int, period_s: float, *, after=None) -> list[int]:
             ex.spin_once(timeout_sec=period_s)
             if after is not None and after(i):
                 break
+        # reliable QoS: wait until the recorder's reader has every sample (a loaded machine lags)
+        pub.wait_for_all_acked(Duration(seconds=15))
     finally:
         ex.remove_node(node)
         node.destroy_node()
@@ -211,7 +214,7 @@ def test_sigint_sigterm_give_complete_file(ctx, tmp_path, sig):
     proc = _start_recorder(out, ["/fluoro/image"])
     try:
         sent = _publish_frames(ctx, 40, 0.01)
-        time.sleep(0.5)
+        time.sleep(1.5)  # let the recorder's executor take what its reader holds
         proc.send_signal(sig)
         log, _ = proc.communicate(timeout=20)
     finally:
