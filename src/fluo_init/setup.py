@@ -6,6 +6,7 @@ PACKAGE = "fluo_init"
 
 # Console scripts of this package; each is a ``module:main`` with ``--help``.
 CONSOLE_SCRIPTS = [
+    "initializer_node = fluo_init.nodes.initializer_node:main",
 ]
 
 setup(

@@ -1,0 +1,1 @@
+"""ROS nodes of fluo_init (thin adapters around the cores)."""

@@ -1,0 +1,176 @@
+"""Initializer node: MoCap-based initial femur pose for every synced fluoroscopy frame (thesis 2.2).
+
+    python -m fluo_init.nodes.initializer_node --ros-args -p session:=bags/sessions/walk
+    initializer_node --ros-args -p session:=bags/sessions/walk -p shaft_method:=THI
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+from pathlib import Path
+
+from geometry_msgs.msg import PoseStamped, TransformStamped
+from rclpy.node import Node
+from visualization_msgs.msg import MarkerArray
+
+from fluo_common.frames import CAM
+from fluo_common.ros.messages import (
+    msg_to_markers,
+    pose_msg_to_transform,
+    transform_msg_to_transform,
+    transform_to_pose_msg,
+)
+from fluo_common.ros.node_main import run_node
+from fluo_common.ros.qos import qos_for
+from fluo_common.ros.status import StatusReporter
+from fluo_common.session import load_session
+from fluo_init.pose import InitConfig, Initializer, load_bone_model
+from fluo_init.stream import FrameOutput, InitStream
+
+__all__ = ["InitializerNode", "main"]
+
+ROLE = "initializer"
+
+
+class InitializerNode(Node):
+    """Publishes ``/init/pose`` (PoseStamped of ``T_cam_from_bone``, frame ``cam#<index>``, stamped with
+    the exposure instant) for every ``/sync/markers`` frame, from the reference cubes (thesis 2.2.4)
+    and the camera pose on ``/calib/camera``. Frames with missing markers are refused (named on
+    ``/fluo/status``), never guessed. ``/register/pose`` feeds the depth-bias correction.
+
+    Parameters
+    ----------
+    session : string
+        Session folder (``session.yaml``; its ``leg`` and ``files.bone`` are used).
+    shaft_method : string, "AD_AP"
+        MoCap shaft definition: AD_AP (THAD -> THAP) or THI.
+    construction : string, "midpoint"
+        Cube anchors: midpoint (both cubes at the epicondyle midpoint) or thesis.
+    bone_axis : string, "auto"
+        Bone-cube shaft axis: auto (principal axis of the shaft part, with fallback) or ras_superior.
+    bias_mode : string, "camera"
+        Depth-bias correction from registered frames: off, camera (camera-frame translation) or rigid.
+    bias_max_pairs : int, 0
+        Registered frames the bias keeps (0 = all).
+    bias_keep : string, "last"
+        With bias_max_pairs: "first" (reference frames, then frozen) or "last" (running window).
+    smoothing_time_constant_s : double, 0.0
+        Causal pose smoothing time constant (0 = off).
+    pending_max : int, 30
+        Frames kept while no camera pose has arrived yet (oldest dropped and counted beyond).
+    summary_json : string, ""
+        Write :meth:`summary` there at exit.
+    """
+
+    def __init__(self, **kwargs):
+        super().__init__(ROLE, **kwargs)
+        self.declare_parameter("session", "")
+        self.declare_parameter("shaft_method", "AD_AP")
+        self.declare_parameter("construction", "midpoint")
+        self.declare_parameter("bone_axis", "auto")
+        self.declare_parameter("bias_mode", "camera")
+        self.declare_parameter("bias_max_pairs", 0)
+        self.declare_parameter("bias_keep", "last")
+        self.declare_parameter("smoothing_time_constant_s", 0.0)
+        self.declare_parameter("pending_max", 30)
+        self.declare_parameter("summary_json", "")
+        p = self.get_parameter
+        session_path = p("session").value
+        if not session_path:
+            raise ValueError("initializer: parameter 'session' (the session folder) is required")
+        session = load_session(session_path)
+        if session.bone_path is None:
+            raise ValueError(f"{session.root / 'session.yaml'}: field 'files.bone' is missing: the "
+                             "initializer needs the segmented femur")
+        config = InitConfig(leg=session.leg, shaft_method=p("shaft_method").value,
+                            construction=p("construction").value, bone_axis=p("bone_axis").value)
+        bone = load_bone_model(session.bone_path, config)  # heavy: once
+        max_pairs = int(p("bias_max_pairs").value)
+        self.stream = InitStream(
+            Initializer(bone, config), bias_mode=p("bias_mode").value,
+            bias_max_pairs=max_pairs if max_pairs > 0 else None, bias_keep=p("bias_keep").value,
+            smoothing_time_constant_s=float(p("smoothing_time_constant_s").value),
+            pending_max=int(p("pending_max").value),
+        )
+        self.config = config
+        self.summary_path = p("summary_json").value
+        self._lock = threading.Lock()
+        self._pub = self.create_publisher(PoseStamped, "/init/pose", qos_for("/init/pose"))
+        self.status = StatusReporter(self, ROLE)
+        self.status.set("bone_axis", bone.shaft.method)
+        self.status.set("epicondylar_width_mm", round(bone.cube.length_mm, 2))
+        if bone.shaft.reason:
+            self.get_logger().info(f"bone shaft axis: RAS superior ({bone.shaft.reason})")
+        self.create_subscription(MarkerArray, "/sync/markers", self._on_markers, qos_for("/sync/markers"))
+        self.create_subscription(TransformStamped, "/calib/camera", self._on_camera, qos_for("/calib/camera"))
+        self.create_subscription(PoseStamped, "/register/pose", self._on_registered, qos_for("/register/pose"))
+
+    # ------------------------------------------------------------ callbacks: convert, call, publish
+    def _on_markers(self, msg: MarkerArray) -> None:
+        markers, stamp_ns, index = msg_to_markers(msg)
+        if stamp_ns is None:
+            self.status.increment("refused")
+            self.status.warn("synced frame without any marker refused (empty MarkerArray)")
+            return
+        with self._lock:
+            out = self.stream.add_markers(index, stamp_ns, markers)
+        if out is None:
+            self.status.set("pending_no_camera", self.stream.pending)
+        else:
+            self._emit(out)
+
+    def _on_camera(self, msg: TransformStamped) -> None:
+        T_mocap_from_cam, _ = transform_msg_to_transform(msg)
+        try:
+            with self._lock:
+                outs = self.stream.set_camera(T_mocap_from_cam)
+        except ValueError as exc:
+            self.status.error(f"/calib/camera ignored: {exc}")
+            return
+        self.status.increment("camera_updates")
+        self.status.set("pending_no_camera", 0)
+        for out in outs:
+            self._emit(out)
+
+    def _on_registered(self, msg: PoseStamped) -> None:
+        T, _, index = pose_msg_to_transform(msg, child_frame="bone")
+        if T.to_frame != CAM:
+            self.status.warn(f"/register/pose in frame {T.to_frame!r} ignored (expected 'cam#<index>')")
+            return
+        with self._lock:
+            used = self.stream.add_registered(index, T)
+        if used:
+            est = self.stream.bias.estimate
+            self.status.set("bias_pairs", est.n_pairs)
+            self.status.set("bias_offset_cam_mm", [round(float(v), 2) for v in est.offset_cam_mm])
+
+    def _emit(self, out: FrameOutput) -> None:
+        if not out.ok:
+            self.status.increment("refused")
+            for lab in out.missing:
+                self.status.increment(f"missing:{lab}")
+            self.status.warn(out.reason)
+            return
+        self._pub.publish(transform_to_pose_msg(out.T_cam_from_bone, out.stamp_ns, index=out.index))
+        self.status.increment("published")
+
+    # ------------------------------------------------------------ reporting
+    def summary(self) -> dict:
+        with self._lock:
+            s = self.stream.summary()
+        return {"role": ROLE, "shaft_method": self.config.shaft_method,
+                "construction": self.config.construction, "bone_axis": self.config.bone_axis} | s
+
+    def close(self) -> None:
+        if self.summary_path:
+            Path(self.summary_path).write_text(json.dumps(self.summary(), indent=2))
+
+
+def main(args=None):
+    return run_node(InitializerNode, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,99 @@
+"""``fluo eval init``: marker interpolation, error conventions, and the whole evaluation on a phantom."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from fluo_init.evaluate import interpolate_markers, main, pose_errors
+
+
+def test_cubic_interpolation_is_exact_for_cubics_and_falls_back_to_linear():
+    ft = (np.arange(8) * 10_000_000).astype(np.int64)  # 100 Hz
+    s = ft / 1e9
+    traj = np.stack([1 + 2 * s - 30 * s**2 + 500 * s**3, 0 * s, 5 + s], axis=1)
+    pts = np.stack([traj, traj + 1.0], axis=1)  # two markers
+    pts[3, 1] = np.nan  # marker B occluded at frame 3
+    t = np.array([25_000_000, 45_000_000, 65_000_000, -1, 70_000_000, 71_000_000], dtype=np.int64)
+    out = interpolate_markers(ft, pts, ["A", "B"], t)
+    tt = t[0] / 1e9
+    np.testing.assert_allclose(out[0]["A"][0], 1 + 2 * tt - 30 * tt**2 + 500 * tt**3, atol=1e-12)
+    assert "B" not in out[0]  # a neighbour is occluded: absent, never guessed
+    np.testing.assert_allclose(out[1]["B"], 0.5 * (pts[4, 1] + pts[5, 1]))  # cubic impossible: linear
+    assert "A" in out[2] and "B" in out[2]  # near the end: linear (no frame i+2)
+    assert out[3] == {}  # before the recording
+    np.testing.assert_allclose(out[4]["A"], traj[-1])
+    assert out[5] == {}  # after the recording: never extrapolated
+    lin = interpolate_markers(ft, pts, ["A", "B"], t[:1], method="linear")
+    np.testing.assert_allclose(lin[0]["A"], 0.5 * (traj[2] + traj[3]))
+    with pytest.raises(ValueError, match="cubic or linear"):
+        interpolate_markers(ft, pts, ["A", "B"], t, method="spline")
+
+
+def test_pose_errors_axes_and_wrapping():
+    true6 = np.array([[np.radians(179.0), 0.1, np.radians(90.0), 10.0, 1000.0, -5.0]])
+    est6 = np.array([[np.radians(-179.0), 0.1, np.radians(92.0), 12.0, 960.0, -4.0]])
+    dtr, drot = pose_errors(est6, true6)
+    np.testing.assert_allclose(dtr, [[2.0, -40.0, 1.0]])
+    # rotation errors about bone x (gamma), y (beta), z (alpha, wrapped across +-180)
+    np.testing.assert_allclose(drot, [[2.0, 0.0, 2.0]], atol=1e-9)
+
+
+def test_help_teaches(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--help"])
+    assert exc.value.code == 0
+    text = capsys.readouterr().out
+    assert "--construction" in text and "fluo eval init" in text and "Examples" in text
+
+
+@pytest.fixture(scope="module")
+def ideal_session(tmp_path_factory):
+    G = pytest.importorskip("fluo_mocap_bringup.phantom.generator")
+    from fluo_init.cubes import epicondyles_from_points
+    from fluo_mocap_bringup.phantom.config import PhantomConfig
+
+    def landmarks(data, voxel_mm, *, side, threshold=0.5, band_mm=10.0, fraction=0.01):
+        # the phantom's ideal markers must use the initializer's landmark rule (ties, band edge)
+        n = np.array(data.shape, float)
+        pts = (np.argwhere(data >= threshold) - (n - 1) / 2) * voxel_mm
+        return epicondyles_from_points(pts, leg="left" if side < 0 else "right",
+                                       band_halfwidth_mm=band_mm, fraction=fraction)
+
+    out = tmp_path_factory.mktemp("walk_ideal")
+    mp = pytest.MonkeyPatch()
+    mp.setattr(G, "epicondyle_landmarks", landmarks)
+    try:
+        G.generate(PhantomConfig(kind="walk", seconds=1.0, scale=0.1, seed=5, ideal_markers=True,
+                                 progress=False), out)
+    finally:
+        mp.undo()
+    return out
+
+
+def test_ideal_markers_phantom_within_a_tenth(ideal_session, tmp_path, capsys):
+    assert main([str(ideal_session), "--json", "--plots", str(tmp_path / "plots")]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert r["camera"]["source"] == "truth" and r["frames"] >= 10
+    for m in ("AD_AP", "THI"):
+        s = r["methods"][m]
+        assert s["frames"] == r["frames"] and s["frames_refused"] == 0
+        assert max(s["max_abs_translation_error_mm"].values()) <= 0.1
+        assert max(s["max_abs_rotation_error_deg"].values()) <= 0.1
+        assert set(s["translation_error_mm"]) == {"x", "y", "z"} == set(s["rotation_error_deg"])
+    assert r["method_difference"]["translation_mm"] < 0.01
+    assert set(r["bias_corrected"]["translation_error_mm"]) == {"x", "y", "z"}
+    assert (tmp_path / "plots" / "init_errors.png").is_file()
+
+
+def test_thesis_construction_on_the_phantom_is_half_the_width_deep(ideal_session, capsys):
+    assert main([str(ideal_session), "--json", "--construction", "thesis", "--bone-axis", "ras_superior"]) == 0
+    r = json.loads(capsys.readouterr().out)
+    s = r["methods"]["AD_AP"]
+    half = r["config"]["epicondylar_width_mm"] / 2
+    # lateral view: the epicondylar axis is close to the beam, so the offset is mostly depth (y)
+    assert abs(s["signed_translation_error_mm"]["y"]) == pytest.approx(half, rel=0.15)
+    # after bias correction the depth offset is gone
+    assert r["bias_corrected"]["translation_error_mm"]["y"] < 1.0
