@@ -52,24 +52,11 @@ def test_help_teaches(capsys):
 @pytest.fixture(scope="module")
 def ideal_session(tmp_path_factory):
     G = pytest.importorskip("fluo_mocap_bringup.phantom.generator")
-    from fluo_init.cubes import epicondyles_from_points
     from fluo_mocap_bringup.phantom.config import PhantomConfig
 
-    def landmarks(data, voxel_mm, *, side, threshold=0.5, band_mm=10.0, fraction=0.01):
-        # the phantom's ideal markers must use the initializer's landmark rule (ties, band edge)
-        n = np.array(data.shape, float)
-        pts = (np.argwhere(data >= threshold) - (n - 1) / 2) * voxel_mm
-        return epicondyles_from_points(pts, leg="left" if side < 0 else "right",
-                                       band_halfwidth_mm=band_mm, fraction=fraction)
-
     out = tmp_path_factory.mktemp("walk_ideal")
-    mp = pytest.MonkeyPatch()
-    mp.setattr(G, "epicondyle_landmarks", landmarks)
-    try:
-        G.generate(PhantomConfig(kind="walk", seconds=1.0, scale=0.1, seed=5, ideal_markers=True,
-                                 progress=False), out)
-    finally:
-        mp.undo()
+    G.generate(PhantomConfig(kind="walk", seconds=1.0, scale=0.1, seed=5, ideal_markers=True,
+                             progress=False), out)
     return out
 
 

@@ -1,0 +1,101 @@
+"""One typed configuration for a phantom session (filled by the CLI or by tests)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = ["DETECTOR_COLS", "DETECTOR_PIXEL_MM", "DETECTOR_ROWS", "PhantomConfig"]
+
+#: The thesis detector: 1296 columns x 1328 rows at 0.32 mm.
+DETECTOR_COLS = 1296
+DETECTOR_ROWS = 1328
+DETECTOR_PIXEL_MM = 0.32
+
+
+@dataclass(frozen=True)
+class PhantomConfig:
+    """Every option of ``fluo phantom`` with its default (units in the names).
+
+    See ``fluo phantom --help`` for what each one does.
+    """
+
+    kind: str = "walk"
+    seconds: float = 4.0
+    seed: int = 0
+    view: str = "lateral"
+    sid_mm: float | None = None  # nominal; None -> 1400 lateral / 2000 ap
+    source_distance_mm: float | None = None  # source to aim point; None -> 1100 lateral / 1750 ap
+    scale: float = 1.0
+    leg: str = "left"
+    sta_mm: float = 15.0
+    ideal_markers: bool = False
+    both_legs: bool = False
+    drop_pulses: int = 0
+    extra_pulses: int = 0
+    drop_frames: int = 0
+    clock_offset_ms: float = 37.5
+    clock_drift_ppm: float = 40.0
+    pulse_jitter_ms: float = 0.2
+    pulse_latency_ms: float = 0.5
+    sid_error_pct: float = 0.0
+    box_depth_mm: float = 50.0
+    mocap_rate_hz: float = 100.0
+    analog_rate_hz: float = 2000.0
+    fluoro_rate_hz: float = 15.0
+    marker_noise_mm: float = 0.3
+    supersample: int = 1
+    voxel_mm: float = 0.8
+    noise: bool = True
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        def bad(name, msg):
+            raise ValueError(f"phantom option {name}: {msg}")
+
+        if self.kind not in ("walk", "box", "pendulum"):
+            bad("--kind", f"must be walk, box or pendulum; got {self.kind!r}")
+        if self.view not in ("lateral", "ap"):
+            bad("--view", f"must be lateral or ap; got {self.view!r}")
+        if self.leg not in ("left", "right"):
+            bad("--leg", f"must be left or right; got {self.leg!r}")
+        if not 0.5 <= self.seconds <= 120:
+            bad("--seconds", f"must be within 0.5-120 s; got {self.seconds}")
+        if not 0.05 <= self.scale <= 1.0:
+            bad("--scale", f"must be within 0.05-1 (1 = 1296x1328 at 0.32 mm); got {self.scale}")
+        if self.sid_mm is not None and not 500 <= self.sid_mm <= 3000:
+            bad("--sid-mm", f"must be within 500-3000 mm; got {self.sid_mm}")
+        for name in ("drop_pulses", "extra_pulses", "drop_frames"):
+            if getattr(self, name) < 0:
+                bad("--" + name.replace("_", "-"), "must be >= 0")
+        if self.sta_mm < 0:
+            bad("--sta-mm", "must be >= 0")
+        if abs(self.sid_error_pct) > 20:
+            bad("--sid-error-pct", "must be within +-20 %")
+        if self.box_depth_mm < 10 or self.box_depth_mm > 300:
+            bad("--box-depth-mm", "must be within 10-300 mm")
+        if self.supersample < 1 or self.supersample > 4:
+            bad("--supersample", "must be 1-4")
+        ratio = self.analog_rate_hz / self.mocap_rate_hz
+        if abs(ratio - round(ratio)) > 1e-9:
+            bad("analog_rate_hz", "must be an integer multiple of the MoCap rate")
+
+    @property
+    def side(self) -> int:
+        return -1 if self.leg == "left" else 1
+
+    @property
+    def prefix(self) -> str:
+        return "L" if self.leg == "left" else "R"
+
+    @property
+    def width_px(self) -> int:
+        return round(DETECTOR_COLS * self.scale)
+
+    @property
+    def height_px(self) -> int:
+        return round(DETECTOR_ROWS * self.scale)
+
+    @property
+    def pixel_spacing_mm(self) -> tuple[float, float]:
+        """(row, column) spacing of the stored (binned) image."""
+        return (DETECTOR_PIXEL_MM * DETECTOR_ROWS / self.height_px, DETECTOR_PIXEL_MM * DETECTOR_COLS / self.width_px)

@@ -1,0 +1,195 @@
+"""Self-checks of a generated phantom session (issue 3), usable from tests and ``fluo phantom --verify``.
+
+* :func:`check_marker_discs`: the true physical marker positions projected with the true camera land
+  on the rendered bead discs in the stored DICOM frames (dark-disc centroid after a quadratic fit of
+  the local background; only beads on a smooth background and well inside the image are measured).
+* :func:`check_mask`: the true femur mask covers the rendered femur: pixels inside the mask are
+  darker than a band just outside it, and the mask is non-empty where the femur is in view.
+* :func:`check_pulses`: pulse count = frame count unless drops/extras were asked, and then the
+  mismatch equals what was asked; the pulses detected in the C3D channel match the truth.
+* :func:`check_files`: every file opens with ezc3d / pydicom / nibabel directly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fluo_common.camera import project_points
+from fluo_common.session import load_session
+from fluo_mocap_bringup.phantom.truth import Truth, load_truth
+
+__all__ = ["CheckResult", "check_files", "check_marker_discs", "check_mask", "check_pulses", "verify_session"]
+
+
+@dataclass
+class CheckResult:
+    name: str
+    ok: bool
+    detail: str
+    values: dict = field(default_factory=dict)
+
+
+def _frames_pydicom(session_dir: Path) -> list[tuple[int, np.ndarray]]:
+    import pydicom
+
+    out = []
+    for f in sorted((Path(session_dir) / "fluoro").glob("*.dcm")):
+        ds = pydicom.dcmread(f)
+        out.append((int(ds.InstanceNumber) - 1, ds.pixel_array))
+    out.sort(key=lambda x: x[0])
+    return out
+
+
+def disc_centroid(img: np.ndarray, uv: np.ndarray, radius_px: float) -> tuple[np.ndarray | None, float]:
+    """Centroid (u, v) of a dark disc near ``uv`` and the background roughness (std after a plane fit)."""
+    h, w = img.shape
+    R = max(3.0, 1.6 * radius_px)
+    Ro = 2.6 * radius_px + 3.0
+    u0, v0 = uv
+    c0, c1 = int(np.floor(u0 - Ro)), int(np.ceil(u0 + Ro)) + 1
+    r0, r1 = int(np.floor(v0 - Ro)), int(np.ceil(v0 + Ro)) + 1
+    if c0 < 0 or r0 < 0 or c1 > w or r1 > h:
+        return None, np.inf
+    patch = img[r0:r1, c0:c1].astype(float)
+    vv, uu = np.mgrid[r0:r1, c0:c1].astype(float)
+    rr = np.hypot(uu - u0, vv - v0)
+    ring = (rr > R + 1.0) & (rr <= Ro)
+    du, dv = (uu - u0) / Ro, (vv - v0) / Ro
+    basis = np.stack([np.ones_like(du), du, dv, du * du, du * dv, dv * dv], axis=-1)  # quadratic background
+    A = basis[ring]
+    coef, *_ = np.linalg.lstsq(A, patch[ring], rcond=None)
+    bg = basis @ coef
+    rough = float(np.std(patch[ring] - A @ coef))
+    deficit = bg - patch
+    inner = rr <= R
+    depth = deficit[inner].max()
+    wgt = np.where(inner, np.clip(deficit - 0.25 * depth, 0, None), 0.0)
+    if wgt.sum() <= 0:
+        return None, rough
+    return np.array([(wgt * uu).sum() / wgt.sum(), (wgt * vv).sum() / wgt.sum()]), rough
+
+
+def check_marker_discs(session_dir: Path, *, max_frames: int = 5, tol_px: float | None = None,
+                       truth: Truth | None = None) -> CheckResult:
+    """Projected true markers vs rendered bead discs (tolerance 0.5 stored pixels: the issue's 0.5 px at scale 1)."""
+    truth = truth or load_truth(session_dir)
+    tol = 0.5 if tol_px is None else tol_px  # stored pixels; the issue asks 0.5 px at scale 1
+    frames = _frames_pydicom(session_dir)
+    shown = set(truth.info.get("rendered_markers", []))
+    idx = [j for j, lab in enumerate(truth.marker_labels) if lab in shown]
+    K = truth.intrinsics
+    errs = []
+    pick = np.unique(np.linspace(0, len(frames) - 1, min(max_frames, len(frames))).round().astype(int))
+    for i in pick:
+        _, img = frames[i]
+        P = truth.exposure_skin_mm[i][idx]
+        uv = project_points(P, K, truth.T_cam_from_mocap)
+        depth = truth.T_cam_from_mocap.apply(P)[:, 1]
+        rad = K.fx_px * float(truth.info["bead_radius_mm"]) / depth
+        for q in range(len(idx)):
+            if not np.all(np.isfinite(uv[q])):
+                continue
+            others = np.delete(uv, q, axis=0)
+            if others.size and np.min(np.linalg.norm(others - uv[q], axis=1)) < 6 * rad[q] + 4:
+                continue
+            c, rough = disc_centroid(img, uv[q], rad[q])
+            if c is None or rough > 40.0:
+                continue
+            errs.append(float(np.linalg.norm(c - uv[q])))
+    if not errs:
+        return CheckResult("marker_discs", False, "no marker disc could be measured")
+    e = np.asarray(errs)
+    ok = bool(np.max(e) < tol)
+    return CheckResult("marker_discs", ok, f"{e.size} discs: max {e.max():.3f} px, median {np.median(e):.3f} px "
+                       f"(tolerance {tol:.2f} px)", {"errors_px": e})
+
+
+def check_mask(session_dir: Path, *, truth: Truth | None = None, max_frames: int = 8) -> CheckResult:
+    """Inside the true mask the image is darker than in a 3-pixel band outside it."""
+    from scipy import ndimage
+
+    truth = truth or load_truth(session_dir)
+    frames = _frames_pydicom(session_dir)
+    diffs = []
+    n_masked = 0
+    for i in np.unique(np.linspace(0, len(frames) - 1, min(max_frames, len(frames))).round().astype(int)):
+        m = truth.mask(i)
+        if m.sum() < 50:
+            continue
+        n_masked += 1
+        img = frames[i][1].astype(float)
+        inner = ndimage.binary_erosion(m, iterations=2) & ~ndimage.binary_erosion(m, iterations=5)
+        outer = ndimage.binary_dilation(m, iterations=5) & ~ndimage.binary_dilation(m, iterations=2)
+        if inner.sum() < 10 or outer.sum() < 10:
+            continue
+        diffs.append(float(np.median(img[outer]) - np.median(img[inner])))
+    if not diffs:
+        return CheckResult("mask", False, "no frame shows enough femur to check")
+    d = np.asarray(diffs)
+    ok = bool(np.all(d > 50.0))
+    return CheckResult("mask", ok, f"{d.size} frames: outside-minus-inside edge contrast min {d.min():.0f}, "
+                       f"median {np.median(d):.0f} grey levels", {"contrast": d})
+
+
+def check_pulses(session_dir: Path, *, truth: Truth | None = None) -> CheckResult:
+    """Pulse-count logic and detected pulse times vs truth (independent simple detector)."""
+    import ezc3d
+
+    truth = truth or load_truth(session_dir)
+    sess = load_session(session_dir)
+    c = ezc3d.c3d(str(sess.c3d_path))
+    labels = [str(s) for s in c["parameters"]["ANALOG"]["LABELS"]["value"]]
+    sig = c["data"]["analogs"][0, labels.index(sess.pulse_channel)]
+    rate = float(c["parameters"]["ANALOG"]["RATE"]["value"][0])
+    first = int(c["header"]["points"]["first_frame"]) / float(c["parameters"]["POINT"]["RATE"]["value"][0])
+    lo, hi = np.percentile(sig, 1), sig.max()
+    thr = 0.5 * (lo + hi)
+    above = sig > thr
+    rise = np.flatnonzero(~above[:-1] & above[1:])
+    t = first + (rise + (thr - sig[rise]) / (sig[rise + 1] - sig[rise])) / rate
+    n_exp = int(truth.info["n_exposures"])
+    expected = n_exp - int(truth.info["drop_pulses"]) + int(truth.info["extra_pulses"])
+    ok_count = rise.size == expected == truth.pulse_times_ns.size
+    err_ms = np.abs(t - truth.pulse_times_ns * 1e-9).max() * 1e3 if rise.size == truth.pulse_times_ns.size else np.inf
+    n_frames = truth.frame_indices.size
+    ok_frames = n_frames == n_exp - int(truth.info["drop_frames"])
+    ok = bool(ok_count and ok_frames and err_ms < 0.2)
+    return CheckResult("pulses", ok, f"{rise.size} pulses detected (expected {expected} = {n_exp} exposures - "
+                       f"{truth.info['drop_pulses']} dropped + {truth.info['extra_pulses']} extra), {n_frames} frames "
+                       f"written, max edge error {err_ms:.3f} ms")
+
+
+def check_files(session_dir: Path) -> CheckResult:
+    """Every file opens with its independent library."""
+    import ezc3d
+    import nibabel as nib
+    import pydicom
+
+    sess = load_session(session_dir)
+    c = ezc3d.c3d(str(sess.c3d_path))
+    n_pts = c["data"]["points"].shape
+    files = sorted(Path(sess.fluoro_path).glob("*.dcm"))
+    for f in files:
+        pydicom.dcmread(f).pixel_array  # noqa: B018  decode check
+    detail = f"C3D points {n_pts}; {len(files)} DICOM frames"
+    if sess.bone_path is not None:
+        img = nib.load(str(sess.bone_path))
+        detail += f"; NIfTI {img.shape} {nib.aff2axcodes(img.affine)}"
+        if nib.aff2axcodes(img.affine) != ("R", "A", "S"):
+            return CheckResult("files", False, detail + " (not RAS)")
+    return CheckResult("files", True, detail)
+
+
+def verify_session(session_dir: str | Path) -> list[CheckResult]:
+    """All checks that apply to the session's kind."""
+    session_dir = Path(session_dir)
+    truth = load_truth(session_dir)
+    out = [check_files(session_dir), check_pulses(session_dir, truth=truth)]
+    if truth.info.get("rendered_markers"):
+        out.append(check_marker_discs(session_dir, truth=truth))
+    if truth.kind == "walk":
+        out.append(check_mask(session_dir, truth=truth))
+    return out
