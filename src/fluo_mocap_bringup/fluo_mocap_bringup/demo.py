@@ -3,8 +3,8 @@
 Steps (each prints what it does and how long it took; a failed step is reported and the rest go on):
 
 1. ``fluo info`` over the small fixtures in ``bags/fixtures``;
-2. phantom sessions in ``bags/sessions/demo`` (a calibration box, a pendulum and a walk), generated once
-   and reused while they exist;
+2. phantom sessions in ``bags/sessions/demo`` (a walk and, beside it, the calibration box and pendulum
+   trials with the X-ray tube moved in between), generated once and reused while they exist;
 3. ``fluo calibrate`` on the box session, ``fluo eval sync`` on the pendulum;
 4. ``fluo run`` of the whole graph over the walk, recorded to MCAP, with a summary JSON;
 5. ``fluo bag info`` of the recording and the stage evaluations that are available;
@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import subprocess
 import sys
 import time
@@ -137,17 +138,15 @@ def _pipeline(args, out: Path, log) -> list[Step]:
         print("phantom generator not available in this build: only the fixtures were shown")
         return steps
     sess = args.sessions
-    box, pend, walk = sess / "box", sess / "pendulum", sess / "walk"
-    gen = [
-        (box, ["phantom", str(box), "--kind", "box", "--seed", "1"]),
-        (pend, ["phantom", str(pend), "--kind", "pendulum", "--seed", "2", "--seconds", "4"]),
-        (walk, ["phantom", str(walk), "--kind", "walk", "--seed", "3", "--seconds", str(args.seconds),
-                "--scale", str(args.scale), "--calibration-box", str(box)]),
-    ]
-    for folder, cmd in gen:
-        if args.regenerate or not (folder / "session.yaml").is_file():
-            steps.append(_run(Step(f"phantom {folder.name}", cmd), log))
+    walk = sess / "walk"
+    box, pend = sess / "walk_box", sess / "walk_pendulum"  # written beside the walk by --with-calibration
+    if args.regenerate or not all((f / "session.yaml").is_file() for f in (walk, box, pend)):
+        steps.append(_run(Step("phantom walk + box + pendulum", [
+            "phantom", str(walk), "--kind", "walk", "--seed", "3", "--seconds", str(args.seconds),
+            "--scale", str(args.scale), "--with-calibration", "--preview", "--quiet"]), log))
     plots = out / "plots"
+    if (walk / "preview.png").is_file():
+        shutil.copy(walk / "preview.png", plots / "phantom_preview.png")
     if _available("fluo_calib.cli"):
         steps.append(_run(Step("calibrate box", ["calibrate", str(box), "--json"]), log))
     if _available("fluo_calib.evaluate_sync"):
