@@ -7,6 +7,10 @@ PACKAGE = "fluo_mocap_bringup"
 # Console scripts of this package; each is a ``module:main`` with ``--help``.
 CONSOLE_SCRIPTS = [
     "fluo = fluo_mocap_bringup.cli:main",
+    "recorder_node = fluo_mocap_bringup.nodes.recorder_node:main",
+    "mocap_replay_node = fluo_mocap_bringup.nodes.mocap_replay_node:main",
+    "fluoro_replay_node = fluo_mocap_bringup.nodes.fluoro_replay_node:main",
+    "sync_node = fluo_mocap_bringup.nodes.sync_node:main",
 ]
 
 setup(

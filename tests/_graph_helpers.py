@@ -1,0 +1,45 @@
+"""Shared helpers of the graph tests: phantom sessions and one call of `fluo run`."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+
+def phantom(out: Path, **kw) -> Path:
+    from fluo_mocap_bringup.phantom.config import PhantomConfig
+    from fluo_mocap_bringup.phantom.generator import generate
+
+    cfg = dict(kind="walk", seconds=2.0, scale=0.125, progress=False)
+    cfg.update(kw)
+    generate(PhantomConfig(**cfg), out)
+    return out
+
+
+_NEXT = [0]
+
+
+def domain_id() -> int:
+    """A ROS domain per call, derived from the pid, so parallel runs do not talk to each other."""
+    _NEXT[0] += 1
+    return 1 + (os.getpid() * 7 + _NEXT[0]) % 200
+
+
+def run(session: Path, tmp: Path, *extra: str) -> dict:
+    from fluo_mocap_bringup.ros.runner import main
+
+    out = tmp / f"summary_{_NEXT[0]}.json"
+    rc = main([str(session), "--quiet", "--domain-id", str(domain_id()), "--summary-json", str(out),
+               "--timeout", "120", *extra])
+    assert rc == 0
+    return json.loads(out.read_text())
+
+
+def truth_pairs(session: Path) -> tuple[dict[int, int], list[int]]:
+    from fluo_mocap_bringup.phantom.truth import load_truth
+
+    t = load_truth(session)
+    pairs = {int(i): int(j) for i, j in zip(t.frame_indices, t.pulse_for_frame, strict=True) if j >= 0}
+    unpaired = [int(i) for i, j in zip(t.frame_indices, t.pulse_for_frame, strict=True) if j < 0]
+    return pairs, unpaired

@@ -1,0 +1,94 @@
+"""End to end with real rclpy + Fast DDS: `fluo run` over short phantom walks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from _graph_helpers import phantom, run, truth_pairs
+
+pytestmark = pytest.mark.ros
+
+GRAPH = "mocap_replay,fluoro_replay,sync"
+
+
+@pytest.fixture(scope="module")
+def clean(tmp_path_factory):
+    return phantom(tmp_path_factory.mktemp("clean") / "walk", seed=1)
+
+
+@pytest.fixture(scope="module")
+def hard(tmp_path_factory):
+    # 30 exposures: 2 dropped pulses (~5 %), 2 spurious (~5 %), 1 dropped frame (~3 %)
+    return phantom(tmp_path_factory.mktemp("hard") / "walk", seed=3, drop_pulses=2, extra_pulses=2,
+                   drop_frames=1)
+
+
+def _expected_counts(session):
+    from fluo_common.session import load_session
+    from fluo_mocap_bringup.io.c3d import read_c3d
+    from fluo_mocap_bringup.io.dicom import read_fluoro
+    from fluo_mocap_bringup.io.pulses import pulse_times_from_c3d
+
+    s = load_session(session)
+    trial = read_c3d(s.c3d_path)
+    return trial.n_frames, read_fluoro(s.fluoro_path).n_frames, pulse_times_from_c3d(trial, s.pulse_channel).size
+
+
+def test_real_time_run_counts_pairs_and_recording(clean, tmp_path):
+    n_mocap, n_img, n_pulse = _expected_counts(clean)
+    bag = tmp_path / "run.mcap"
+    out = run(clean, tmp_path, "--nodes", GRAPH, "--record", str(bag))
+    topics = out["topics"]
+    assert topics["/mocap/markers"] == topics["/clock"] == n_mocap
+    assert topics["/fluoro/image"] == n_img and topics["/fluoro/exposure"] == n_pulse
+    assert topics["/fluoro/camera_info"] == 1
+    assert topics["/sync/image"] == topics["/sync/markers"] == out["n_pairs"]
+    truth, unpaired = truth_pairs(clean)
+    assert {p[0]: p[1] for p in out["pairs"]} == truth
+    assert out["unpaired_images"] == unpaired and out["dropped"] == 0
+    assert 0.8 < out["real_time_factor"] < 1.2
+    # the recording, read back by an independent reader: stamps and order intact
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([bag]) as reader:
+        conns = [c for c in reader.connections if c.topic == "/sync/image"]
+        stamps, idx = [], []
+        for conn, _, raw in reader.messages(connections=conns):
+            msg = reader.deserialize(raw, conn.msgtype)
+            stamps.append(msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec)
+            idx.append(int(msg.header.frame_id.split("#")[1]))
+    assert idx == sorted(truth) and stamps == [p[2] for p in sorted(out["pairs"])]
+    from mcap_ros2.reader import read_ros2_messages
+
+    n = sum(1 for m in read_ros2_messages(str(bag), topics=["/mocap/markers"]))
+    assert n == n_mocap
+    assert out["recording"]["dropped_total"] == 0
+
+
+def test_fast_run_with_drops_and_spurious_pulses(hard, tmp_path):
+    n_mocap, n_img, n_pulse = _expected_counts(hard)
+    out = run(hard, tmp_path, "--nodes", GRAPH, "--fast")
+    truth, unpaired = truth_pairs(hard)
+    assert {p[0]: p[1] for p in out["pairs"]} == truth  # every pair correct
+    assert out["unpaired_images"] == unpaired  # every gap reported
+    paired_pulses = {p[1] for p in out["pairs"]}
+    assert sorted(paired_pulses | set(out["unpaired_pulses"])) == list(range(n_pulse))
+    assert out["topics"]["/mocap/markers"] == n_mocap and out["topics"]["/fluoro/image"] == n_img
+    assert out["topics"]["/sync/image"] == len(truth) and out["dropped"] == 0
+    assert out["clock_drift_ppm"] == pytest.approx(-40.0, abs=150.0)
+    # exposure stamps are the detected pulse times (sub-ms from the true exposure instants)
+    from fluo_mocap_bringup.phantom.truth import load_truth
+
+    t = load_truth(hard)
+    true_ns = dict(zip(t.frame_indices.tolist(), t.exposure_times_ns.tolist(), strict=True))
+    err_ms = [abs(p[2] - true_ns[p[0]]) / 1e6 for p in out["pairs"]]
+    assert np.max(err_ms) < 2.0
+
+
+def test_processes_give_the_same_pairs(hard, tmp_path):
+    one = run(hard, tmp_path, "--nodes", GRAPH, "--fast")
+    many = run(hard, tmp_path, "--nodes", GRAPH, "--fast", "--processes")
+    assert many["pairs"] == one["pairs"]
+    assert many["unpaired_images"] == one["unpaired_images"]
+    assert many["unpaired_pulses"] == one["unpaired_pulses"]
+    assert many["topics"]["/sync/image"] == one["topics"]["/sync/image"] and many["dropped"] == 0
