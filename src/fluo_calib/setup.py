@@ -6,6 +6,7 @@ PACKAGE = "fluo_calib"
 
 # Console scripts of this package; each is a ``module:main`` with ``--help``.
 CONSOLE_SCRIPTS = [
+    "calibration_node = fluo_calib.nodes.calibration_node:main",
 ]
 
 setup(

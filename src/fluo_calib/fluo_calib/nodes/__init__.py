@@ -1,0 +1,1 @@
+"""ROS nodes of fluo_calib (thin adapters around the cores)."""
