@@ -83,13 +83,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--supersample", type=int, default=d.supersample, help="rays per pixel per axis (default 1)")
     p.add_argument("--with-calibration", action="store_true",
                    help="walk: also write OUT_box and OUT_pendulum sibling sessions (the tube moved between "
-                   "trials) and reference OUT_box in calibration.box_session")
+                   "trials, the pendulum's SID 100 mm shorter); walk and pendulum reference OUT_box and its "
+                   "calibration.yaml (written by `fluo calibrate OUT_box`)")
     p.add_argument("--calibration-box", type=Path, default=None,
                    help="walk: reference an existing box session (its camera is the start; the tube moves)")
     p.add_argument("--preview", action="store_true", help="write preview.png (one frame with true outline, markers)")
     p.add_argument("--verify", action="store_true", help="run the self-checks after writing and print them")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
+
+
+#: --with-calibration: the pendulum trial's nominal SID is this much shorter than the box trial's.
+PENDULUM_SID_CHANGE_MM = 100.0
 
 
 def _config(args, kind: str, **over) -> PhantomConfig:
@@ -156,13 +161,15 @@ def main(argv: list[str] | None = None) -> int:
         rb = generate(_config(args, "box", seconds=2.0, drop_pulses=0, extra_pulses=0, drop_frames=0), box_dir,
                       T_cam_from_mocap=T_box, aim_mocap_mm=aim, preview=args.preview)
         ok &= _print_report(rb, args.verify)
+        calib = {"box_session": f"../{box_dir.name}", "file": f"../{box_dir.name}/calibration.yaml"}
+        # the pendulum trial: the tube moved and the SID changed since the box trial (thesis 2.1.4, 3.1.2)
         T_pend = moved_camera(T_box, rng=np.random.default_rng([args.seed, 29]), shift_mm=20.0, rot_deg=0.5)
+        box_sid = args.sid_mm or lab.DEFAULT_SID_MM[cfg.view]
         rp = generate(_config(args, "pendulum", seconds=min(args.seconds, 6.0), drop_pulses=0, extra_pulses=0,
-                              drop_frames=0), pend_dir, T_cam_from_mocap=T_pend, aim_mocap_mm=aim,
-                      preview=args.preview)
+                              drop_frames=0, sid_mm=box_sid - PENDULUM_SID_CHANGE_MM), pend_dir,
+                      T_cam_from_mocap=T_pend, aim_mocap_mm=aim, calibration=calib, preview=args.preview)
         ok &= _print_report(rp, args.verify)
         T_walk = moved_camera(T_box, rng=np.random.default_rng([args.seed, 23]))
-        calib = {"box_session": f"../{box_dir.name}", "file": f"../{box_dir.name}/calibration.yaml"}
         _ = RigidTransform  # the camera poses are RigidTransform T_cam_from_mocap
     r = generate(cfg, out, T_cam_from_mocap=T_walk, calibration=calib, preview=args.preview)
     ok &= _print_report(r, args.verify)
