@@ -143,7 +143,7 @@ def _pipeline(args, out: Path, log) -> list[Step]:
     if args.regenerate or not all((f / "session.yaml").is_file() for f in (walk, box, pend)):
         steps.append(_run(Step("phantom walk + box + pendulum", [
             "phantom", str(walk), "--kind", "walk", "--seed", "3", "--seconds", str(args.seconds),
-            "--scale", str(args.scale), "--with-calibration", "--preview", "--quiet"]), log))
+            "--scale", str(args.scale), "--with-calibration", "--box-depth-mm", "300", "--preview", "--quiet"]), log))
     plots = out / "plots"
     if (walk / "preview.png").is_file():
         shutil.copy(walk / "preview.png", plots / "phantom_preview.png")
