@@ -13,6 +13,11 @@ import pytest
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
+# Real rclpy + Fast DDS in tests: one ROS domain per test process, discovery on this host only, so two
+# test runs on one machine (or CI beside a developer) never talk to each other.
+os.environ.setdefault("ROS_DOMAIN_ID", str(10 + os.getpid() % 150))
+os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+
 
 def _shared_data_dir() -> Path:
     env = os.environ.get("FLUO_SHARED_DATA")
@@ -33,6 +38,18 @@ def shared_data() -> Path:
     if not d.is_dir():
         pytest.skip(f"real test data not found at {d} (set FLUO_SHARED_DATA)")
     return d
+
+
+@pytest.fixture
+def ctx():
+    """A fresh rclpy context for one test (shut down afterwards)."""
+    import rclpy
+
+    context = rclpy.context.Context()
+    rclpy.init(context=context)
+    yield context
+    if context.ok():
+        rclpy.shutdown(context=context)
 
 
 def shared_file(shared_data: Path, rel: str) -> Path:

@@ -2,20 +2,15 @@
 
 from __future__ import annotations
 
-import os
-import time
-
 import numpy as np
 import pytest
 import yaml
-
-os.environ.setdefault("ROS_DOMAIN_ID", str(10 + (os.getpid() + 131) % 150))
-os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 import fluo_common.ros  # noqa: F401  (AMENT_PREFIX_PATH)
 
 rclpy = pytest.importorskip("rclpy")
 
+from _ros import spin_until  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from geometry_msgs.msg import TransformStamped  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
@@ -31,15 +26,6 @@ from fluo_common.ros.qos import qos_for  # noqa: E402
 from fluo_common.transforms import RigidTransform, matrix_from_euler_zyx  # noqa: E402
 
 pytestmark = pytest.mark.ros
-
-
-@pytest.fixture
-def ctx():
-    context = rclpy.context.Context()
-    rclpy.init(context=context)
-    yield context
-    if context.ok():
-        rclpy.shutdown(context=context)
 
 
 def _session(root, *, with_calibration=True, sid_mm=1200.0):
@@ -59,12 +45,6 @@ def _session(root, *, with_calibration=True, sid_mm=1200.0):
     (root / "session.yaml").write_text(yaml.safe_dump(sess))
     return intr, T0, tube
 
-
-def _spin_until(ex, cond, timeout_s=10.0):
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end and not cond():
-        ex.spin_once(timeout_sec=0.02)
-    return cond()
 
 
 def _moved(T0):
@@ -88,7 +68,7 @@ def test_node_publishes_updates_and_refuses(ctx, tmp_path):
     ex.add_node(probe)
     try:
         # latched at start: the calibration camera and the intrinsics for this session's SID (1200 mm)
-        assert _spin_until(ex, lambda: cams and infos)
+        assert spin_until(ex, lambda: cams and infos)
         T, _ = transform_msg_to_transform(cams[0])
         assert (T.to_frame, T.from_frame) == ("mocap", "cam")
         assert T.distance_to(T0.inverse())[0] < 1e-3
@@ -96,18 +76,18 @@ def test_node_publishes_updates_and_refuses(ctx, tmp_path):
         assert got.fx_px == pytest.approx(1200.0 * 1339.0 / 1300.0 / 0.3, rel=1e-9)
         # the tube moved: a new camera
         T1 = _moved(T0)
-        assert _spin_until(ex, lambda: pub.get_subscription_count() > 0)
+        assert spin_until(ex, lambda: pub.get_subscription_count() > 0)
         pub.publish(markers_to_msg(tube_cluster(T1), 5_000_000_000))
-        assert _spin_until(ex, lambda: len(cams) >= 2)
+        assert spin_until(ex, lambda: len(cams) >= 2)
         T, stamp = transform_msg_to_transform(cams[-1])
         assert T.distance_to(T1.inverse())[0] < 0.01 and stamp == 5_000_000_000
         # a tube marker missing: refused, the last good camera stays, the status says so
         partial = tube_cluster(_moved(T1))
         del partial["XR_TUBE2"]
         pub.publish(markers_to_msg(partial, 5_010_000_000))
-        assert _spin_until(ex, lambda: node.tracker.refusals == 1)
+        assert spin_until(ex, lambda: node.tracker.refusals == 1)
         node.status.publish()
-        assert _spin_until(ex, lambda: any(s.message and "XR_TUBE2" in s.message for a in status for s in a.status))
+        assert spin_until(ex, lambda: any(s.message and "XR_TUBE2" in s.message for a in status for s in a.status))
         assert len(cams) == 2
         summ = node.summary()
         assert summ["refusals"] == 1 and summ["published"]["/calib/camera"] == 2

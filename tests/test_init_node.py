@@ -2,14 +2,8 @@
 
 from __future__ import annotations
 
-import os
-import time
-
 import numpy as np
 import pytest
-
-os.environ.setdefault("ROS_DOMAIN_ID", str(10 + (os.getpid() + 77) % 150))
-os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 import fluo_common.ros  # noqa: F401  (AMENT_PREFIX_PATH)
 
@@ -17,6 +11,7 @@ rclpy = pytest.importorskip("rclpy")
 nib = pytest.importorskip("nibabel")
 pytest.importorskip("fluo_mocap_bringup.io.volume")
 
+from _ros import spin_until  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from geometry_msgs.msg import PoseStamped, TransformStamped  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
@@ -41,15 +36,6 @@ T_CAM_FROM_MOCAP = RigidTransform.from_rotvec([0.01, 0.02, 1.5], [-90.0, 1120.0,
                                               from_frame=MOCAP)
 
 
-@pytest.fixture
-def ctx():
-    context = rclpy.context.Context()
-    rclpy.init(context=context)
-    yield context
-    if context.ok():
-        rclpy.shutdown(context=context)
-
-
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
     root = tmp_path_factory.mktemp("walk")
@@ -65,14 +51,6 @@ def session(tmp_path_factory):
         "files: {c3d: trial.c3d, fluoro: fluoro, bone: bone/femur.nii.gz}\n")
     return root, f
 
-
-def _spin_until(ex, cond, timeout_s=10.0) -> bool:
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        if cond():
-            return True
-        ex.spin_once(timeout_sec=0.02)
-    return cond()
 
 
 def test_initializer_node_publishes_refuses_and_corrects(ctx, session):
@@ -94,7 +72,7 @@ def test_initializer_node_publishes_refuses_and_corrects(ctx, session):
         p_cam = src.create_publisher(TransformStamped, "/calib/camera", qos_for("/calib/camera"))
         p_mk = src.create_publisher(MarkerArray, "/sync/markers", qos_for("/sync/markers"))
         p_reg = src.create_publisher(PoseStamped, "/register/pose", qos_for("/register/pose"))
-        assert _spin_until(ex, lambda: p_mk.get_subscription_count() > 0 and p_reg.get_subscription_count() > 0)
+        assert spin_until(ex, lambda: p_mk.get_subscription_count() > 0 and p_reg.get_subscription_count() > 0)
 
         # the bone model the node built from the NIfTI equals the one from the same points
         bone = BoneModel.from_points(femur.points_mm, InitConfig(leg="left"))
@@ -106,9 +84,9 @@ def test_initializer_node_publishes_refuses_and_corrects(ctx, session):
         t0 = 5_000_000_000
         # frame 10 arrives before the camera: it waits, then flows once the latched camera arrives
         p_mk.publish(markers_to_msg(markers[0], t0, index=10))
-        assert _spin_until(ex, lambda: node.stream.pending == 1)
+        assert spin_until(ex, lambda: node.stream.pending == 1)
         p_cam.publish(transform_to_transform_msg(T_CAM_FROM_MOCAP.inverse(), 0))
-        assert _spin_until(ex, lambda: len(got) == 1)
+        assert spin_until(ex, lambda: len(got) == 1)
         T0, stamp0, idx0 = pose_msg_to_transform(got[0], child_frame=BONE)
         assert idx0 == 10 and stamp0 == t0 and got[0].header.frame_id == "cam#10"
         assert T0.distance_to(truth[0])[0] < 1e-3 and T0.distance_to(truth[0])[1] < 1e-3
@@ -116,15 +94,15 @@ def test_initializer_node_publishes_refuses_and_corrects(ctx, session):
         # a frame without LKNM is refused and named on /fluo/status
         bad = {k: v for k, v in markers[1].items() if k != "LKNM"}
         p_mk.publish(markers_to_msg(bad, t0 + 66_666_667, index=11))
-        assert _spin_until(ex, lambda: any("LKNM" in s for s in status), 5.0)
+        assert spin_until(ex, lambda: any("LKNM" in s for s in status), 5.0)
         assert len(got) == 1
 
         # a registration of frame 10 that is 30 mm deeper shifts the following frames
         reg = RigidTransform(T0.R, T0.t_mm + np.array([0.0, 30.0, 0.0]), CAM, BONE)
         p_reg.publish(transform_to_pose_msg(reg, t0, index=10))
-        assert _spin_until(ex, lambda: node.stream.summary()["bias_pairs"] == 1)
+        assert spin_until(ex, lambda: node.stream.summary()["bias_pairs"] == 1)
         p_mk.publish(markers_to_msg(markers[2], t0 + 133_333_333, index=12))
-        assert _spin_until(ex, lambda: len(got) == 2)
+        assert spin_until(ex, lambda: len(got) == 2)
         T2, _, idx2 = pose_msg_to_transform(got[1], child_frame=BONE)
         assert idx2 == 12
         assert np.allclose(T2.t_mm - truth[2].t_mm, [0.0, 30.0, 0.0], atol=1e-3)

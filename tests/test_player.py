@@ -12,11 +12,8 @@ import sys
 import time
 
 import pytest
-
-os.environ.setdefault("ROS_DOMAIN_ID", str(10 + (os.getpid() + 77) % 150))
-os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-
 import rclpy
+from _ros import spin_until
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.serialization import deserialize_message, serialize_message
@@ -39,15 +36,6 @@ pytestmark = pytest.mark.ros
 DIRS = share_dirs_from_env()
 N = 20
 PERIOD_NS = 50_000_000  # 20 Hz in the bag
-
-
-@pytest.fixture
-def ctx():
-    context = rclpy.context.Context()
-    rclpy.init(context=context)
-    yield context
-    if context.ok():
-        rclpy.shutdown(context=context)
 
 
 def _image(i: int) -> Image:
@@ -77,12 +65,6 @@ def bag(tmp_path):
     w.close()
     return path
 
-
-def _spin_until(ex, cond, timeout_s):
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end and not cond():
-        ex.spin_once(timeout_sec=0.02)
-    return cond()
 
 
 class _Sink:
@@ -130,8 +112,8 @@ def test_play_filters_rate_and_unknown_type(ctx, bag):
     ex.add_node(sink.node)
     ex.add_node(player)
     try:
-        assert _spin_until(ex, player.done.is_set, 20.0)
-        assert _spin_until(ex, lambda: len(sink.got["/extra/chatter"]) == N, 5.0)
+        assert spin_until(ex, player.done.is_set, 20.0)
+        assert spin_until(ex, lambda: len(sink.got["/extra/chatter"]) == N, 5.0)
         s = player.close()
     finally:
         ex.remove_node(player)
@@ -155,8 +137,8 @@ def test_offset_duration_topics_and_clock(ctx, bag):
     ex.add_node(sink.node)
     ex.add_node(player)
     try:
-        assert _spin_until(ex, player.done.is_set, 20.0)
-        _spin_until(ex, lambda: False, 0.2)
+        assert spin_until(ex, player.done.is_set, 20.0)
+        spin_until(ex, lambda: False, 0.2)
         s = player.close()
     finally:
         ex.remove_node(player)
@@ -183,23 +165,23 @@ def test_pause_step_resume_services(ctx, bag):
 
     def call(name):
         fut = clients[name].call_async(Trigger.Request())
-        assert _spin_until(ex, fut.done, 5.0)
+        assert spin_until(ex, fut.done, 5.0)
         return fut.result()
 
     try:
         assert all(c.wait_for_service(timeout_sec=5.0) for c in clients.values())
-        _spin_until(ex, lambda: player._started, 10.0)
-        _spin_until(ex, lambda: False, 0.5)
+        spin_until(ex, lambda: player._started, 10.0)
+        spin_until(ex, lambda: False, 0.5)
         assert sink.got["/fluoro/exposure"] == [], "paused at start"
         for _ in range(3):
             r = call("play_next")
             assert r.success and r.message == "/fluoro/exposure"
-        assert _spin_until(ex, lambda: len(sink.got["/fluoro/exposure"]) == 3, 5.0)
-        _spin_until(ex, lambda: False, 0.3)
+        assert spin_until(ex, lambda: len(sink.got["/fluoro/exposure"]) == 3, 5.0)
+        spin_until(ex, lambda: False, 0.3)
         assert len(sink.got["/fluoro/exposure"]) == 3, "still paused after stepping"
         assert call("resume").success
-        assert _spin_until(ex, player.done.is_set, 10.0)
-        assert _spin_until(ex, lambda: len(sink.got["/fluoro/exposure"]) == N, 5.0)
+        assert spin_until(ex, player.done.is_set, 10.0)
+        assert spin_until(ex, lambda: len(sink.got["/fluoro/exposure"]) == N, 5.0)
         assert not call("play_next").success  # not paused any more
     finally:
         for n in (sink.node, player, client_node):
@@ -220,8 +202,8 @@ def test_fluo_bag_play_re_recorded_gives_same_messages(ctx, bag, tmp_path):
         [sys.executable, "-m", "fluo_mocap_bringup.cli", "bag", "play", str(bag), "--rate", "4",
          "--wait-for-subscribers", "15"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=dict(os.environ))
     try:
-        assert _spin_until(ex, lambda: proc.poll() is not None, 60.0), "player did not finish"
-        assert _spin_until(ex, lambda: sum(rec.summary()["received"].values()) >= 3 * N, 5.0)
+        assert spin_until(ex, lambda: proc.poll() is not None, 60.0), "player did not finish"
+        assert spin_until(ex, lambda: sum(rec.summary()["received"].values()) >= 3 * N, 5.0)
         rec.close()
     finally:
         if proc.poll() is None:
@@ -271,7 +253,7 @@ def test_cli_info_recover_record(ctx, bag, tmp_path, capsys):
     ex.add_node(node)
     try:
         pub = node.create_publisher(TimeReference, "/fluoro/exposure", qos_for("/fluoro/exposure"))
-        assert _spin_until(ex, lambda: pub.get_subscription_count() > 0, 20.0)
+        assert spin_until(ex, lambda: pub.get_subscription_count() > 0, 20.0)
         time.sleep(0.3)
         for i in range(10):
             pub.publish(TimeReference(source=str(i)))

@@ -13,12 +13,9 @@ import sys
 import time
 
 import pytest
-
-os.environ.setdefault("ROS_DOMAIN_ID", str(10 + os.getpid() % 150))
-os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-
 import rclpy
 import yaml
+from _ros import spin_until
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from rclpy.duration import Duration
@@ -38,15 +35,6 @@ pytestmark = pytest.mark.ros
 TS = get_typestore(Stores.ROS2_JAZZY)
 
 
-@pytest.fixture
-def ctx():
-    context = rclpy.context.Context()
-    rclpy.init(context=context)
-    yield context
-    if context.ok():
-        rclpy.shutdown(context=context)
-
-
 def _image(i: int) -> Image:
     m = Image()
     m.header.stamp.sec, m.header.stamp.nanosec = 100 + i, 1000 * i
@@ -56,17 +44,9 @@ def _image(i: int) -> Image:
     return m
 
 
-def _spin_until(executor, cond, timeout_s: float) -> bool:
-    t_end = time.monotonic() + timeout_s
-    while time.monotonic() < t_end:
-        if cond():
-            return True
-        executor.spin_once(timeout_sec=0.02)
-    return cond()
-
 
 def _wait_matched(executor, pubs, timeout_s=10.0) -> None:
-    assert _spin_until(executor, lambda: all(p.get_subscription_count() > 0 for p in pubs), timeout_s), \
+    assert spin_until(executor, lambda: all(p.get_subscription_count() > 0 for p in pubs), timeout_s), \
         "recorder subscriptions did not match"
 
 
@@ -94,7 +74,7 @@ def test_record_in_process_read_back_by_rosbags_and_mcap_ros2(ctx, tmp_path):
         p_exp = src.create_publisher(TimeReference, "/fluoro/exposure", qos_for("/fluoro/exposure"))
         p_str = src.create_publisher(String, "/extra/chatter", 10)  # not in the contract: discovered
         _wait_matched(ex, [p_img, p_exp, p_info])
-        assert _spin_until(ex, lambda: "/extra/chatter" in rec.summary()["subscribed"], 10.0)
+        assert spin_until(ex, lambda: "/extra/chatter" in rec.summary()["subscribed"], 10.0)
         _wait_matched(ex, [p_str])
         n = 30
         for i in range(n):
@@ -104,7 +84,7 @@ def test_record_in_process_read_back_by_rosbags_and_mcap_ros2(ctx, tmp_path):
             p_exp.publish(t)
             p_str.publish(String(data=f"hello {i}"))
             ex.spin_once(timeout_sec=0.005)
-        assert _spin_until(ex, lambda: sum(rec.summary()["received"].values()) >= 3 * n + 1, 10.0)
+        assert spin_until(ex, lambda: sum(rec.summary()["received"].values()) >= 3 * n + 1, 10.0)
         summary = rec.close()
     finally:
         ex.remove_node(rec)
@@ -165,7 +145,7 @@ def test_unknown_type_skipped_others_keep_flowing(ctx, tmp_path):
         _wait_matched(ex, [pub])
         for i in range(5):
             pub.publish(TimeReference(source=str(i)))
-        assert _spin_until(ex, lambda: rec.summary()["received"].get("/fluoro/exposure", 0) == 5, 10.0)
+        assert spin_until(ex, lambda: rec.summary()["received"].get("/fluoro/exposure", 0) == 5, 10.0)
         summary = rec.close()
     finally:
         ex.remove_node(rec)
