@@ -6,6 +6,7 @@ PACKAGE = "fluo_segment"
 
 # Console scripts of this package; each is a ``module:main`` with ``--help``.
 CONSOLE_SCRIPTS = [
+    "segmentation_node = fluo_segment.nodes.segmentation_node:main",
 ]
 
 setup(

@@ -1,0 +1,315 @@
+"""Segmentation: femur mask of every ``/sync/image`` on ``/segment/mask``.
+
+    python -m fluo_segment.nodes.segmentation_node --ros-args -p session:=bags/sessions/walk \\
+        -p model:=runs/nnunet/nnUNet_results/Dataset501_Femur/nnUNetTrainerFluoCPU__nnUNetPlans__2d
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import threading
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+from geometry_msgs.msg import TransformStamped
+from rclpy.node import Node
+from sensor_msgs.msg import CameraInfo, Image
+from visualization_msgs.msg import MarkerArray
+
+from fluo_common.ros.messages import (
+    camera_info_to_intrinsics,
+    image_to_msg,
+    msg_to_image,
+    msg_to_markers,
+    transform_msg_to_transform,
+)
+from fluo_common.ros.node_main import run_node
+from fluo_common.ros.qos import qos_for
+from fluo_common.ros.status import StatusReporter
+
+__all__ = ["SegmentationNode", "main"]
+
+ROLE = "segmentation"
+MASK_VALUE = 255  # femur pixels in the mono8 mask; background 0
+
+
+class SegmentationNode(Node):
+    """Segments the femur in each ``/sync/image`` and publishes ``/segment/mask`` (mono8, 255 = femur,
+    same stamp, ``frame_id`` ``xray_detector#<acquisition index>`` of the image).
+
+    The nnU-Net predictor (:class:`fluo_segment.predict.FemurSegmenter`) loads once in ``__init__``.
+    The image callback only enqueues; one worker thread segments, isolates the target leg with the
+    knee position projected from ``/sync/markers`` (same acquisition index) through ``/calib/camera``
+    and ``/calib/camera_info`` (:mod:`fluo_segment.isolate`), and publishes. The queue is bounded
+    (``queue_size``); when full the oldest waiting frame is dropped, counted in ``dropped`` and
+    reported by index on ``/fluo/status`` (never silently).
+
+    Parameters
+    ----------
+    session : string
+        Session folder; gives the target leg (``leg`` of session.yaml) and the pixel spacing.
+    model : string, ""
+        nnU-Net model folder; empty = the ``FLUO_SEGMENT_MODEL`` environment variable, if set (handy with
+        ``fluo run``, which passes only ``session``), else ``method`` decides.
+    method : string, "auto"
+        ``nnunet`` (needs ``model``), ``baseline`` (the CLASSICAL BASELINE, threshold + morphology) or
+        ``auto`` (nnU-Net when ``model`` is set, else the baseline with a warning).
+    folds : string, ""
+        Comma-separated folds to use; empty = all in the model folder.
+    checkpoint : string, "checkpoint_final.pth"
+    device : string, "cpu"
+    threads : int, 2
+        Torch threads.
+    queue_size : int, 4
+        Frames waiting for the worker before the oldest is dropped.
+    isolate : bool, true
+        Keep only the target femur (needs markers and calibration; otherwise the mask is kept whole).
+    leg : string, ""
+        Override the session's target leg (``left``/``right``).
+    marker_wait_s : double, 0.2
+        How long the worker waits for the frame's markers before segmenting without isolation.
+    worker_index, worker_count : int, 0 / 1
+        Several segmentation nodes on one topic: this one takes frames with
+        ``index % worker_count == worker_index`` (results do not depend on the split).
+    """
+
+    def __init__(self, **kwargs):
+        super().__init__(ROLE, **kwargs)
+        self.declare_parameter("session", "")
+        self.declare_parameter("model", "")
+        self.declare_parameter("method", "auto")
+        self.declare_parameter("folds", "")
+        self.declare_parameter("checkpoint", "checkpoint_final.pth")
+        self.declare_parameter("device", "cpu")
+        self.declare_parameter("threads", 2)
+        self.declare_parameter("queue_size", 4)
+        self.declare_parameter("isolate", True)
+        self.declare_parameter("leg", "")
+        self.declare_parameter("marker_wait_s", 0.2)
+        self.declare_parameter("worker_index", 0)
+        self.declare_parameter("worker_count", 1)
+        p = lambda name: self.get_parameter(name).value  # noqa: E731
+
+        self.status = StatusReporter(self, ROLE)
+        self.leg_prefix, self.spacing_mm = self._session_info(str(p("session")), str(p("leg")))
+        self.method, self.segmenter = self._load_method(
+            str(p("method")), str(p("model")) or os.environ.get("FLUO_SEGMENT_MODEL", ""),
+            str(p("folds")), str(p("checkpoint")), str(p("device")),
+            int(p("threads")),
+        )
+        self.queue_size = max(1, int(p("queue_size")))
+        self.isolate = bool(p("isolate"))
+        self.marker_wait_s = float(p("marker_wait_s"))
+        self.worker_index, self.worker_count = int(p("worker_index")), max(1, int(p("worker_count")))
+        if not 0 <= self.worker_index < self.worker_count:
+            raise ValueError(f"worker_index must be in 0..{self.worker_count - 1}, got {self.worker_index}")
+
+        self._lock = threading.Condition()
+        self._queue: deque[tuple[np.ndarray, int, int | None, str]] = deque()
+        self._markers: dict[int, dict[str, np.ndarray]] = {}
+        self._intrinsics = None
+        self._T_cam_from_mocap = None
+        self._stop = threading.Event()
+        self.counts = {"received": 0, "skipped_other_worker": 0, "segmented": 0, "published": 0,
+                       "dropped": 0, "failed": 0, "isolated": 0, "not_isolated": 0, "isolation_failed": 0}
+        self.dropped_indices: list[int] = []
+        self.ms: list[float] = []
+        self.max_queue = 0
+
+        self._mask_pub = self.create_publisher(Image, "/segment/mask", qos_for("/segment/mask"))
+        # flow control (issue 4, replay graph): the sync releases up to ~25 frames at once after its clock
+        # lock, and --fast bursts; a depth-10 reader queue loses the oldest silently. Depth is not matched.
+        deep = {t: qos_for(t) for t in ("/sync/image", "/sync/markers")}
+        for q in deep.values():
+            q.depth = max(q.depth, 64)
+        self.create_subscription(Image, "/sync/image", self._on_image, deep["/sync/image"])
+        self.create_subscription(MarkerArray, "/sync/markers", self._on_markers, deep["/sync/markers"])
+        self.create_subscription(TransformStamped, "/calib/camera", self._on_camera, qos_for("/calib/camera"))
+        self.create_subscription(CameraInfo, "/calib/camera_info", self._on_camera_info,
+                                 qos_for("/calib/camera_info"))
+        self._worker = threading.Thread(target=self._work, name="segmentation-worker", daemon=True)
+        self._worker.start()
+
+    # ------------------------------------------------------------ set-up helpers
+    def _session_info(self, session: str, leg: str) -> tuple[str, tuple[float, float] | None]:
+        prefix, spacing = None, None
+        if session:
+            from fluo_common.session import load_session
+
+            s = load_session(session)
+            prefix, spacing = s.leg_prefix, tuple(s.pixel_spacing_mm)
+        if leg:
+            if leg not in ("left", "right"):
+                raise ValueError(f"parameter leg must be 'left' or 'right', got {leg!r}")
+            prefix = "L" if leg == "left" else "R"
+        if prefix is None:
+            self.status.warn("no session and no leg parameter: target-leg isolation is off")
+        return prefix, spacing
+
+    def _load_method(self, method, model, folds, checkpoint, device, threads):
+        if method not in ("auto", "nnunet", "baseline"):
+            raise ValueError(f"parameter method must be auto, nnunet or baseline; got {method!r}")
+        if method == "baseline" or (method == "auto" and not model):
+            if method == "auto":
+                self.status.warn("no nnU-Net model given (parameter model): using the CLASSICAL BASELINE")
+            return "baseline", None
+        if not model:
+            raise ValueError("parameter model (an nnU-Net model folder) is required with method:=nnunet")
+        from fluo_segment.predict import FemurSegmenter, PredictorConfig
+
+        fold_t = tuple(f if f == "all" else int(f) for f in folds.split(",") if f) or None
+        seg = FemurSegmenter(Path(model), PredictorConfig(folds=fold_t, checkpoint=checkpoint, device=device,
+                                                          threads=threads))
+        self.get_logger().info(f"nnU-Net model {seg.model_dir} loaded in {seg.load_s:.1f} s")
+        return "nnunet", seg
+
+    # ------------------------------------------------------------ callbacks (convert, enqueue)
+    def _on_image(self, msg: Image) -> None:
+        try:
+            image, stamp_ns, index = msg_to_image(msg)
+        except ValueError as exc:
+            self.counts["failed"] += 1
+            self.status.error(f"/sync/image not decodable: {exc}")
+            return
+        frame = msg.header.frame_id.partition("#")[0] or "xray_detector"
+        with self._lock:
+            self.counts["received"] += 1
+            if index is not None and index % self.worker_count != self.worker_index:
+                self.counts["skipped_other_worker"] += 1
+                return
+            if len(self._queue) >= self.queue_size:
+                _, _, old_index, _ = self._queue.popleft()
+                self.counts["dropped"] += 1
+                self.dropped_indices.append(-1 if old_index is None else old_index)
+                self.status.warn(f"segmentation queue full: frame {old_index} dropped")
+            self._queue.append((image, stamp_ns, index, frame))
+            self.max_queue = max(self.max_queue, len(self._queue))
+            self._lock.notify_all()
+
+    def _on_markers(self, msg: MarkerArray) -> None:
+        try:
+            markers, _, index = msg_to_markers(msg)
+        except ValueError as exc:
+            self.status.warn(f"/sync/markers not usable: {exc}")
+            return
+        if index is None:
+            return
+        with self._lock:
+            self._markers[index] = markers
+            while len(self._markers) > 64:  # bounded: oldest index out
+                self._markers.pop(min(self._markers))
+            self._lock.notify_all()
+
+    def _on_camera(self, msg: TransformStamped) -> None:
+        T_mocap_from_cam, _ = transform_msg_to_transform(msg)
+        with self._lock:
+            self._T_cam_from_mocap = T_mocap_from_cam.inverse()
+
+    def _on_camera_info(self, msg: CameraInfo) -> None:
+        intr = camera_info_to_intrinsics(msg)
+        with self._lock:
+            self._intrinsics = intr
+
+    # ------------------------------------------------------------ worker
+    def _knee(self, index: int | None, shape) -> tuple[np.ndarray | None, np.ndarray | None]:
+        if not self.isolate or self.leg_prefix is None or index is None:
+            return None, None
+        deadline = time.monotonic() + self.marker_wait_s
+        with self._lock:
+            while index not in self._markers and not self._stop.is_set():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    break
+                self._lock.wait(left)
+            markers = self._markers.get(index)
+            intr, T = self._intrinsics, self._T_cam_from_mocap
+        if markers is None or intr is None or T is None:
+            return None, None
+        from fluo_segment.isolate import knee_and_thigh_uv
+
+        if (intr.height_px, intr.width_px) != tuple(shape):
+            intr = intr.scaled(shape[1] / intr.width_px)
+        return knee_and_thigh_uv(markers, self.leg_prefix, intr, T)
+
+    def _segment(self, image: np.ndarray, index: int | None) -> np.ndarray:
+        from fluo_segment.isolate import isolate_target
+
+        knee, thigh = self._knee(index, image.shape)
+        if self.method == "baseline":
+            from fluo_segment.baseline import classical_baseline_segment
+
+            mask = classical_baseline_segment(image, knee_uv=knee, thigh_uv=thigh)
+        else:
+            mask = self.segmenter.predict(image, spacing_mm=self.spacing_mm)
+            if knee is not None:
+                res = isolate_target(mask, knee, thigh_uv=thigh)
+                if res.ok:
+                    mask = res.mask
+                else:
+                    self.counts["isolation_failed"] += 1
+                    self.status.warn(f"frame {index}: target femur not isolated ({res.reason}); mask kept whole")
+        self.counts["isolated" if knee is not None else "not_isolated"] += 1
+        return mask
+
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            with self._lock:
+                while not self._queue and not self._stop.is_set():
+                    self._lock.wait(0.5)
+                if self._stop.is_set():
+                    return
+                image, stamp_ns, index, frame = self._queue.popleft()
+            t0 = time.perf_counter()
+            try:
+                mask = self._segment(image, index)
+            except Exception as exc:  # a bad frame must not end the worker: count, report, go on
+                self.counts["failed"] += 1
+                self.status.error(f"frame {index}: segmentation failed: {exc.__class__.__name__}: {exc}")
+                continue
+            ms = (time.perf_counter() - t0) * 1000.0
+            self.ms.append(ms)
+            self.counts["segmented"] += 1
+            out = image_to_msg(mask.astype(np.uint8) * MASK_VALUE, stamp_ns, frame=frame, index=index)
+            try:
+                self._mask_pub.publish(out)
+                self.counts["published"] += 1
+            except Exception as exc:  # context shut down at exit
+                self.status.error(f"frame {index}: publish failed: {exc}")
+            for k, v in self.counts.items():
+                self.status.set(k, v)
+            self.status.set("ms_per_frame", round(float(np.mean(self.ms[-50:])), 1))
+
+    # ------------------------------------------------------------ runner API
+    def pending(self) -> int:
+        """Frames received but not yet segmented (queued)."""
+        with self._lock:
+            return len(self._queue)
+
+    def summary(self) -> dict:
+        with self._lock:
+            return {
+                "method": self.method,
+                "model": None if self.segmenter is None else str(self.segmenter.model_dir),
+                **self.counts,
+                "dropped_indices": list(self.dropped_indices),
+                "max_queue": self.max_queue,
+                "queue_size": self.queue_size,
+                "ms_per_frame": float(np.mean(self.ms)) if self.ms else None,
+            }
+
+    def close(self) -> None:
+        self._stop.set()
+        with self._lock:
+            self._lock.notify_all()
+        self._worker.join(timeout=5.0)
+
+
+def main(args=None):
+    return run_node(SegmentationNode, args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,116 @@
+"""nnU-Net mechanics end to end with a tiny model (synthetic 64x64 frames, 1 epoch x 3 iterations):
+export -> nnU-Net planning/preprocessing/training (subprocess) -> standard model folder -> predictor,
+predict CLI, segmentation node. Accuracy is tested on phantom frames in test_segment_train.py."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import numpy as np
+import pytest
+
+from fluo_segment.dataset import Case, export_dataset
+from fluo_segment.synthetic import synthetic_frames
+
+SIZE = 64
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    from fluo_segment.train import TrainConfig, train
+
+    root = tmp_path_factory.mktemp("tiny")
+    frames = synthetic_frames(8, SIZE, seed=7, markers=True)
+    cases = [Case(f"femur_T{i % 2}_t_{i:04d}", f"T{i % 2}", "t", f.image, f.mask, (0.8, 0.8), i)
+             for i, f in enumerate(frames)]
+    d = export_dataset(cases, root / "nnUNet_raw", dataset_id=981)
+    t0 = time.monotonic()
+    model = train(TrainConfig(d, fold=0, epochs=1, iterations=3))
+    return {"model": model, "dataset": d, "train_s": time.monotonic() - t0, "root": root}
+
+
+def test_training_writes_nnuners_standard_folders(tiny_model):
+    m, root = tiny_model["model"], tiny_model["root"]
+    assert m == root / "nnUNet_results" / "Dataset981_Femur" / "nnUNetTrainerFluoCPU__nnUNetPlans__2d"
+    for rel in ("plans.json", "dataset.json", "fold_0/checkpoint_final.pth", "fold_0/debug.json"):
+        assert (m / rel).is_file(), rel
+    pre = root / "nnUNet_preprocessed" / "Dataset981_Femur"
+    assert json.loads((pre / "splits_final.json").read_text()) == json.loads(
+        (tiny_model["dataset"] / "splits_final.json").read_text())  # our folds, not nnU-Net's own
+    debug = json.loads((m / "fold_0" / "debug.json").read_text())
+    assert int(debug["num_epochs"]) == 1 and int(debug["num_iterations_per_epoch"]) == 3
+
+
+def test_predictor_loads_once_and_predicts_any_size(tiny_model):
+    from fluo_segment.predict import FemurSegmenter, PredictorConfig, find_model_folder
+
+    assert find_model_folder(tiny_model["model"].parent) == tiny_model["model"]
+    seg = FemurSegmenter(tiny_model["model"], PredictorConfig(threads=2))
+    assert seg.model_spacing_mm == pytest.approx((0.8, 0.8))
+    img = synthetic_frames(1, (70, 90), seed=99)[0].image
+    m = seg.predict(img)
+    assert m.shape == (70, 90) and m.dtype == bool and seg.last_ms > 0
+    m2 = seg.predict(img, spacing_mm=(0.4, 0.4))  # finer pixels: nnU-Net resamples in and back out
+    assert m2.shape == (70, 90)
+    with pytest.raises(ValueError, match="2-D"):
+        seg.predict(img[None])
+
+
+def test_predict_cli_writes_masks_overlays_and_nifti(tiny_model, tmp_path):
+    import cv2
+    import SimpleITK as sitk  # noqa: N813
+
+    from fluo_segment.cli import main
+
+    imgs = sorted((tiny_model["dataset"] / "imagesTr").glob("*_0000.nii.gz"))[:2]
+    png = tmp_path / "frame_png.png"
+    cv2.imwrite(str(png), (np.asarray(synthetic_frames(1, SIZE, seed=3)[0].image) >> 4).astype(np.uint8))
+    out = tmp_path / "out"
+    assert main(["predict", str(tiny_model["model"]), *map(str, imgs), str(png), "--out", str(out),
+                 "--rotate", "1"]) == 0
+    for p in imgs:
+        stem = p.name.split(".")[0]
+        assert (out / f"{stem}_overlay.png").is_file() and (out / f"{stem}_mask.png").is_file()
+        ref, m = sitk.ReadImage(str(p)), sitk.ReadImage(str(out / f"{stem}_mask.nii.gz"))
+        assert m.GetSize() == ref.GetSize() and m.GetSpacing() == ref.GetSpacing()
+    assert cv2.imread(str(out / "frame_png_mask.png"), cv2.IMREAD_UNCHANGED).shape == (SIZE, SIZE)
+
+
+@pytest.mark.ros
+def test_node_with_the_nnunet_model(tiny_model, tmp_path):
+    os.environ.setdefault("ROS_DOMAIN_ID", str(10 + (os.getpid() + 93) % 150))
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    import fluo_common.ros  # noqa: F401
+
+    rclpy = pytest.importorskip("rclpy")
+    from rclpy.parameter import Parameter
+
+    from fluo_common.frames import XRAY_DETECTOR
+    from fluo_common.ros.messages import image_to_msg
+    from fluo_segment.nodes.segmentation_node import SegmentationNode
+
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx)
+    try:
+        node = SegmentationNode(context=ctx, parameter_overrides=[
+            Parameter("model", value=str(tiny_model["model"])), Parameter("leg", value="left")])
+        published = []
+        node._mask_pub.publish = published.append  # observe the worker's output directly
+        try:
+            assert node.method == "nnunet"
+            image = synthetic_frames(1, SIZE, seed=5)[0].image
+            node._on_image(image_to_msg(image, 5_000_000, frame=XRAY_DETECTOR, index=3))
+            t_end = time.monotonic() + 30
+            while not published and time.monotonic() < t_end:
+                time.sleep(0.05)
+            assert published and published[0].header.frame_id == "xray_detector#3"
+            assert published[0].encoding == "mono8" and published[0].height == SIZE
+            s = node.summary()
+            assert s["segmented"] == 1 and s["not_isolated"] == 1 and s["ms_per_frame"] > 0  # no markers
+        finally:
+            node.close()
+            node.destroy_node()
+    finally:
+        rclpy.shutdown(context=ctx)
