@@ -66,10 +66,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ideal-markers", action="store_true",
                    help="target femur markers exactly where the thesis cubes are exact; no STA, noise or gaps")
     p.add_argument("--both-legs", action="store_true", help="render the contralateral leg too (it crosses the view)")
-    p.add_argument("--drop-pulses", type=int, default=0, metavar="P", help="remove P exposure pulses from the C3D")
-    p.add_argument("--extra-pulses", type=int, default=0, metavar="P", help="add P spurious pulses")
-    p.add_argument("--drop-frames", type=int, default=0, metavar="P",
-                   help="remove P frames from the DICOM series (acquisition indices keep the gaps)")
+    p.add_argument("--drop-pulses", type=float, default=0, metavar="P",
+                   help="remove exposure pulses from the C3D: P < 1 is a fraction of the exposures (0.05 = 5 %%), "
+                   "P >= 1 a count")
+    p.add_argument("--extra-pulses", type=float, default=0, metavar="P",
+                   help="add spurious pulses (fraction of the exposures if < 1, else a count)")
+    p.add_argument("--drop-frames", type=float, default=0, metavar="P",
+                   help="remove frames from the DICOM series (fraction if < 1, else a count; acquisition "
+                   "indices keep the gaps)")
     p.add_argument("--clock-offset-ms", type=float, default=d.clock_offset_ms,
                    help=f"fluoroscope clock offset vs MoCap (default {d.clock_offset_ms})")
     p.add_argument("--clock-drift-ppm", type=float, default=d.clock_drift_ppm,

@@ -30,9 +30,9 @@ class PhantomConfig:
     sta_mm: float = 15.0
     ideal_markers: bool = False
     both_legs: bool = False
-    drop_pulses: int = 0
-    extra_pulses: int = 0
-    drop_frames: int = 0
+    drop_pulses: float = 0  # < 1: fraction of the exposures; >= 1: a count (see count_of)
+    extra_pulses: float = 0
+    drop_frames: float = 0
     clock_offset_ms: float = 37.5
     clock_drift_ppm: float = 40.0
     pulse_jitter_ms: float = 0.2
@@ -65,8 +65,9 @@ class PhantomConfig:
         if self.sid_mm is not None and not 500 <= self.sid_mm <= 3000:
             bad("--sid-mm", f"must be within 500-3000 mm; got {self.sid_mm}")
         for name in ("drop_pulses", "extra_pulses", "drop_frames"):
-            if getattr(self, name) < 0:
-                bad("--" + name.replace("_", "-"), "must be >= 0")
+            v = getattr(self, name)
+            if v < 0 or (v >= 1 and v != int(v)):
+                bad("--" + name.replace("_", "-"), f"must be a fraction below 1 or a whole count; got {v}")
         if self.sta_mm < 0:
             bad("--sta-mm", "must be >= 0")
         if abs(self.sid_error_pct) > 20:
@@ -99,3 +100,13 @@ class PhantomConfig:
     def pixel_spacing_mm(self) -> tuple[float, float]:
         """(row, column) spacing of the stored (binned) image."""
         return (DETECTOR_PIXEL_MM * DETECTOR_ROWS / self.height_px, DETECTOR_PIXEL_MM * DETECTOR_COLS / self.width_px)
+
+
+def count_of(p: float, n: int) -> int:
+    """How many of ``n`` items a ``--drop-*`` / ``--extra-*`` value means: ``p < 1`` is a fraction
+    (rounded, at least one when ``p > 0``), ``p >= 1`` a count."""
+    if p <= 0:
+        return 0
+    if p < 1:
+        return max(1, round(p * n))
+    return int(p)

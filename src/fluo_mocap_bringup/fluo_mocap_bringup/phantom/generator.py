@@ -20,7 +20,7 @@ from fluo_common.transforms import Pose6, RigidTransform
 from fluo_mocap_bringup.phantom import lab
 from fluo_mocap_bringup.phantom.anatomy import Primitive, build_leg
 from fluo_mocap_bringup.phantom.bone import build_bone_model, epicondyle_landmarks, write_nifti
-from fluo_mocap_bringup.phantom.config import PhantomConfig
+from fluo_mocap_bringup.phantom.config import PhantomConfig, count_of
 from fluo_mocap_bringup.phantom.gait import make_gait
 from fluo_mocap_bringup.phantom.markers import (
     BEAD_RADIUS_MM,
@@ -248,13 +248,14 @@ def generate(cfg: PhantomConfig, out: str | Path, *, T_cam_from_mocap: RigidTran
     train = lab.pulse_train(
         n_frames=n_exp, first_exposure_s=first_exp, rate_hz=cfg.fluoro_rate_hz, drift_ppm=cfg.clock_drift_ppm,
         offset_ms=cfg.clock_offset_ms, latency_ms=cfg.pulse_latency_ms, jitter_ms=cfg.pulse_jitter_ms,
-        drop_pulses=cfg.drop_pulses, extra_pulses=cfg.extra_pulses,
+        drop_pulses=count_of(cfg.drop_pulses, n_exp), extra_pulses=count_of(cfg.extra_pulses, n_exp),
         window_s=(t_mocap[0] + 0.05, t_mocap[-1] - 0.05), rng=rng,
         fluoro_t0_ns=SESSION_EPOCH_NS + int(cfg.seed % 50) * 60_000_000_000,
     )
-    if cfg.drop_frames > n_exp - 1:
+    n_drop_frames = count_of(cfg.drop_frames, n_exp)
+    if n_drop_frames > n_exp - 1:
         raise ValueError(f"--drop-frames {cfg.drop_frames} leaves no frame of the {n_exp} exposures")
-    drop = np.sort(rng.choice(np.arange(n_exp), size=cfg.drop_frames, replace=False)) if cfg.drop_frames \
+    drop = np.sort(rng.choice(np.arange(n_exp), size=n_drop_frames, replace=False)) if n_drop_frames \
         else np.zeros(0, int)
     kept = np.setdiff1d(np.arange(n_exp), drop)
 
@@ -380,7 +381,10 @@ def generate(cfg: PhantomConfig, out: str | Path, *, T_cam_from_mocap: RigidTran
         "clock_model": "t_fluoro_ns = fluoro_t0_ns + (1 + drift_ppm 1e-6) t_mocap_ns + offset_ms 1e6",
         "fluoro_t0_ns": SESSION_EPOCH_NS + int(cfg.seed % 50) * 60_000_000_000,
         "pulse_latency_ms": cfg.pulse_latency_ms, "pulse_jitter_ms": cfg.pulse_jitter_ms,
-        "drop_pulses": cfg.drop_pulses, "extra_pulses": cfg.extra_pulses, "drop_frames": cfg.drop_frames,
+        # counts actually applied (the options may be fractions of the exposures), then what was asked
+        "drop_pulses": count_of(cfg.drop_pulses, n_exp), "extra_pulses": count_of(cfg.extra_pulses, n_exp),
+        "drop_frames": n_drop_frames,
+        "asked": {"drop_pulses": cfg.drop_pulses, "extra_pulses": cfg.extra_pulses, "drop_frames": cfg.drop_frames},
         "dropped_frames": drop, "n_exposures": n_exp, "pulse_channel": PULSE_CHANNEL,
         "mocap_first_frame": first_frame, "mocap_rate_hz": rate, "analog_rate_hz": cfg.analog_rate_hz,
         "bead_radius_mm": BEAD_RADIUS_MM, "rendered_markers": sorted(scene.bead_labels),
