@@ -11,11 +11,6 @@ from pathlib import Path
 
 import pytest
 
-from fluo_common.native import preload_swig_modules
-
-# ezc3d before SimpleITK / nnU-Net in the one test process (see fluo_common/native.py)
-preload_swig_modules()
-
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 # Real rclpy + Fast DDS in tests: one ROS domain per test process, discovery on this host only, so two

@@ -143,9 +143,6 @@ def _read_dicom_series(folder: Path) -> Volume:
 
 
 def _read_dicom_series_sitk(folder: Path) -> Volume:
-    from fluo_common.native import preload_swig_modules
-
-    preload_swig_modules()  # ezc3d before SimpleITK (fluo_common/native.py)
     import SimpleITK as sitk  # noqa: N813 (the name its documentation uses)
 
     reader = sitk.ImageSeriesReader()

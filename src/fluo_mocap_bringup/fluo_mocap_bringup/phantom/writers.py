@@ -14,6 +14,7 @@ were dropped), a pseudonym for every patient tag and deterministic UIDs.
 from __future__ import annotations
 
 import datetime as _dt
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -37,7 +38,33 @@ def write_c3d(path: Path, *, labels: list[str], prefix: str, points_mm: np.ndarr
     first_frame : int
         ezc3d's 0-based first frame (the header stores it 1-based).
     analog : ndarray (C, S) with S = F * analog_rate / rate
+
+    Notes
+    -----
+    Once SimpleITK is loaded (the volume reader's DICOM series path, nnU-Net), ezc3d's SWIG
+    conversion of string parameters crashes the interpreter whatever the import order (both modules
+    wrap ``std::vector<std::string>``). The file is then written by a fresh interpreter of the same
+    environment, so the caller sees the same result.
     """
+    kwargs = dict(labels=labels, prefix=prefix, points_mm=points_mm, visible=visible, rate_hz=rate_hz,
+                  first_frame=first_frame, analog=analog, analog_labels=analog_labels,
+                  analog_units=analog_units, analog_rate_hz=analog_rate_hz, subject=subject)
+    if "SimpleITK" in sys.modules:
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")
+        proc = ctx.Process(target=_write_c3d, args=(Path(path),), kwargs=kwargs, name="c3d-writer")
+        proc.start()
+        proc.join()
+        if proc.exitcode != 0:
+            raise RuntimeError(f"{path}: the C3D writer process failed (exit code {proc.exitcode})")
+        return Path(path)
+    return _write_c3d(Path(path), **kwargs)
+
+
+def _write_c3d(path: Path, *, labels: list[str], prefix: str, points_mm: np.ndarray, visible: np.ndarray,
+               rate_hz: float, first_frame: int, analog: np.ndarray, analog_labels: list[str],
+               analog_units: list[str], analog_rate_hz: float, subject: str) -> Path:
     import ezc3d
 
     F, N, _ = points_mm.shape
