@@ -17,6 +17,27 @@ def phantom(out: Path, **kw) -> Path:
     return out
 
 
+BENCH = Path(__file__).resolve().parents[1] / "runs" / "bench"
+
+
+def cached_phantom(name: str, **kw) -> Path:
+    """A phantom session generated once into ``runs/bench/sessions/<name>`` and reused (a 4 s walk at
+    full resolution takes minutes to render). Written to a sibling folder and renamed when complete,
+    so an interrupted generation is never reused; a different configuration needs a different name."""
+    import shutil
+
+    out = BENCH / "sessions" / name
+    if (out / "session.yaml").is_file() and (out / "truth").is_dir():
+        return out
+    part = out.with_name(name + ".partial")
+    shutil.rmtree(part, ignore_errors=True)
+    part.parent.mkdir(parents=True, exist_ok=True)
+    phantom(part, **kw)
+    shutil.rmtree(out, ignore_errors=True)
+    part.rename(out)
+    return out
+
+
 _NEXT = [0]
 
 

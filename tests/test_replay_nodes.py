@@ -37,6 +37,112 @@ def test_due_until_and_pacer():
         Pacer(0, rate=0)
 
 
+# ---------------------------------------------------------------- serialised fast paths (reference: rclpy)
+def _random_markers(rng, n):
+    labels = [f"{'LR'[i % 2]}{'ABCDEFGHIJ'[: 1 + i % 7]}{i}" for i in range(n)]
+    return {lb: (rng.normal(size=3) * 800.0 if rng.random() > 0.2 else np.array([np.nan, 1.0, 2.0]))
+            for lb in labels}
+
+
+def test_markers_to_cdr_is_the_message_rclpy_would_send():
+    from rclpy.serialization import deserialize_message, serialize_message
+    from visualization_msgs.msg import MarkerArray
+
+    from fluo_common.ros.messages import markers_to_cdr, markers_to_msg
+
+    rng = np.random.default_rng(7)
+    for k in range(40):
+        mk = _random_markers(rng, int(rng.integers(0, 45)))
+        stamp, index = int(rng.integers(0, 10**12)), (None if k % 3 == 0 else int(rng.integers(0, 10**6)))
+        ours = deserialize_message(markers_to_cdr(mk, stamp, index=index), MarkerArray)
+        # float32 colours: compare with rclpy's own round trip of the reference message
+        ref = deserialize_message(serialize_message(markers_to_msg(mk, stamp, index=index)), MarkerArray)
+        assert ours == ref, k
+
+
+def test_markers_from_cdr_matches_msg_to_markers_on_any_marker_array():
+    from geometry_msgs.msg import Point
+    from rclpy.serialization import serialize_message
+    from visualization_msgs.msg import Marker, MarkerArray, UVCoordinate
+
+    from fluo_common.ros.messages import markers_from_cdr, markers_to_cdr, markers_to_msg, msg_to_markers
+
+    def same(a, b):
+        return a[1:] == b[1:] and list(a[0]) == list(b[0]) and all(np.array_equal(a[0][k], b[0][k]) for k in a[0])
+
+    rng = np.random.default_rng(8)
+    for k in range(20):
+        mk = _random_markers(rng, int(rng.integers(0, 40)))
+        msg = markers_to_msg(mk, 5_000_000_123 + k, index=k)
+        ref = msg_to_markers(msg)
+        assert same(markers_from_cdr(serialize_message(msg)), ref)  # rclpy's bytes (padding not zeroed)
+        assert same(markers_from_cdr(markers_to_cdr(mk, 5_000_000_123 + k, index=k)), ref)
+    # every variable-length field filled, a DELETE among the ADDs, a non-ASCII label
+    a = Marker(ns="a", text="hello", points=[Point(x=1.0), Point(y=2.0)])
+    a.pose.position.x = 0.5
+    a.header.frame_id = "mocap#3"
+    b = Marker(ns="bé", action=Marker.DELETE)
+    c = Marker(ns="c", uv_coordinates=[UVCoordinate(u=1.0)], mesh_resource="package://x")
+    c.mesh_file.data = [1, 2, 3]
+    c.texture.data = [7] * 5
+    c.texture.format = "png"
+    c.pose.position.z = 2.0
+    c.header.stamp.sec = 3
+    odd = MarkerArray(markers=[a, b, c])
+    assert same(markers_from_cdr(serialize_message(odd)), msg_to_markers(odd))
+    assert markers_from_cdr(serialize_message(MarkerArray())) == ({}, None, None)
+    twice = MarkerArray(markers=[Marker(ns="x"), Marker(ns="x")])
+    with pytest.raises(ValueError, match="twice"):
+        markers_from_cdr(serialize_message(twice))
+    with pytest.raises(ValueError, match="malformed"):
+        markers_from_cdr(serialize_message(odd)[:60])
+
+
+def test_image_cdr_round_trip_and_restamp():
+    from rclpy.serialization import deserialize_message, serialize_message
+    from sensor_msgs.msg import Image
+
+    from fluo_common.ros.messages import image_cdr_header, image_cdr_restamp, image_to_cdr, image_to_msg, msg_to_image
+
+    rng = np.random.default_rng(9)
+    for shape, dt in (((5, 7), np.uint16), ((3, 4), np.uint8), ((2, 1), np.uint8), ((64, 48), np.uint16)):
+        a = rng.integers(0, 4000, size=shape).astype(dt)
+        for frame, index in (("xray_detector", 3), ("x", None), ("abcdefg", 123456)):
+            data = image_to_cdr(a, 123_456_789_012, frame=frame, index=index)
+            ref = image_to_msg(a, 123_456_789_012, frame=frame, index=index)
+            assert deserialize_message(data, Image) == ref
+            assert image_cdr_header(data)[:2] == (123_456_789_012, ref.header.frame_id)
+            for src in (data, serialize_message(ref)):
+                out = deserialize_message(image_cdr_restamp(src, 99, "xray_detector#77"), Image)
+                assert out.header.frame_id == "xray_detector#77" and out.header.stamp.nanosec == 99
+                assert (out.encoding, out.height, out.width, out.step) == (ref.encoding, ref.height, ref.width,
+                                                                          ref.step)
+                np.testing.assert_array_equal(msg_to_image(out)[0], a)
+    with pytest.raises(ValueError):
+        image_cdr_header(b"\x00\x00\x00\x00" + bytes(20))  # big-endian / not ours
+
+
+def test_runner_fast_settings_and_dds_profile(tmp_path, monkeypatch):
+    from fluo_mocap_bringup.ros import runner
+
+    for v in ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE"):
+        monkeypatch.delenv(v, raising=False)
+    env = runner.dds_env(tmp_path)
+    xml = (tmp_path / "fastdds_profile.xml").read_text()
+    assert env == {"FASTRTPS_DEFAULT_PROFILES_FILE": str(tmp_path / "fastdds_profile.xml")}
+    assert "<segment_size>67108864</segment_size>" in xml and "heartbeatPeriod" in xml
+    monkeypatch.setenv("FASTRTPS_DEFAULT_PROFILES_FILE", "/elsewhere.xml")
+    assert runner.dds_env(tmp_path) == {}  # the user's profile wins
+    assert runner.malloc_env()["MALLOC_MMAP_THRESHOLD_"] == str(32 << 20)
+    args = runner.build_parser().parse_args(["S", "--fast"])
+    roles = ["mocap_replay", "fluoro_replay", "sync", "segmentation"]
+    p = runner._node_params("mocap_replay", roles, args, processes=False, tmp=None)
+    assert p["window_frames"] == runner.FAST_WINDOW_FRAMES and p["clock_every"] == runner.FAST_CLOCK_EVERY
+    assert p["use_sim_time"] is False and p["pace_by"] == "fluoro_replay,sync"
+    assert runner._node_params("sync", roles, args, processes=False, tmp=None)["use_sim_time"] is True
+    assert runner._node_params("segmentation", roles, args, processes=False, tmp=None)["queue_size"] >= 25
+
+
 # ---------------------------------------------------------------- ROS
 @pytest.fixture(scope="module")
 def walk(tmp_path_factory):
@@ -51,15 +157,20 @@ def test_each_node_alone_in_its_own_process(walk, tmp_path):
     from sensor_msgs.msg import Image
 
     import fluo_common.ros  # noqa: F401
-    from fluo_common.ros.qos import qos_for
+    from fluo_mocap_bringup.ros.progress import deep_qos
+    from fluo_mocap_bringup.ros.runner import dds_env
 
     dom = domain_id()
-    env = {**__import__("os").environ, "ROS_DOMAIN_ID": str(dom)}
+    # the Fast DDS profile `fluo run --processes` uses (0.1 s heartbeat: a sample lost during discovery
+    # is repaired at once, not after 3 s), as a deployment of separate processes should
+    env = {**__import__("os").environ, "ROS_DOMAIN_ID": str(dom), **dds_env(tmp_path)}
     ctx = rclpy.Context()
     rclpy.init(context=ctx, domain_id=dom)
     node = rclpy.create_node("listener", context=ctx)
     got = []
-    node.create_subscription(Image, "/sync/image", lambda m: got.append(m.header.frame_id), qos_for("/sync/image"))
+    # deep: the sync releases the images held for its clock lock at once
+    node.create_subscription(Image, "/sync/image", lambda m: got.append(m.header.frame_id),
+                             deep_qos("/sync/image", 100))
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     base = ["--ros-args", "-p", f"session:={walk}", "-p", "use_sim_time:=true"]

@@ -1,9 +1,15 @@
 """Benchmark: latency from /fluoro/image publish to /sync/image publish (median, p99), one process and
-one process per node, real time."""
+one process per node, real time (``runs/bench/latency_sync.json``).
+
+``all`` covers every image; ``after_lock`` only images published after the sync's first output: the
+pairing core holds the first images until its clock lock (lock_images images and the pulses around
+them, about 1 s of acquisition), which dominates the p99 of ``all`` and is not a transport delay.
+"""
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -11,28 +17,38 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from _graph_helpers import phantom, run
+from _graph_helpers import BENCH, cached_phantom, run
 
 pytestmark = [pytest.mark.bench, pytest.mark.ros]
-OUT = Path(__file__).resolve().parents[2] / "runs" / "bench"
 
 
-def _latencies_ms(out: dict) -> np.ndarray:
+def _stats(lat: np.ndarray) -> dict:
+    if lat.size == 0:
+        return {"n": 0}
+    return {"n": int(lat.size), "median_ms": float(np.median(lat)), "p99_ms": float(np.percentile(lat, 99)),
+            "max_ms": float(lat.max())}
+
+
+def _latencies(out: dict) -> dict:
     pub = out["nodes"]["fluoro_replay"]["image_publish_wall_ns"]
     got = out["nodes"]["sync"]["sync_publish_wall_ns"]
-    return np.array([(got[k] - pub[k]) / 1e6 for k in got if k in pub])
+    keys = [k for k in got if k in pub]
+    first_out = min(got.values()) if got else 0
+    lat = np.array([(got[k] - pub[k]) / 1e6 for k in keys])
+    steady = np.array([(got[k] - pub[k]) / 1e6 for k in keys if pub[k] > first_out])
+    return {"all": _stats(lat), "after_lock": _stats(steady), "dropped": out["dropped"],
+            "dropped_detail": out["dropped_detail"], "n_pairs": out["n_pairs"],
+            "unpaired_images": out["unpaired_images"], "real_time_factor": out["real_time_factor"]}
 
 
 def test_bench_latency_image_to_sync(tmp_path):
-    session = phantom(tmp_path / "walk", seconds=4.0, scale=0.5, seed=4)
+    session = cached_phantom("walk4s_scale05_seed4", seconds=4.0, scale=0.5, seed=4)
     res = {}
     for label, extra in (("one_process", ()), ("processes", ("--processes",))):
-        out = run(session, tmp_path, "--nodes", "mocap_replay,fluoro_replay,sync", *extra)
-        lat = _latencies_ms(out)
-        res[label] = {"n": int(lat.size), "median_ms": float(np.median(lat)),
-                      "p99_ms": float(np.percentile(lat, 99)), "max_ms": float(lat.max()),
-                      "dropped": out["dropped"]}
-    OUT.mkdir(parents=True, exist_ok=True)
-    (OUT / "latency_sync.json").write_text(json.dumps({"session": "walk 4 s, 648x664 mono16, real time",
-                                                       **res}, indent=2))
-    assert all(r["n"] > 0 for r in res.values())
+        res[label] = _latencies(run(session, tmp_path, "--nodes", "mocap_replay,fluoro_replay,sync", *extra))
+    BENCH.mkdir(parents=True, exist_ok=True)
+    (BENCH / "latency_sync.json").write_text(json.dumps(
+        {"session": "walk 4 s, 648x664 mono16, real time",
+         "machine": f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f} at the end", **res}, indent=2))
+    for r in res.values():
+        assert r["all"]["n"] == r["n_pairs"] == 60 and r["dropped"] == 0

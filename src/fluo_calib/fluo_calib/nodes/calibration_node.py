@@ -126,7 +126,11 @@ class CalibrationNode(Node):
         self._publish_camera(start, stamp)
         self.status.set("sid_used_mm", round(self.sid_mm, 3))
         self.status.set("calibration_file", cal_path)
-        self.create_subscription(MarkerArray, "/mocap/markers", self._on_markers, qos_for("/mocap/markers"))
+        # flow control (issue 4, replay graph): --fast sends up to 1.5 s of 100 Hz frames in a burst; a
+        # depth-10 reader queue loses the oldest silently. Depth is not part of QoS matching.
+        deep = qos_for("/mocap/markers")
+        deep.depth = max(deep.depth, 300)
+        self.create_subscription(MarkerArray, "/mocap/markers", self._on_markers, deep)
 
     def _problem(self, level: str, message: str) -> None:
         self.problems.append(message)

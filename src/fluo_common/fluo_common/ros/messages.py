@@ -6,6 +6,10 @@ acquisition frame index travels in ``frame_id`` (see :mod:`fluo_common.frames`).
 
 from __future__ import annotations
 
+import functools
+import math
+import struct
+
 import numpy as np
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PoseStamped, TransformStamped
@@ -19,8 +23,13 @@ from fluo_common.transforms import RigidTransform
 __all__ = [
     "MARKER_DIAMETER_M",
     "camera_info_to_intrinsics",
+    "image_cdr_header",
+    "image_cdr_restamp",
+    "image_to_cdr",
     "image_to_msg",
     "intrinsics_to_camera_info",
+    "markers_from_cdr",
+    "markers_to_cdr",
     "markers_to_msg",
     "msg_to_image",
     "msg_to_markers",
@@ -99,6 +108,179 @@ def msg_to_markers(msg: MarkerArray) -> tuple[dict[str, np.ndarray], int | None,
     return out, stamp, index
 
 
+# ---------------------------------------------------------------- markers, serialised (CDR)
+# /mocap/markers runs at 100 Hz: building the MarkerArray objects and letting rclpy serialise them costs
+# ~2-3 ms a frame, and every subscriber pays ~3 ms more to deserialise ~40 nested Marker objects. These
+# two functions write and read the CDR bytes of the same MarkerArray directly (publish the bytes with
+# ``publisher.publish(data)``; subscribe with ``raw=True``). Byte-for-byte what rclpy writes for
+# :func:`markers_to_msg` (tests/test_replay_nodes.py checks it); they parse any MarkerArray.
+# Layout: XCDR1 little endian (encapsulation 00 01 00 00), each primitive aligned to its size counted
+# from the end of the 4-byte encapsulation header, strings as uint32 length (with the NUL) + bytes + NUL.
+
+_CDR_LE = b"\x00\x01\x00\x00"
+_U32 = struct.Struct("<I")
+_I32x3 = struct.Struct("<iii")
+_STAMP = struct.Struct("<iI")
+_POSE_TO_FLAG = struct.Struct("<10d4fiI?")  # pose (7), scale (3), color (4 f32), lifetime, frame_locked
+_POS = struct.Struct("<3d")
+_MARKER_COLOR = (0.1, 0.8, 0.2, 1.0)
+
+
+def _cdr_string(text: str) -> bytes:
+    """uint32 length + bytes + NUL, padded to 4 (callers keep 4-byte alignment; only right when the
+    next field is 4-byte aligned)."""
+    b = text.encode()
+    out = _U32.pack(len(b) + 1) + b + b"\x00"
+    return out + b"\x00" * (-len(out) % 4)
+
+
+def _marker_tail() -> bytes:
+    """The fields after ``frame_locked`` for a marker with every later field empty (markers_to_msg's),
+    starting 1 byte past a 4-byte boundary (true: the fixed block starts 8-aligned and is 105 bytes)."""
+    empty = _cdr_string("")
+    zero = _U32.pack(0)
+    return (b"\x00" * 3 + zero + zero + empty          # pad, points[], colors[], texture_resource
+            + _STAMP.pack(0, 0) + empty + empty + zero   # texture: header, format, data[]
+            + zero + empty + empty                       # uv_coordinates[], text, mesh_resource
+            + empty + zero                               # mesh_file: filename, data[]
+            + b"\x00")                                   # mesh_use_embedded_materials
+
+
+_TAIL = _marker_tail()
+_TYPE_ACTION = (Marker.SPHERE, Marker.ADD)
+
+
+def markers_to_cdr(
+    markers_mm: dict[str, np.ndarray], stamp_ns: int, *, frame: str = MOCAP, index: int | None = None
+) -> bytes:
+    """The serialised (CDR) ``markers_to_msg(markers_mm, stamp_ns, frame=, index=)``, ~15x faster.
+
+    Returns bytes that rclpy's ``deserialize_message`` reads as that message (publish them as they
+    are; padding bytes are zero where rclpy leaves them undefined).
+    """
+    stamp = ns_to_time(stamp_ns)
+    head = _STAMP.pack(stamp.sec, stamp.nanosec) + _cdr_string(join_frame_id(frame, index))
+    parts = [_CDR_LE, b""]
+    n = 0
+    off = 4  # bytes after the encapsulation header once the count is written
+    pack, d, isfinite = _POSE_TO_FLAG.pack, MARKER_DIAMETER_M, math.isfinite
+    for i, (label, xyz) in enumerate(markers_mm.items()):
+        x, y, z = (float(v) for v in np.asarray(xyz, dtype=float).reshape(3))
+        if not (isfinite(x) and isfinite(y) and isfinite(z)):
+            continue
+        pre = b"\x00" * (-off % 4) + head + _label_block(label, i)
+        off += len(pre)
+        pad8 = b"\x00" * (-off % 8)
+        parts.append(b"".join((pre, pad8, pack(x / MM_PER_M, y / MM_PER_M, z / MM_PER_M, 0.0, 0.0, 0.0, 1.0,
+                                                d, d, d, *_MARKER_COLOR, 0, 0, False), _TAIL)))
+        off += len(pad8) + _POSE_TO_FLAG.size + len(_TAIL)
+        n += 1
+    parts[1] = _U32.pack(n)
+    return b"".join(parts)
+
+
+@functools.lru_cache(maxsize=4096)
+def _label_block(label: str, i: int) -> bytes:
+    """``ns`` (the label), ``id``, ``type``, ``action`` of marker ``i``: the same in every frame."""
+    return _cdr_string(label) + _I32x3.pack(i, *_TYPE_ACTION)
+
+
+_HEAD = struct.Struct("<iII")  # header.stamp (sec, nanosec), then the length of header.frame_id
+
+
+def _skip_marker_tail(buf, pos: int) -> int:
+    """Position after the fields that follow ``frame_locked`` (any content), from ``pos`` just past it."""
+    u32 = _U32.unpack_from
+
+    def seq(pos: int, item: int, align: int) -> int:
+        pos += -(pos - 4) % 4
+        n = u32(buf, pos)[0]
+        pos += 4
+        if n:
+            pos += -(pos - 4) % align
+            pos += n * item
+        return pos
+
+    def string(pos: int) -> int:
+        pos += -(pos - 4) % 4
+        return pos + 4 + u32(buf, pos)[0]
+
+    pos = seq(pos, 24, 8)          # points: Point (3 float64)
+    pos = seq(pos, 16, 4)          # colors: ColorRGBA (4 float32)
+    pos = string(pos)              # texture_resource
+    pos += -(pos - 4) % 4
+    pos = string(pos + 8)          # texture.header: stamp, frame_id
+    pos = string(pos)              # texture.format
+    pos = seq(pos, 1, 1)           # texture.data
+    pos = seq(pos, 8, 4)           # uv_coordinates: (u, v) float32
+    pos = string(pos)              # text
+    pos = string(pos)              # mesh_resource
+    pos = string(pos)              # mesh_file.filename
+    pos = seq(pos, 1, 1)           # mesh_file.data
+    return pos + 1                 # mesh_use_embedded_materials
+
+
+def markers_from_cdr(data) -> tuple[dict[str, np.ndarray], int | None, int | None]:
+    """:func:`msg_to_markers` of the serialised MarkerArray ``data`` (bytes from a ``raw=True``
+    subscription), without building the message objects.
+
+    Same results and errors as ``msg_to_markers(deserialize_message(data, MarkerArray))``; data that
+    is not little-endian XCDR1 (rare) goes through rclpy's deserialiser.
+    """
+    if not isinstance(data, bytes):
+        data = bytes(data)
+    if len(data) < 8 or data[:4] != _CDR_LE:
+        from rclpy.serialization import deserialize_message
+
+        return msg_to_markers(deserialize_message(data, MarkerArray))
+    out: dict[str, np.ndarray] = {}
+    last = None  # (sec, nanosec, frame_id bytes) of the last ADD marker
+    head, u32, i3, pos3 = _HEAD.unpack_from, _U32.unpack_from, _I32x3.unpack_from, _POS.unpack_from
+    tail = _TAIL[3:]  # our own encoding after the 3 padding bytes: skipped by one comparison
+    n_tail = len(_TAIL)
+    block = _POSE_TO_FLAG.size
+    add = Marker.ADD
+    try:
+        pos = 8
+        for _ in range(u32(data, 4)[0]):
+            pos += -(pos - 4) % 4
+            sec, nsec, n = head(data, pos)
+            frame_id = data[pos + 12:pos + 11 + n]
+            pos += 12 + n
+            pos += -(pos - 4) % 4
+            n = u32(data, pos)[0]
+            ns = data[pos + 4:pos + 3 + n]
+            pos += 4 + n
+            pos += -(pos - 4) % 4
+            action = i3(data, pos)[2]
+            pos += 12
+            pos += -(pos - 4) % 8
+            xyz = pos3(data, pos)
+            pos += block
+            if data[pos + 3:pos + n_tail] == tail:
+                pos += n_tail
+            else:
+                pos = _skip_marker_tail(data, pos)
+            if action != add:
+                continue
+            label = ns.decode()
+            if label in out:
+                raise ValueError(f"MarkerArray holds label {label!r} twice")
+            out[label] = np.array(xyz) * MM_PER_M
+            last = (sec, nsec, frame_id)
+    except (struct.error, UnicodeDecodeError) as exc:
+        raise ValueError(f"malformed MarkerArray CDR ({len(data)} bytes): {exc}") from None
+    if pos > len(data):
+        raise ValueError(f"malformed MarkerArray CDR: {len(data)} bytes, fields need {pos}")
+    if last is None:
+        return out, None, None
+    try:
+        frame_id = last[2].decode()
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"malformed MarkerArray CDR: frame_id {exc}") from None
+    return out, int(last[0]) * 1_000_000_000 + int(last[1]), split_frame_id(frame_id)[1]
+
+
 # ---------------------------------------------------------------- images
 def image_to_msg(image: np.ndarray, stamp_ns: int, *, frame: str, index: int | None = None) -> Image:
     """2-D uint8/uint16 array -> ``sensor_msgs/Image`` (mono8/mono16, little endian).
@@ -124,6 +306,56 @@ def image_to_msg(image: np.ndarray, stamp_ns: int, *, frame: str, index: int | N
     msg.step = a.shape[1] * a.itemsize
     msg.data = a.tobytes()
     return msg
+
+
+def image_to_cdr(image: np.ndarray, stamp_ns: int, *, frame: str, index: int | None = None) -> bytes:
+    """The serialised (CDR) ``image_to_msg(image, stamp_ns, frame=, index=)``: one copy of the pixels
+    (a 1296x1328 mono16 frame: ~0.5 ms instead of ~5 ms to build the message and let rclpy serialise
+    it). Publish the bytes with ``publisher.publish(data)``."""
+    a = np.asarray(image)
+    if a.ndim != 2:
+        raise ValueError(f"image must be 2-D (rows, columns), got shape {a.shape}")
+    if a.dtype == np.uint8:
+        enc = "mono8"
+    elif a.dtype == np.uint16:
+        enc = "mono16"
+    else:
+        raise ValueError(f"image dtype must be uint8 or uint16, got {a.dtype}")
+    a = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<"))
+    stamp = ns_to_time(stamp_ns)
+    head = _CDR_LE + _STAMP.pack(stamp.sec, stamp.nanosec) + _cdr_string(join_frame_id(frame, index))
+    rows, cols = a.shape
+    # height, width, encoding (no padding: a uint8 follows), is_bigendian, padding, step, data length
+    e = enc.encode()
+    rest = _U32.pack(rows) + _U32.pack(cols) + _U32.pack(len(e) + 1) + e + b"\x00\x00"
+    rest += b"\x00" * (-(len(head) + len(rest) - 4) % 4) + _U32.pack(cols * a.itemsize) + _U32.pack(a.nbytes)
+    return b"".join((head, rest, memoryview(a).cast("B")))
+
+
+def image_cdr_header(data) -> tuple[int, str, int]:
+    """(stamp_ns, frame_id, header length in bytes) of a serialised ``sensor_msgs/Image``, read
+    without copying the pixels. Raises ValueError on data that is not little-endian XCDR1."""
+    buf = memoryview(data)
+    if len(buf) < 16 or bytes(buf[:4]) != _CDR_LE:
+        raise ValueError("not a little-endian CDR sensor_msgs/Image")
+    sec, nsec = _STAMP.unpack_from(buf, 4)
+    n = _U32.unpack_from(buf, 12)[0]
+    end = 16 + n
+    if n < 1 or end > len(buf):
+        raise ValueError(f"malformed sensor_msgs/Image CDR: frame_id of {n} bytes in {len(buf)}")
+    frame_id = bytes(buf[16:end - 1]).decode()
+    end += -(end - 4) % 4
+    return int(sec) * 1_000_000_000 + int(nsec), frame_id, end
+
+
+def image_cdr_restamp(data, stamp_ns: int, frame_id: str) -> bytes:
+    """A serialised ``sensor_msgs/Image`` with a new ``header`` (stamp, frame_id), the rest as is.
+
+    Everything after the header is at most 4-byte aligned, so the body moves unchanged (one copy)."""
+    _, _, end = image_cdr_header(data)
+    stamp = ns_to_time(stamp_ns)
+    head = _CDR_LE + _STAMP.pack(stamp.sec, stamp.nanosec) + _cdr_string(frame_id)
+    return b"".join((head, memoryview(data)[end:]))
 
 
 def msg_to_image(msg: Image) -> tuple[np.ndarray, int, int | None]:

@@ -103,7 +103,11 @@ class InitializerNode(Node):
         self.status.set("epicondylar_width_mm", round(bone.cube.length_mm, 2))
         if bone.shaft.reason:
             self.get_logger().info(f"bone shaft axis: RAS superior ({bone.shaft.reason})")
-        self.create_subscription(MarkerArray, "/sync/markers", self._on_markers, qos_for("/sync/markers"))
+        # flow control (issue 4, replay graph): the sync releases up to ~25 sets at once after its clock
+        # lock, and --fast bursts; a depth-10 reader queue loses the oldest silently. Depth is not matched.
+        deep = qos_for("/sync/markers")
+        deep.depth = max(deep.depth, 64)
+        self.create_subscription(MarkerArray, "/sync/markers", self._on_markers, deep)
         self.create_subscription(TransformStamped, "/calib/camera", self._on_camera, qos_for("/calib/camera"))
         self.create_subscription(PoseStamped, "/register/pose", self._on_registered, qos_for("/register/pose"))
 

@@ -9,6 +9,8 @@ import json
 import sys
 import threading
 import time
+from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +20,7 @@ from sensor_msgs.msg import CameraInfo, Image, TimeReference
 
 from fluo_common.camera import Intrinsics
 from fluo_common.frames import MOCAP, XRAY_DETECTOR, join_frame_id
-from fluo_common.ros.messages import image_to_msg, intrinsics_to_camera_info, time_reference_to_msg, time_to_ns
+from fluo_common.ros.messages import image_to_cdr, intrinsics_to_camera_info, time_reference_to_msg, time_to_ns
 from fluo_common.ros.node_main import run_node
 from fluo_common.ros.qos import qos_for
 from fluo_common.ros.status import StatusReporter
@@ -27,7 +29,7 @@ from fluo_mocap_bringup.io.c3d import read_c3d
 from fluo_mocap_bringup.io.dicom import read_fluoro
 from fluo_mocap_bringup.io.pulses import pulse_times_from_c3d
 from fluo_mocap_bringup.replay import FluoroSchedule, due_until
-from fluo_mocap_bringup.ros.progress import ProgressChannel
+from fluo_mocap_bringup.ros.progress import ProgressChannel, deep_qos
 
 __all__ = ["FluoroReplayNode", "main"]
 
@@ -55,10 +57,11 @@ class FluoroReplayNode(Node):
     image_latency_ms : double, 0.0
         Read-out delay between an exposure and its image's arrival.
     prefetch : int, 4
-        Images decoded ahead (a worker thread decodes, the executor never does).
+        Images decoded ahead (a worker thread decodes, neither the executor nor the publisher does).
     progress_every : int, 1
-        Report progress on ``/fluo/progress`` every n clock ticks (and after each publish); more than
-        1 lightens ``--fast`` runs.
+        Report progress on ``/fluo/progress`` at most every n clock ticks unless something was sent.
+        The reported ``t_ns`` looks ahead: nothing is published before the next scheduled pulse or
+        image, so it is the instant just before that one (a report per sent batch suffices).
     summary_json : string, ""
     """
 
@@ -100,8 +103,10 @@ class FluoroReplayNode(Node):
         self.intrinsics = Intrinsics.from_sid(sid_mm=session.sid_mm, pixel_spacing_mm=sp,
                                               width_px=self.series.columns, height_px=self.series.rows)
 
-        self._image_pub = self.create_publisher(Image, "/fluoro/image", qos_for("/fluoro/image"))
-        self._pulse_pub = self.create_publisher(TimeReference, "/fluoro/exposure", qos_for("/fluoro/exposure"))
+        # deeper writer queues than the contract's 10 (depth is not matched): the images of a --fast
+        # burst stay until a slow reader (another process) has them
+        self._image_pub = self.create_publisher(Image, "/fluoro/image", deep_qos("/fluoro/image", 30))
+        self._pulse_pub = self.create_publisher(TimeReference, "/fluoro/exposure", deep_qos("/fluoro/exposure", 100))
         self._info_pub = self.create_publisher(CameraInfo, "/fluoro/camera_info", qos_for("/fluoro/camera_info"))
         self._info_pub.publish(intrinsics_to_camera_info(self.intrinsics, int(t0[0]) if t0.size else 0,
                                                          frame=XRAY_DETECTOR))
@@ -116,6 +121,7 @@ class FluoroReplayNode(Node):
         self._clock_sub = self.create_subscription(Clock, "/clock", self._on_clock, qos_for("/clock"))
         self.status.set("frames", int(self.series.n_frames))
         self.status.set("pulses", int(pulses.size))
+        self._decoder = ThreadPoolExecutor(1, thread_name_prefix="fluoro-decode")
         self._thread = threading.Thread(target=self._run, name="fluoro_replay", daemon=True)
         self._thread.start()
 
@@ -130,6 +136,10 @@ class FluoroReplayNode(Node):
             if self._now_ns is None or t > self._now_ns:
                 self._now_ns = t
                 self._cond.notify_all()
+
+    def _wake(self, _future=None) -> None:
+        with self._cond:
+            self._cond.notify_all()
 
     def _on_progress(self, role: str, peer) -> None:
         if role == CLOCK_ROLE and peer.state in ("done", "stopped"):
@@ -158,28 +168,31 @@ class FluoroReplayNode(Node):
         acq = self.series.acquisition_indices
         stamps = self.series.frame_times_ns
         frames = self.series.iter_frames()
-        ready: list[Image] = []
+        # serialised Images (image_to_cdr: one copy of the pixels), decoded ahead on a worker thread:
+        # file reads and numpy copies release the GIL, so decoding overlaps the rest of the graph
+        ready: deque[Future] = deque()
         jp = ji = 0
         decoded = 0
         last_now: int | None = None
         ticks = 0
+        reported = -1
+
+        def encode(k: int) -> bytes:
+            return image_to_cdr(next(frames), int(stamps[k]), frame=XRAY_DETECTOR, index=int(acq[k]))
+
         while True:
-            # decode ahead while waiting for the clock
             while decoded < send.size and len(ready) < self.prefetch and not self._stop.is_set():
-                arr = next(frames)
-                ready.append(image_to_msg(arr, int(stamps[decoded]), frame=XRAY_DETECTOR,
-                                          index=int(acq[decoded])))
+                fut = self._decoder.submit(encode, decoded)  # one worker: frames stay in order
+                fut.add_done_callback(self._wake)
+                ready.append(fut)
                 decoded += 1
-                with self._cond:
-                    if self._now_ns is not None and due_until(send, ji, self._now_ns) > ji:
-                        break  # an image is due: publish first, decode after
             with self._cond:
                 while not self._stop.is_set():
                     now = END if self._clock_done else self._now_ns
                     if now is not None and now != last_now:
-                        break  # the clock moved: publish what is due and report progress
-                    if decoded < send.size and len(ready) < self.prefetch:
-                        break  # room to decode ahead
+                        head_due = ji < send.size and send[ji] <= now
+                        if not head_due or (ready and ready[0].done()):
+                            break  # the clock moved: publish what is due and report progress
                     self._cond.wait(0.1)
                 if self._stop.is_set():
                     return
@@ -191,10 +204,15 @@ class FluoroReplayNode(Node):
             # publish in MoCap-clock order: pulses and images interleaved by time
             while jp < jp_end or ji < ji_end:
                 if ji < ji_end and (jp >= jp_end or send[ji] < pulses[jp]):
-                    if not ready:
-                        break  # still decoding this one
-                    msg = ready.pop(0)
-                    self._image_pub.publish(msg)
+                    if not ready or not ready[0].done():
+                        # still decoding this one: what lies before it is out (a long tick in
+                        # --fast holds many images; report as it goes, so the replay keeps moving)
+                        nxt = int(send[ji]) if jp >= jp_end else min(int(send[ji]), int(pulses[jp]))
+                        if nxt - 1 > reported:
+                            reported = nxt - 1
+                            self._report(reported)
+                        break
+                    self._image_pub.publish(ready.popleft().result())
                     self.publish_wall_ns[int(acq[ji])] = time.time_ns()
                     self.published["/fluoro/image"] += 1
                     ji += 1
@@ -207,10 +225,22 @@ class FluoroReplayNode(Node):
             if jp >= jp_end and ji >= ji_end:  # everything due is out
                 last_now = now
                 ticks += 1
-                if now < END and (sent_any or ticks % self.progress_every == 0):
-                    self.progress.publish("running", now)
+                # nothing else is published before the next scheduled pulse or image, so the
+                # progress may promise up to just before it: the sync decides an image as soon as
+                # its pulse is out, and ticks without news need no report
+                nxt = min(int(pulses[jp]) if jp < pulses.size else END, int(send[ji]) if ji < send.size else END)
+                mark = min(max(now, nxt - 1), END - 1)
+                if now < END and mark > reported and (sent_any or ticks % self.progress_every == 0
+                                                      or reported < 0):
+                    reported = mark
+                    self._report(mark)
             if jp >= pulses.size and ji >= send.size:
                 return
+
+    def _report(self, t_ns: int) -> None:
+        # with the pulse count: topics are not ordered against each other, so the sync uses t_ns only
+        # once it holds that many pulses
+        self.progress.publish("running", t_ns, {"/fluoro/exposure": self.published["/fluoro/exposure"]})
 
     # ------------------------------------------------------------ reporting
     def summary(self) -> dict:
@@ -231,6 +261,7 @@ class FluoroReplayNode(Node):
             self._cond.notify_all()
         if self._thread.is_alive():
             self._thread.join(timeout=5.0)
+        self._decoder.shutdown(wait=True, cancel_futures=True)
         if self.summary_path:
             Path(self.summary_path).write_text(json.dumps(self.summary(), indent=2))
 

@@ -16,14 +16,13 @@ from rosgraph_msgs.msg import Clock
 from visualization_msgs.msg import MarkerArray
 
 from fluo_common.frames import MOCAP
-from fluo_common.ros.messages import markers_to_msg, ns_to_time
+from fluo_common.ros.messages import markers_to_cdr, ns_to_time
 from fluo_common.ros.node_main import run_node
-from fluo_common.ros.qos import qos_for
 from fluo_common.ros.status import StatusReporter
 from fluo_common.session import load_session
 from fluo_mocap_bringup.io.c3d import read_c3d
 from fluo_mocap_bringup.replay import MocapSchedule, Pacer
-from fluo_mocap_bringup.ros.progress import ProgressChannel, parse_roles
+from fluo_mocap_bringup.ros.progress import ProgressChannel, deep_qos, parse_roles
 
 __all__ = ["MocapReplayNode", "main"]
 
@@ -44,6 +43,10 @@ class MocapReplayNode(Node):
         As fast as the roles in ``wait_for`` keep up (credit window ``window_frames``), no drops.
     clock_source : bool, True
         Publish ``/clock`` (every other node runs with ``use_sim_time``).
+    clock_every : int, 1
+        ``fast``: publish ``/clock`` with every n-th frame (and the last); each tick wakes every
+        sim-time node, and offline nobody needs the clock finer than a few frames. Real time always
+        ticks with every frame.
     wait_for : string, ""
         Comma-separated roles (``runner,fluoro_replay,sync``) that must report ready on
         ``/fluo/progress`` before the replay starts.
@@ -68,6 +71,7 @@ class MocapReplayNode(Node):
         self.declare_parameter("rate", 1.0)
         self.declare_parameter("fast", False)
         self.declare_parameter("clock_source", True)
+        self.declare_parameter("clock_every", 1)
         self.declare_parameter("wait_for", "")
         self.declare_parameter("pace_by", "")
         self.declare_parameter("window_frames", 10)
@@ -82,6 +86,7 @@ class MocapReplayNode(Node):
         self.rate = float(p("rate").value)
         self.fast = bool(p("fast").value)
         self.clock_source = bool(p("clock_source").value)
+        self.clock_every = max(1, int(p("clock_every").value))
         self.wait_for = parse_roles(p("wait_for").value)
         self.pace_by = parse_roles(p("pace_by").value)
         self.window_frames = max(1, int(p("window_frames").value))
@@ -95,8 +100,12 @@ class MocapReplayNode(Node):
         session = load_session(self.session_path)
         self.trial = read_c3d(session.c3d_path)  # heavy: once
         self.schedule = MocapSchedule.from_trial(self.trial)
-        self._pub = self.create_publisher(MarkerArray, "/mocap/markers", qos_for("/mocap/markers"))
-        self._clock_pub = self.create_publisher(Clock, "/clock", qos_for("/clock")) if self.clock_source else None
+        # writer queues as deep as the credit window: a reliable KEEP_LAST writer drops what a slow
+        # reader (another process) has not acknowledged once its history is full
+        depth = max(10, 2 * self.window_frames)
+        self._pub = self.create_publisher(MarkerArray, "/mocap/markers", deep_qos("/mocap/markers", depth))
+        self._clock_pub = (self.create_publisher(Clock, "/clock", deep_qos("/clock", depth))
+                           if self.clock_source else None)
         self.status = StatusReporter(self, ROLE)
         self.progress = ProgressChannel(self, ROLE)
         self.published = {"/mocap/markers": 0, "/clock": 0}
@@ -159,10 +168,11 @@ class MocapReplayNode(Node):
                 delay = pacer.wall_at(t) - time.monotonic()
                 if delay > 0 and self._stop.wait(delay):
                     return
-            msg = markers_to_msg(self.trial.markers_at(k), t, frame=MOCAP, index=int(frames[k]))
-            self._pub.publish(msg)
+            # serialised directly (the same MarkerArray as markers_to_msg, ~15x cheaper at 100 Hz)
+            self._pub.publish(markers_to_cdr(self.trial.markers_at(k), t, frame=MOCAP, index=int(frames[k])))
             self.published["/mocap/markers"] += 1
-            if self._clock_pub is not None:
+            if self._clock_pub is not None and (not self.fast or k % self.clock_every == 0
+                                                or k == times.size - 1):
                 self._clock_pub.publish(Clock(clock=ns_to_time(t)))
                 self.published["/clock"] += 1
             self._last_t = t  # (no per-frame progress: /clock says it, and the channel stays quiet)

@@ -11,17 +11,26 @@ import time
 from collections import deque
 from pathlib import Path
 
+import numpy as np
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
+from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import Image, TimeReference
 from visualization_msgs.msg import Marker, MarkerArray
 
 from fluo_common.frames import MOCAP, XRAY_DETECTOR, join_frame_id, split_frame_id
-from fluo_common.ros.messages import markers_to_msg, msg_to_markers, ns_to_time, time_to_ns
+from fluo_common.ros.messages import (
+    image_cdr_header,
+    image_cdr_restamp,
+    markers_from_cdr,
+    markers_to_cdr,
+    ns_to_time,
+    time_to_ns,
+)
 from fluo_common.ros.node_main import run_node
 from fluo_common.ros.qos import qos_for
 from fluo_common.ros.status import StatusReporter
-from fluo_mocap_bringup.ros.progress import ProgressChannel, deep_qos, parse_roles
+from fluo_mocap_bringup.ros.progress import ProgressChannel, deep_qos, drain, parse_roles
 from fluo_mocap_bringup.sync import (
     MarkerBuffer,
     Paired,
@@ -99,6 +108,8 @@ class SyncNode(Node):
         self.markers = MarkerBuffer(max_gap_ns=int(float(p("max_gap_ms").value) * 1e6))
 
         self._pending: deque[Paired] = deque()  # paired, waiting for markers after the exposure
+        self._watermarks: deque[tuple[int | None, int]] = deque()  # (pulses announced, t_ns) to apply
+        self._fluoro_ns: int | None = None  # the fluoroscopy replay's progress, applied
         self.pairs: list[tuple[int, int, int]] = []
         self.unpaired_images: list[int] = []
         self.unpaired_pulses: list[int] = []
@@ -117,15 +128,18 @@ class SyncNode(Node):
         subs = {
             "/fluoro/exposure": self.create_subscription(TimeReference, "/fluoro/exposure", self._on_pulse,
                                                          deep_qos("/fluoro/exposure", 100)),
+            # raw: the image is re-stamped in its CDR bytes (no deserialise + serialise of 3 MB)
             "/fluoro/image": self.create_subscription(Image, "/fluoro/image", self._on_image,
-                                                      deep_qos("/fluoro/image", 30)),
+                                                      deep_qos("/fluoro/image", 30), raw=True),
+            # raw: the CDR is parsed directly (markers_from_cdr), ~15x cheaper than deserialising
             "/mocap/markers": self.create_subscription(MarkerArray, "/mocap/markers", self._on_markers,
-                                                       deep_qos("/mocap/markers", 300)),
+                                                       deep_qos("/mocap/markers", 300), raw=True),
         }
         # "ready" once the readers of the inputs in the graph have matched their writers
         need = (["/mocap/markers"] if "mocap_replay" in self.inputs else []) + (
             ["/fluoro/exposure", "/fluoro/image"] if "fluoro_replay" in self.inputs else [])
         self._wait_match = [subs[t] for t in need]
+        self._subs = subs
         self.progress = ProgressChannel(self, ROLE, callback=self._on_progress)
         self._ready = False
         self.create_timer(0.05, self._tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
@@ -148,45 +162,71 @@ class SyncNode(Node):
             self.status.warn(f"/fluoro/exposure without a pulse index in source ({msg.source!r})")
             index = 10**9 + self.received["/fluoro/exposure"]
         self._handle(self.core.add_pulse(index, time_to_ns(msg.header.stamp)))
+        if self._watermarks:
+            self._apply_watermarks()
 
-    def _on_image(self, msg: Image) -> None:
+    def _on_image(self, data: bytes) -> None:
         self.received["/fluoro/image"] += 1
         try:
-            _, index = split_frame_id(msg.header.frame_id)
-        except ValueError:
-            index = None
+            try:
+                stamp_ns, frame_id, _ = image_cdr_header(data)
+            except ValueError:  # not little-endian XCDR1 (another writer): through rclpy, once
+                data = serialize_message(deserialize_message(data, Image))
+                stamp_ns, frame_id, _ = image_cdr_header(data)
+            _, index = split_frame_id(frame_id)
+        except (ValueError, RuntimeError) as exc:
+            self.bad_messages += 1
+            self.status.error(f"/fluoro/image unreadable: {exc}: not paired")
+            return
         if index is None:
             self.bad_messages += 1
             self.status.error(f"/fluoro/image without an acquisition index in frame_id "
-                              f"({msg.header.frame_id!r}): not paired")
+                              f"({frame_id!r}): not paired")
             return
-        self._handle(self.core.add_image(index, time_to_ns(msg.header.stamp), payload=msg))
+        self._handle(self.core.add_image(index, stamp_ns, payload=data))
 
-    def _on_markers(self, msg: MarkerArray) -> None:
-        self.received["/mocap/markers"] += 1
-        try:
-            markers, stamp, _ = msg_to_markers(msg)
-        except ValueError as exc:
-            self.bad_messages += 1
-            self.status.warn(f"/mocap/markers: {exc}")
-            return
-        if stamp is None:  # every marker occluded: the frame carries no stamp, nothing to add
-            return
-        self.markers.add(stamp, markers)
-        self._emit()
+    def _on_markers(self, data: bytes) -> None:
+        # this frame and those queued behind it (a --fast burst: one executor wake-up, not 100)
+        for raw in (data, *drain(self._subs["/mocap/markers"], 32)):
+            self.received["/mocap/markers"] += 1
+            try:
+                markers, stamp, _ = markers_from_cdr(raw)
+            except ValueError as exc:
+                self.bad_messages += 1
+                self.status.warn(f"/mocap/markers: {exc}")
+                continue
+            if stamp is None:  # every marker occluded: the frame carries no stamp, nothing to add
+                continue
+            self.markers.add(stamp, markers)
+            self._emit()
         self._report_progress()
 
     def _on_progress(self, role: str, peer) -> None:
         if role == "fluoro_replay" and peer.t_ns is not None and not self.finished:
-            # the fluoroscopy replay has published every pulse up to t_ns
-            self._handle(self.core.advance(peer.t_ns))
-            self._report_progress()  # our progress may have waited for the fluoroscopy side
+            # the fluoroscopy replay has published every pulse up to t_ns (the first n of them)
+            self._watermarks.append((peer.counts.get("/fluoro/exposure"), peer.t_ns))
+            self._apply_watermarks()
         if role in self.inputs and self._inputs_done_wall is None and all(
             (self.progress.peer(r) is not None and self.progress.peer(r).state in ("done", "stopped"))
             for r in self.inputs
         ):
             self._inputs_done_wall = time.monotonic()
         self._check_end()
+
+    def _apply_watermarks(self) -> None:
+        """Advance the core to the fluoroscopy replay's progress once the pulses it announces are here.
+
+        Progress and pulses travel on different topics, which DDS does not order against each other
+        (asynchronous publishing, another process): a watermark that overtook its last pulse would
+        make that pulse look late and its image unpaired."""
+        t = None
+        while self._watermarks and (self._watermarks[0][0] is None
+                                    or self.received["/fluoro/exposure"] >= self._watermarks[0][0]):
+            t = self._watermarks.popleft()[1]
+        if t is not None and not self.finished:
+            self._fluoro_ns = t
+            self._handle(self.core.advance(t))
+            self._report_progress()  # our progress may have waited for the fluoroscopy side
 
     # ------------------------------------------------------------ core events -> topics
     def _handle(self, events: list) -> None:
@@ -213,14 +253,14 @@ class SyncNode(Node):
     def _emit(self) -> None:
         while self._pending and (self._markers_ended or self.markers.covers(self._pending[0].exposure_ns)):
             ev = self._pending.popleft()
-            img: Image = ev.payload
-            img.header.stamp = ns_to_time(ev.exposure_ns)
-            img.header.frame_id = join_frame_id(XRAY_DETECTOR, ev.image_index)
-            mk = markers_to_msg(self.markers.at(ev.exposure_ns), ev.exposure_ns, frame=MOCAP,
-                                index=ev.image_index)
-            if not mk.markers:
+            img = image_cdr_restamp(ev.payload, ev.exposure_ns, join_frame_id(XRAY_DETECTOR, ev.image_index))
+            at = self.markers.at(ev.exposure_ns)
+            if any(np.all(np.isfinite(v)) for v in at.values()):
+                mk = markers_to_cdr(at, ev.exposure_ns, frame=MOCAP, index=ev.image_index)
+            else:
+                mk = MarkerArray()
                 m = Marker(action=Marker.DELETEALL)
-                m.header.stamp = img.header.stamp
+                m.header.stamp = ns_to_time(ev.exposure_ns)
                 m.header.frame_id = join_frame_id(MOCAP, ev.image_index)
                 mk.markers.append(m)
             self._markers_pub.publish(mk)
@@ -234,8 +274,10 @@ class SyncNode(Node):
             return
         t = self.markers.latest_ns
         f = self.progress.peer("fluoro_replay")
-        if f is not None and f.t_ns is not None and t is not None and f.state not in ("done", "stopped"):
-            t = min(t, f.t_ns)
+        if f is not None and t is not None and f.state not in ("done", "stopped"):
+            if self._fluoro_ns is None:
+                return  # nothing from the fluoroscopy side applied yet
+            t = min(t, self._fluoro_ns)
         if t is not None and (self._reported_ns is None or t - self._reported_ns >= self.progress_step_ns):
             if self._reported_ns is None or t > self._reported_ns:
                 self._reported_ns = t

@@ -7,6 +7,10 @@ Each participating node publishes a ``diagnostic_msgs/DiagnosticStatus`` on ``/f
   stream has ended and everything it will ever publish is out),
 * ``values``: ``t_ns`` = the MoCap-clock instant up to which the node has processed (published or
   consumed) everything, and ``count:<topic>`` = how many messages it has published on ``<topic>``.
+  A producer that knows its schedule may promise ahead: the fluoroscopy replay reports the instant
+  just before its next scheduled pulse or image. Topics are not ordered against each other (DDS,
+  asynchronous publishing, other processes), so a report carries the count of what it covers and a
+  consumer applies ``t_ns`` only once it holds that many messages (the sync does, for pulses).
 
 Uses:
 
@@ -28,7 +32,7 @@ from dataclasses import dataclass, field
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-__all__ = ["PROGRESS_TOPIC", "Peer", "ProgressChannel", "deep_qos", "parse_roles"]
+__all__ = ["PROGRESS_TOPIC", "Peer", "ProgressChannel", "deep_qos", "drain", "parse_roles"]
 
 PROGRESS_TOPIC = "/fluo/progress"
 _PUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
@@ -48,6 +52,27 @@ def deep_qos(topic: str, depth: int) -> QoSProfile:
     q = qos_for(topic)
     q.depth = max(q.depth, int(depth))
     return q
+
+
+def drain(subscription, limit: int = 64):
+    """Yield the messages already waiting in ``subscription``'s queue (at most ``limit``), in order.
+
+    Called from the subscription's own callback: rclpy's executors take one message per wake-up and
+    rebuild the wait set of every entity of the node each time (~0.1-0.2 ms of Python); a 100 Hz
+    stream burst in ``--fast`` is far cheaper taken in one go. Same take as the executor's
+    (``raw`` subscriptions give bytes); a destroyed subscription ends the iteration.
+    """
+    from rclpy.exceptions import InvalidHandle
+
+    for _ in range(limit):
+        try:
+            with subscription.handle:
+                got = subscription.handle.take_message(subscription.msg_type, subscription.raw)
+        except InvalidHandle:
+            return
+        if got is None:
+            return
+        yield got[0]
 
 
 def parse_roles(text: str) -> list[str]:

@@ -238,7 +238,8 @@ class RecorderNode(Node):
         if spec is not None:
             qos = qos_profile(spec.qos)
             if spec.qos.durability == "volatile":
-                qos.depth = max(qos.depth, _STREAM_DEPTH)
+                # at least 4 s of a fast stream (a --fast replay bursts 1.5 s of markers at once)
+                qos.depth = max(qos.depth, _STREAM_DEPTH, int(4 * (spec.rate_hz or 0)))
         else:
             offered = [profile_dict(i.qos_profile) for i in self.get_publishers_info_by_topic(topic)]
             qos = adapted_profile(offered, depth=_STREAM_DEPTH)

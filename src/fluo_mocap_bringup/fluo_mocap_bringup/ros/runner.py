@@ -8,16 +8,23 @@ Examples::
     fluo run bags/sessions/walk --processes                  # one process per node, over DDS
 
 By default every node of the registry (:mod:`fluo_mocap_bringup.ros.graph`) that this build has runs in
-this process on one MultiThreadedExecutor; ``--processes`` starts each as ``python -m <module>
---ros-args -p ...`` instead (they meet over DDS, as across machines) and collects the summary each
-writes at exit. Every node runs with ``use_sim_time``; the MoCap replay publishes ``/clock``.
+this process, each node on its own executor thread; ``--processes`` starts each as ``python -m <module>
+--ros-args -p ...`` instead (they meet over DDS, as across machines, with the Fast DDS profile of
+:data:`FASTDDS_PROFILE_XML`) and collects the summary each writes at exit. The downstream nodes run
+with ``use_sim_time``; the MoCap replay publishes ``/clock`` (100 Hz in real time, every
+:data:`FAST_CLOCK_EVERY`-th frame with ``--fast``).
+
+``--fast`` is credit-paced: the MoCap replay runs at most :data:`FAST_WINDOW_FRAMES` frames ahead of
+what the fluoroscopy replay and the sync report on ``/fluo/progress``, so no reliable queue overflows.
 
 The run ends when the replays are done, the sync node has flushed and no topic has moved for
 ``--drain-s`` seconds; Ctrl-C stops it cleanly (the bag is closed). The summary (printed, and written
 with ``--summary-json``) has: ``topics`` (topic -> messages seen on the graph), ``pairs`` ([image index,
 pulse index, exposure ns] ...), ``n_pairs``, ``unpaired_images``, ``unpaired_pulses`` (indices),
 ``clock_offset_ms``, ``clock_drift_ppm``, ``real_time_factor``, ``dropped`` (messages lost anywhere),
-``nodes`` (each node's own summary), ``skipped`` (roles not available), ``recording``.
+``nodes`` (each node's own summary), ``skipped`` (roles not available), ``recording``, and ``cpu_s``
+(CPU time of this process during the run: every node in one process, the runner's own with
+``--processes``).
 """
 
 from __future__ import annotations
@@ -34,9 +41,16 @@ import time
 from functools import partial
 from pathlib import Path
 
-__all__ = ["build_parser", "main", "run_graph"]
+__all__ = ["FASTDDS_PROFILE_XML", "MALLOC_TUNING", "build_parser", "dds_env", "main", "malloc_env", "run_graph",
+           "tune_malloc"]
 
 DEFAULT_DRAIN_S = 0.5
+#: Segmentation queue (frames) the runner asks for: the burst after the sync's lock, with room.
+SEGMENT_QUEUE = 32
+#: ``--fast``: frames the MoCap replay may run ahead of the slowest paced consumer (1.5 s of 100 Hz).
+FAST_WINDOW_FRAMES = 150
+#: ``--fast``: /clock with every n-th MoCap frame (20 Hz of simulated time); real time ticks at 100 Hz.
+FAST_CLOCK_EVERY = 5
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -109,12 +123,19 @@ def _node_params(role: str, roles: list[str], args, *, processes: bool, tmp: Pat
         p["session"] = str(Path(args.session).resolve())
     else:
         p["output"] = str(Path(args.record).resolve())
+    if role in ("mocap_replay", "fluoro_replay"):
+        # the clock source, and the fluoroscopy replay that follows /clock with its own subscription:
+        # a sim-time node clock would only add a /clock callback per tick
+        p["use_sim_time"] = False
     if role == "mocap_replay":
         pace = [r for r in ("fluoro_replay", "sync") if r in roles]
         p.update(rate=float(args.rate), fast=bool(args.fast), wait_for=",".join(["runner", *pace]),
                  pace_by=",".join(pace))
-        if args.fast:  # credit window: the paced consumers queue up to 300 markers (0.5 s is 50)
-            p["window_frames"] = 50
+        if args.fast:
+            # credit window: 1.5 s of frames; the paced consumers queue up to 300 markers, and the
+            # progress they report (every ~0.1 s) returns credit long before the window runs out
+            p["window_frames"] = FAST_WINDOW_FRAMES
+            p["clock_every"] = FAST_CLOCK_EVERY
         # subscribers of /mocap/markers we know of: the runner's counter, sync, recorder
         p["min_subscribers"] = 1 + sum(r in roles for r in ("sync", "recorder"))
         # writers match readers a little after readers match writers: settle before the first frame
@@ -122,11 +143,15 @@ def _node_params(role: str, roles: list[str], args, *, processes: bool, tmp: Pat
     if role == "fluoro_replay":
         p["image_latency_ms"] = float(args.image_latency_ms)
         if args.fast:
-            p["progress_every"] = 5
+            p["prefetch"] = 8  # images decoded ahead: a --fast tick releases many at once
     if role == "sync":
         p["inputs"] = ",".join(r for r in ("mocap_replay", "fluoro_replay") if r in roles)
-        if args.fast:
-            p["progress_step_ms"] = 50.0
+        # only --fast pacing and the end of the run read the sync's progress
+        p["progress_step_ms"] = 100.0 if args.fast else 50.0
+    if role == "segmentation":
+        # the sync releases the images that waited for its clock lock (up to ~1.6 s of frames) in
+        # one burst; a 4-deep queue would drop half of them in every real-time run
+        p["queue_size"] = SEGMENT_QUEUE
     if processes and role != "recorder" and tmp is not None:
         p["summary_json"] = str(tmp / f"{role}.json")
     return p
@@ -149,20 +174,22 @@ def _make_monitor(context, roles: list[str]):
     from rclpy.node import Node
 
     from fluo_common.topics import TOPICS
-    from fluo_mocap_bringup.ros.progress import ProgressChannel, deep_qos
+    from fluo_mocap_bringup.ros.progress import ProgressChannel, deep_qos, drain
     from fluo_mocap_bringup.ros.recorder import import_message_type
 
     class RunMonitor(Node):
         def __init__(self):
-            super().__init__("fluo_run", context=context)
+            super().__init__("fluo_run", context=context, start_parameter_services=False)
             self.counts = {name: 0 for name in TOPICS}
             self.last_change = time.monotonic()
+            self._by_topic: dict = {}
             for name, spec in TOPICS.items():
                 try:
                     cls = import_message_type(spec.type_name)
                 except ImportError:
                     continue
-                self.create_subscription(cls, name, partial(self._count, name), deep_qos(name, 300), raw=True)
+                self._by_topic[name] = self.create_subscription(cls, name, partial(self._count, name),
+                                                                deep_qos(name, 300), raw=True)
             self.progress = ProgressChannel(self, "runner")
             streams = {"mocap_replay": ["/mocap/markers", "/clock"],
                        "fluoro_replay": ["/fluoro/image", "/fluoro/exposure"],
@@ -181,7 +208,8 @@ def _make_monitor(context, roles: list[str]):
                 self._timer.cancel()
 
         def _count(self, name, _msg):
-            self.counts[name] += 1
+            # and whatever else is queued: one executor wake-up per burst, not per message
+            self.counts[name] += 1 + sum(1 for _ in drain(self._by_topic[name]))
             self.last_change = time.monotonic()
 
     return RunMonitor()
@@ -253,10 +281,145 @@ def _summarize(monitor_counts: dict, node_summaries: dict, roles, skipped, recor
     }
 
 
+# ---------------------------------------------------------------- executors
+class _Spinners:
+    """One SingleThreadedExecutor per node, each spun on its own thread.
+
+    One executor for the whole graph rebuilds a wait set of every node's entities for each callback
+    and lets one slow callback (a 3 MB image, a marker decode) hold up everyone's queue; separate
+    executors keep each node's wait set small and each node's callbacks flowing on their own (the GIL
+    still serialises Python, but waiting happens outside it). Within a node callbacks stay serial.
+    """
+
+    def __init__(self, context):
+        import threading
+
+        self._context = context
+        self._stop = threading.Event()
+        self._items: list[tuple] = []  # (node, executor, thread)
+        self.errors: list[str] = []
+
+    def add(self, node) -> None:
+        import threading
+
+        from rclpy.executors import SingleThreadedExecutor
+
+        ex = SingleThreadedExecutor(context=self._context)
+        ex.add_node(node)
+        th = threading.Thread(target=self._spin, args=(ex, node.get_name()), name=f"spin-{node.get_name()}",
+                              daemon=True)
+        self._items.append((node, ex, th))
+        th.start()
+
+    def _spin(self, ex, name: str) -> None:
+        while not self._stop.is_set() and self._context.ok():
+            try:
+                ex.spin_once(timeout_sec=0.1)
+            except Exception as exc:  # a callback raised: report it (summary, stderr), keep serving
+                if self._stop.is_set():
+                    return
+                self.errors.append(f"{name}: {exc.__class__.__name__}: {exc}")
+                if len(self.errors) <= 20:
+                    print(f"fluo run: node {name}: callback failed: {exc.__class__.__name__}: {exc}",
+                          file=sys.stderr)
+
+    def stop(self) -> None:
+        self._stop.set()
+        for _, _, th in self._items:
+            th.join(timeout=5.0)
+        for node, ex, _ in self._items:
+            ex.remove_node(node)
+            ex.shutdown(timeout_sec=2.0)
+
+
+#: glibc malloc settings for processes that move 3.4 MB images (also passed to --processes children as
+#: MALLOC_*_ environment variables). By default every buffer over 128 kB is a fresh mmap, so each copy
+#: of a frame (DDS history, reader, the Python bytes) page-faults and zeroes 3.4 MB; keeping such
+#: buffers on the heap made an in-process image hand-over 3.5x cheaper (6.1 -> 1.75 ms per frame).
+MALLOC_TUNING = {"MMAP_THRESHOLD": 32 << 20, "TRIM_THRESHOLD": 256 << 20, "TOP_PAD": 64 << 20}
+_MALLOPT = {"TRIM_THRESHOLD": -1, "TOP_PAD": -2, "MMAP_THRESHOLD": -3}
+
+
+def tune_malloc() -> bool:
+    """Apply :data:`MALLOC_TUNING` to this process (glibc only; elsewhere a no-op). True if applied."""
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    if not name or not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(name)
+        return all(libc.mallopt(_MALLOPT[k], int(v)) == 1 for k, v in MALLOC_TUNING.items())
+    except (OSError, AttributeError):
+        return False
+
+
+def malloc_env() -> dict[str, str]:
+    """The same settings as environment variables, read by glibc when a child process starts."""
+    return {f"MALLOC_{k}_": str(v) for k, v in MALLOC_TUNING.items()}
+
+
+#: Fast DDS profile for ``--processes`` (written to the run's temporary folder and named by
+#: FASTRTPS_DEFAULT_PROFILES_FILE, unless the environment names a profile already):
+#: * a 64 MB shared-memory segment (the default 512 kB cannot hold a 3.4 MB frame, which then goes
+#:   fragmented over UDP; ENVIRONMENT.md: 12.7 ms instead of 33-36 ms between processes);
+#: * a 0.1 s writer heartbeat instead of 3 s: a sample lost while two processes are still
+#:   discovering each other (the first pulse, typically) is repaired at the next heartbeat, and
+#:   reliable in-order delivery holds everything after it until then; with 3 s the sync sat on 46
+#:   images without a pulse and had to give the first 14 up unpaired.
+FASTDDS_PROFILE_XML = """<?xml version="1.0" encoding="UTF-8" ?>
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <transport_descriptors>
+    <transport_descriptor>
+      <transport_id>fluo_shm</transport_id>
+      <type>SHM</type>
+      <segment_size>67108864</segment_size>
+    </transport_descriptor>
+    <transport_descriptor>
+      <transport_id>fluo_udp</transport_id>
+      <type>UDPv4</type>
+    </transport_descriptor>
+  </transport_descriptors>
+  <participant profile_name="fluo_participant" is_default_profile="true">
+    <rtps>
+      <userTransports>
+        <transport_id>fluo_shm</transport_id>
+        <transport_id>fluo_udp</transport_id>
+      </userTransports>
+      <useBuiltinTransports>false</useBuiltinTransports>
+    </rtps>
+  </participant>
+  <data_writer profile_name="fluo_writer" is_default_profile="true">
+    <times>
+      <heartbeatPeriod><sec>0</sec><nanosec>100000000</nanosec></heartbeatPeriod>
+    </times>
+  </data_writer>
+</profiles>
+"""
+_PROFILE_VARS = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
+
+
+def dds_env(folder: Path) -> dict[str, str]:
+    """Environment for processes of a ``--processes`` run: :data:`FASTDDS_PROFILE_XML` written to
+    ``folder`` (nothing when the environment already names a Fast DDS profile)."""
+    if any(os.environ.get(v) for v in _PROFILE_VARS):
+        return {}
+    path = Path(folder) / "fastdds_profile.xml"
+    path.write_text(FASTDDS_PROFILE_XML)
+    return {"FASTRTPS_DEFAULT_PROFILES_FILE": str(path)}
+
+
+def _cpu_s() -> float:
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return ru.ru_utime + ru.ru_stime
+
+
 # ---------------------------------------------------------------- one process
 def _run_in_process(args, roles, skipped, domain_id) -> dict:
     import rclpy
-    from rclpy.executors import MultiThreadedExecutor
     from rclpy.parameter import Parameter
     from rclpy.signals import SignalHandlerOptions
 
@@ -266,19 +429,20 @@ def _run_in_process(args, roles, skipped, domain_id) -> dict:
     rclpy.init(context=context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
     nodes: dict = {}
     recording = None
-    executor = MultiThreadedExecutor(num_threads=4, context=context)
+    spinners = _Spinners(context)
     t0 = time.monotonic()
+    cpu0 = _cpu_s()
     try:
         monitor = _make_monitor(context, roles)
-        executor.add_node(monitor)
+        spinners.add(monitor)
         for role in roles:
             params = _node_params(role, roles, args, processes=False, tmp=None)
             overrides = [Parameter(k, value=v) for k, v in params.items()]
             node = load_node_class(role)(context=context, parameter_overrides=overrides)
             nodes[role] = node
-            executor.add_node(node)
+            spinners.add(node)
         while True:
-            executor.spin_once(timeout_sec=0.05)
+            time.sleep(0.05)
             if _finished(monitor, roles, args.drain_s):
                 break
             if args.timeout and time.monotonic() - t0 > args.timeout:
@@ -288,10 +452,9 @@ def _run_in_process(args, roles, skipped, domain_id) -> dict:
         print("fluo run: interrupted, stopping", file=sys.stderr)
     finally:
         wall = time.monotonic() - t0
+        cpu = _cpu_s() - cpu0
         counts = dict(monitor.counts) if "monitor" in locals() else {}
-        for node in [*nodes.values(), *([monitor] if "monitor" in locals() else [])]:
-            executor.remove_node(node)
-        executor.shutdown(timeout_sec=2.0)
+        spinners.stop()
         summaries = {}
         for role, node in nodes.items():
             if role == "recorder":
@@ -315,35 +478,45 @@ def _run_in_process(args, roles, skipped, domain_id) -> dict:
         if "monitor" in locals():
             monitor.destroy_node()
         context.try_shutdown()
-    return _summarize(counts, summaries, roles, skipped, recording, wall)
+    out = _summarize(counts, summaries, roles, skipped, recording, wall)
+    out["cpu_s"] = cpu
+    out["executor_errors"] = list(spinners.errors)
+    if spinners.errors:  # a message whose callback failed was not processed: lost, and said so
+        out["dropped_detail"]["callback errors"] = len(spinners.errors)
+        out["dropped"] += len(spinners.errors)
+    return out
 
 
 # ---------------------------------------------------------------- one process per node
 def _run_processes(args, roles, skipped, domain_id) -> dict:
     import rclpy
-    from rclpy.executors import MultiThreadedExecutor
     from rclpy.parameter import Parameter
     from rclpy.signals import SignalHandlerOptions
 
     from fluo_mocap_bringup.ros.graph import load_node_class, process_module
 
+    tmp = Path(tempfile.mkdtemp(prefix="fluo_run_"))
+    dds = dds_env(tmp)
+    os.environ.update(dds)  # the runner's own participant (monitor, recorder) too, before init
     context = rclpy.Context()
     rclpy.init(context=context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
-    executor = MultiThreadedExecutor(num_threads=3, context=context)
-    tmp = Path(tempfile.mkdtemp(prefix="fluo_run_"))
+    spinners = _Spinners(context)
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
+    for k, v in malloc_env().items():
+        env.setdefault(k, v)
     procs: dict[str, subprocess.Popen] = {}
     recorder = None
     recording = None
     t0 = time.monotonic()
+    cpu0 = _cpu_s()
     try:
         monitor = _make_monitor(context, roles)
-        executor.add_node(monitor)
+        spinners.add(monitor)
         if "recorder" in roles:  # the recorder lives in the runner, so its close() result is at hand
             params = _node_params("recorder", roles, args, processes=True, tmp=tmp)
             recorder = load_node_class("recorder")(
                 context=context, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
-            executor.add_node(recorder)
+            spinners.add(recorder)
         for role in roles:
             if role == "recorder":
                 continue
@@ -355,7 +528,7 @@ def _run_processes(args, roles, skipped, domain_id) -> dict:
             procs[role] = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
             log.close()
         while True:
-            executor.spin_once(timeout_sec=0.05)
+            time.sleep(0.05)
             if _finished(monitor, roles, args.drain_s):
                 break
             dead = [r for r, p in procs.items() if p.poll() is not None]
@@ -387,7 +560,7 @@ def _run_processes(args, roles, skipped, domain_id) -> dict:
             except Exception as exc:
                 recording = {"error": f"{exc.__class__.__name__}: {exc}"}
         counts = dict(monitor.counts) if "monitor" in locals() else {}
-        executor.shutdown(timeout_sec=2.0)
+        spinners.stop()
         context.try_shutdown()
     summaries = {}
     for role in procs:
@@ -396,7 +569,14 @@ def _run_processes(args, roles, skipped, domain_id) -> dict:
             summaries[role] = json.loads(f.read_text())
         except (OSError, ValueError):
             summaries[role] = {"error": "no summary written", "log": str(tmp / f"{role}.log")}
+    for k in dds:
+        os.environ.pop(k, None)
     out = _summarize(counts, summaries, roles, skipped, recording, wall)
+    out["cpu_s"] = _cpu_s() - cpu0
+    out["executor_errors"] = list(spinners.errors)
+    if spinners.errors:  # a message whose callback failed was not processed: lost, and said so
+        out["dropped_detail"]["callback errors"] = len(spinners.errors)
+        out["dropped"] += len(spinners.errors)
     if all("error" not in v for v in summaries.values()):
         shutil.rmtree(tmp, ignore_errors=True)
     else:
@@ -419,6 +599,8 @@ def run_graph(args) -> dict:
         domain_id = int(os.environ.get("ROS_DOMAIN_ID", "0") or 0)
     os.environ["ROS_DOMAIN_ID"] = str(domain_id)
     import fluo_common.ros  # noqa: F401 - sets AMENT_PREFIX_PATH and friends
+
+    tune_malloc()
 
     if args.processes:
         return _run_processes(args, roles, skipped, domain_id)
