@@ -722,8 +722,11 @@ class MarkerBuffer:
     def add(self, stamp_ns: int, markers_mm: dict[str, np.ndarray]) -> None:
         """One MoCap frame: ``{label: (3,) mm}`` of the visible markers (occluded ones absent/NaN)."""
         stamp_ns = int(stamp_ns)
-        frame = {k: np.asarray(v, dtype=float).reshape(3) for k, v in markers_mm.items()}
-        frame = {k: v for k, v in frame.items() if np.all(np.isfinite(v))}
+        labels = list(markers_mm)
+        # one conversion and one finiteness check per frame, not per marker (100 Hz hot path)
+        xyz = np.array([markers_mm[k] for k in labels], dtype=float).reshape(len(labels), 3)
+        ok = np.isfinite(xyz).all(axis=1)
+        frame = {k: xyz[i] for i, k in enumerate(labels) if ok[i]}
         if self._t and stamp_ns <= self._t[-1]:
             k = bisect.bisect_left(self._t, stamp_ns)
             if k < len(self._t) and self._t[k] == stamp_ns:
