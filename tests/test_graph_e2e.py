@@ -18,9 +18,9 @@ def clean(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def hard(tmp_path_factory):
-    # 30 exposures: 2 dropped pulses (~5 %), 2 spurious (~5 %), 1 dropped frame (~3 %)
-    return phantom(tmp_path_factory.mktemp("hard") / "walk", seed=3, drop_pulses=2, extra_pulses=2,
-                   drop_frames=1)
+    # 60 exposures: 5 % dropped pulses (3), 5 % spurious (3), 3 % dropped frames (2)
+    return phantom(tmp_path_factory.mktemp("hard") / "walk", seed=3, seconds=4.0, drop_pulses=0.05,
+                   extra_pulses=0.05, drop_frames=0.03)
 
 
 def _expected_counts(session):
