@@ -92,3 +92,69 @@ def test_processes_give_the_same_pairs(hard, tmp_path):
     assert many["unpaired_images"] == one["unpaired_images"]
     assert many["unpaired_pulses"] == one["unpaired_pulses"]
     assert many["topics"]["/sync/image"] == one["topics"]["/sync/image"] and many["dropped"] == 0
+
+
+def test_bag_of_a_run_replays_to_the_same_messages(clean, tmp_path):
+    """`fluo run --record` a walk, `fluo bag play` that bag in its own process, record what it publishes:
+    the re-recorded messages equal the first recording's, topic by topic and in order."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    import rclpy
+    from _graph_helpers import domain_id
+    from _ros import spin_until
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+    from rclpy.serialization import deserialize_message
+
+    from fluo_mocap_bringup.bag.reader import BagReader
+    from fluo_mocap_bringup.ros.recorder import RecorderNode, import_message_type
+
+    first = tmp_path / "first.mcap"
+    run(clean, tmp_path, "--nodes", GRAPH, "--fast", "--record", str(first))
+    topics = sorted({m.topic for m in BagReader(first).messages()} - {"/fluo/status"})
+    assert {"/mocap/markers", "/fluoro/image", "/fluoro/exposure", "/sync/image", "/sync/markers"} <= set(topics)
+
+    dom = domain_id()
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx, domain_id=dom)
+    again = tmp_path / "again.mcap"
+    rec = RecorderNode(context=ctx, parameter_overrides=[
+        Parameter("output", value=str(again)), Parameter("topics", Parameter.Type.STRING_ARRAY, topics)])
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(rec)
+    env = {**os.environ, "ROS_DOMAIN_ID": str(dom)}
+    proc = subprocess.Popen([sys.executable, "-m", "fluo_mocap_bringup.cli", "bag", "play", str(first),
+                             "--topics", *topics, "--rate", "2", "--wait-for-subscribers", "20"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)
+    try:
+        assert spin_until(ex, lambda: proc.poll() is not None, 120.0), "player did not finish"
+        n_first = sum(1 for m in BagReader(first).messages() if m.topic in topics)
+        got = lambda: sum(rec.summary()["received"].values())  # noqa: E731
+        assert spin_until(ex, lambda: got() >= n_first, 20.0), str(rec.summary()["received"])
+        summary = rec.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        ex.remove_node(rec)
+        rec.destroy_node()
+        rclpy.shutdown(context=ctx)
+    stdout, stderr = proc.communicate()
+    assert proc.returncode == 0, stderr.decode(errors="replace")
+    assert json.loads(stdout)["messages"] == n_first
+    assert summary["dropped_total"] == 0
+
+    def by_topic(path):
+        # compare decoded messages: Fast DDS pads the CDR payload it delivers to 4 bytes
+        out: dict[str, list] = {}
+        for m in BagReader(path).messages():
+            if m.topic in topics:
+                out.setdefault(m.topic, []).append(deserialize_message(m.data, import_message_type(m.type_name)))
+        return out
+
+    a, b = by_topic(first), by_topic(again)
+    assert sorted(a) == sorted(b) == topics
+    for t in topics:
+        assert b[t] == a[t], t

@@ -16,10 +16,11 @@ import time
 from dataclasses import dataclass
 
 from builtin_interfaces.msg import Time
+from rclpy.duration import Duration
 from rclpy.exceptions import ParameterUninitializedException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from std_srvs.srv import Trigger
 
@@ -30,6 +31,15 @@ from fluo_mocap_bringup.bag.playback import PlaybackClock
 from fluo_mocap_bringup.bag.reader import BagReader, TopicFilter
 from fluo_mocap_bringup.ros.qos_yaml import profile_from_yaml
 from fluo_mocap_bringup.ros.recorder import import_message_type
+
+#: Writer history of replayed streams (see PlayerNode._qos).
+PUBLISHER_DEPTH = 1000
+
+#: Longest wait at the end for subscribers to acknowledge what was published (s).
+ACK_TIMEOUT_S = 10.0
+
+#: Pause after every topic has a subscriber, before the first message (discovery both ways).
+SUBSCRIBER_SETTLE_S = 0.5
 
 __all__ = ["PlayerConfig", "PlayerNode"]
 
@@ -190,9 +200,16 @@ class PlayerNode(Node):
     def _qos(topic: str, metadata: dict[str, str]) -> QoSProfile:
         spec = TOPICS.get(topic)
         if spec is not None:
-            return qos_profile(spec.qos)
-        prof = profile_from_yaml(metadata.get("offered_qos_profiles", ""), depth=10)
-        return prof or QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+            prof = qos_profile(spec.qos)
+        else:
+            prof = profile_from_yaml(metadata.get("offered_qos_profiles", ""), depth=10) or QoSProfile(
+                depth=10, reliability=ReliabilityPolicy.RELIABLE)
+        # A bag replays bursts (the sync releases the frames it held until its clock lock in one go):
+        # a writer history of 10 would overwrite reliable samples not yet acknowledged. Depth is not
+        # part of QoS matching, so a deeper history changes nothing else.
+        if prof.durability != DurabilityPolicy.TRANSIENT_LOCAL:
+            prof.depth = max(prof.depth, PUBLISHER_DEPTH)
+        return prof
 
     # -- services (executor thread; short) ------------------------------------------------------
     def _srv_pause(self, _req, resp):
@@ -244,6 +261,9 @@ class PlayerNode(Node):
         deadline = time.monotonic() + self.config.wait_for_subscribers_s
         while not self._stop.is_set() and time.monotonic() < deadline:
             if all(p.get_subscription_count() > 0 for p in self._pubs.values()):
+                # matching is seen on the publisher side first; give the readers' side a moment too,
+                # else the first reliable samples go to a reader that is not listening yet
+                self._stop.wait(SUBSCRIBER_SETTLE_S)
                 return
             time.sleep(0.02)
 
@@ -273,6 +293,9 @@ class PlayerNode(Node):
                 self._loops += 1
                 if not self.config.loop:
                     break
+            # reliable delivery: samples still unacknowledged when the process exits would be lost
+            for pub in self._pubs.values():
+                pub.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S))
         except Exception as exc:  # report and end rather than die silently on a thread
             self.status.error(f"playback of {self.config.bag} failed: {type(exc).__name__}: {exc}")
         finally:

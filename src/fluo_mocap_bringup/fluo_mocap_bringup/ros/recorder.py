@@ -181,6 +181,7 @@ class RecorderNode(Node):
         self._queued_bytes = 0
         self._max_queue_bytes = int(self.config.max_queue_mb * 1e6)
         self._received: dict[str, int] = {}
+        self._last_log_ns = 0
         self._written: dict[str, int] = {}
         self._dropped: dict[str, int] = {}
         self._skipped: dict[str, str] = {}
@@ -264,8 +265,11 @@ class RecorderNode(Node):
     def _on_message(self, topic: str, data: bytes, info: dict) -> None:
         if self._closing:
             return
+        # log time on the node's clock only: under use_sim_time a message that arrives before the first
+        # /clock (a latched camera_info) is logged at 0, not at a wall-clock instant decades later
         now_ns = self.get_clock().now().nanoseconds
-        log_ns = now_ns if now_ns > 0 else int(info.get("received_timestamp", 0))
+        log_ns = max(now_ns, self._last_log_ns)
+        self._last_log_ns = log_ns
         pub_ns = int(info.get("source_timestamp", 0)) or log_ns
         seq = int(info.get("publication_sequence_number", 0) or 0)
         self._received[topic] = self._received.get(topic, 0) + 1
