@@ -6,6 +6,7 @@ import shutil
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -149,6 +150,13 @@ def walk(tmp_path_factory):
     return phantom(tmp_path_factory.mktemp("nodes") / "walk", seed=5)
 
 
+def _console_script(name: str, module: str) -> list[str]:
+    """The installed console script (beside this interpreter: the venv need not be on PATH), else
+    ``python -m module``. Both are the entry points the issue asks for."""
+    exe = shutil.which(name, path=str(Path(sys.executable).parent))
+    return [exe] if exe else [sys.executable, "-m", module]
+
+
 @pytest.mark.ros
 def test_each_node_alone_in_its_own_process(walk, tmp_path):
     """Console-script entry points, one process each, meeting over DDS; the test listens."""
@@ -175,10 +183,10 @@ def test_each_node_alone_in_its_own_process(walk, tmp_path):
     ex.add_node(node)
     base = ["--ros-args", "-p", f"session:={walk}", "-p", "use_sim_time:=true"]
     procs = [
-        subprocess.Popen([shutil.which("sync_node") or sys.executable, *base,
+        subprocess.Popen([*_console_script("sync_node", "fluo_mocap_bringup.nodes.sync_node"), *base,
                           "-p", f"summary_json:={tmp_path / 'sync.json'}"], env=env),
         subprocess.Popen([sys.executable, "-m", "fluo_mocap_bringup.nodes.fluoro_replay_node", *base], env=env),
-        subprocess.Popen([shutil.which("mocap_replay_node") or sys.executable, *base,
+        subprocess.Popen([*_console_script("mocap_replay_node", "fluo_mocap_bringup.nodes.mocap_replay_node"), *base,
                           "-p", "wait_for:=fluoro_replay,sync", "-p", "start_delay_s:=1.0"], env=env),
     ]
     truth, _ = truth_pairs(walk)

@@ -6,14 +6,15 @@ Steps (each prints what it does and how long it took; a failed step is reported 
 2. phantom sessions in ``bags/sessions/demo`` (a walk and, beside it, the calibration box and pendulum
    trials with the X-ray tube moved in between), generated once and reused while they exist;
 3. ``fluo calibrate`` on the box session, ``fluo eval sync`` on the pendulum;
-4. ``fluo run`` of the whole graph over the walk, recorded to MCAP, with a summary JSON;
+4. ``fluo run`` of the whole graph over the walk in real time (every node keeps up: nothing is dropped),
+   recorded to MCAP, with a summary JSON;
 5. ``fluo bag info`` of the recording and the stage evaluations that are available;
 6. a report: ``OUT/report.md`` and ``OUT/report.json`` (every step, its exit code, its JSON), plots in
    ``OUT/plots``.
 
 Example::
 
-    fluo demo --out runs/latest            # about 5-10 minutes on 2 cores the first time
+    fluo demo --out runs/latest            # about a minute on 2 cores (sessions are made once)
     fluo demo --out runs/latest --quick    # fixtures only (seconds)
 """
 
@@ -155,7 +156,7 @@ def _pipeline(args, out: Path, log) -> list[Step]:
     if _available("fluo_mocap_bringup.ros.runner"):
         bag = out / "walk.mcap"
         summary = out / "run_summary.json"
-        steps.append(_run(Step("run graph", ["run", str(walk), "--fast", "--record", str(bag),
+        steps.append(_run(Step("run graph", ["run", str(walk), "--record", str(bag),
                                               "--summary-json", str(summary)]), log))
         if summary.is_file():
             steps[-1].json = json.loads(summary.read_text())
