@@ -6,8 +6,10 @@ Steps (each prints what it does and how long it took; a failed step is reported 
 2. phantom sessions in ``bags/sessions/demo`` (a walk and, beside it, the calibration box and pendulum
    trials with the X-ray tube moved in between), generated once and reused while they exist;
 3. ``fluo calibrate`` on the box session, ``fluo eval sync`` on the pendulum;
-4. ``fluo run`` of the whole graph over the walk in real time (every node keeps up: nothing is dropped),
-   recorded to MCAP, with a summary JSON;
+4. ``fluo run`` of the whole graph over the walk, recorded to MCAP, with a summary JSON. It replays at
+   a quarter of real time: on 2 CPU cores the segmentation node (no nnU-Net model here, so the classical
+   baseline) needs ~50-160 ms a frame beside the other nodes, more than the 67 ms between frames, and in
+   real time it would skip frames (counted and listed in the summary). At 0.25x nothing is dropped;
 5. ``fluo bag info`` of the recording and the stage evaluations that are available;
 6. a report: ``OUT/report.md`` and ``OUT/report.json`` (every step, its exit code, its JSON), plots in
    ``OUT/plots``.
@@ -30,6 +32,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 __all__ = ["main"]
+
+#: Replay speed of the demo graph (see step 4).
+DEMO_RATE = 0.25
 
 REPO_HINT = Path(__file__).resolve().parents[3]
 
@@ -156,7 +161,7 @@ def _pipeline(args, out: Path, log) -> list[Step]:
     if _available("fluo_mocap_bringup.ros.runner"):
         bag = out / "walk.mcap"
         summary = out / "run_summary.json"
-        steps.append(_run(Step("run graph", ["run", str(walk), "--record", str(bag),
+        steps.append(_run(Step("run graph", ["run", str(walk), "--rate", str(DEMO_RATE), "--record", str(bag),
                                               "--summary-json", str(summary)]), log))
         if summary.is_file():
             steps[-1].json = json.loads(summary.read_text())

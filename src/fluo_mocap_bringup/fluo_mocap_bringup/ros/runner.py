@@ -136,8 +136,8 @@ def _node_params(role: str, roles: list[str], args, *, processes: bool, tmp: Pat
             # progress they report (every ~0.1 s) returns credit long before the window runs out
             p["window_frames"] = FAST_WINDOW_FRAMES
             p["clock_every"] = FAST_CLOCK_EVERY
-        # subscribers of /mocap/markers we know of: the runner's counter, sync, recorder
-        p["min_subscribers"] = 1 + sum(r in roles for r in ("sync", "recorder"))
+        # subscribers of /mocap/markers we know of: the runner's counter, sync, recorder, calibration
+        p["min_subscribers"] = 1 + sum(r in roles for r in ("sync", "recorder", "calibration"))
         # writers match readers a little after readers match writers: settle before the first frame
         p["start_delay_s"] = 1.0 if processes else 0.3
     if role == "fluoro_replay":
@@ -168,6 +168,18 @@ def _ros_value(v) -> str:
 
 
 # ---------------------------------------------------------------- the runner's own node
+def _await_recorder(recorder, monitor, timeout_s: float = 5.0) -> None:
+    """Before the executors stop: let the recorder take what is still in its readers, until it has
+    received at least what the runner's own counter saw on every recorded topic (or ``timeout_s``)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        received = recorder.summary().get("received", {})
+        behind = [t for t, n in received.items() if monitor.counts.get(t, 0) > n]
+        if not behind:
+            return
+        time.sleep(0.05)
+
+
 def _make_monitor(context, roles: list[str]):
     """A node that counts every contract topic (raw, no deserialisation) and follows /fluo/progress;
     it reports ``ready`` (role ``runner``) once it is matched to the writers of the roles' streams."""
@@ -453,6 +465,8 @@ def _run_in_process(args, roles, skipped, domain_id) -> dict:
     finally:
         wall = time.monotonic() - t0
         cpu = _cpu_s() - cpu0
+        if "recorder" in nodes and "monitor" in locals():
+            _await_recorder(nodes["recorder"], monitor)
         counts = dict(monitor.counts) if "monitor" in locals() else {}
         spinners.stop()
         summaries = {}
@@ -555,6 +569,8 @@ def _run_processes(args, roles, skipped, domain_id) -> dict:
                 p.kill()
                 p.wait()
         if recorder is not None:
+            if "monitor" in locals():
+                _await_recorder(recorder, monitor)
             try:
                 recording = recorder.close()
             except Exception as exc:
