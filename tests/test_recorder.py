@@ -171,7 +171,11 @@ def _publish_frames(ctx, n: int, period_s: float, *, after=None) -> list[int]:
     ex.add_node(node)
     sent = []
     try:
-        pub = node.create_publisher(Image, "/fluoro/image", qos_for("/fluoro/image"))
+        # a writer history deep enough to hold every frame until the recorder acknowledges it: a sample
+        # sent while the reader side is still matching is repaired from the history, never overwritten
+        qos = qos_for("/fluoro/image")
+        qos.depth = max(qos.depth, n) if n < 1000 else 1000
+        pub = node.create_publisher(Image, "/fluoro/image", qos)
         _wait_matched(ex, [pub], 30.0)
         time.sleep(0.3)  # discovery both ways (the subscriber side matches a little later)
         for i in range(n):
