@@ -3,15 +3,11 @@ the nnU-Net method is exercised in test_segment_train.py)."""
 
 from __future__ import annotations
 
-import os
 import threading
 import time
 
 import numpy as np
 import pytest
-
-os.environ.setdefault("ROS_DOMAIN_ID", str(10 + (os.getpid() + 91) % 150))
-os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 import fluo_common.ros  # noqa: F401  (AMENT_PREFIX_PATH)
 
@@ -48,15 +44,6 @@ def _point_at(uv) -> np.ndarray:
     """A 3-D point (cam = mocap frame here) that projects to pixel ``uv`` at depth DEPTH_MM."""
     u, v = uv
     return np.array([(u - INTR.cx_px) / INTR.fx_px * DEPTH_MM, DEPTH_MM, -(v - INTR.cy_px) / INTR.fy_px * DEPTH_MM])
-
-
-@pytest.fixture
-def ctx():
-    context = rclpy.context.Context()
-    rclpy.init(context=context)
-    yield context
-    if context.ok():
-        rclpy.shutdown(context=context)
 
 
 @pytest.fixture(scope="module")
