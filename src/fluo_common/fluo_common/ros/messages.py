@@ -282,11 +282,8 @@ def markers_from_cdr(data) -> tuple[dict[str, np.ndarray], int | None, int | Non
 
 
 # ---------------------------------------------------------------- images
-def image_to_msg(image: np.ndarray, stamp_ns: int, *, frame: str, index: int | None = None) -> Image:
-    """2-D uint8/uint16 array -> ``sensor_msgs/Image`` (mono8/mono16, little endian).
-
-    Built from ``bytes`` (assigning an ndarray to ``data`` is ~60x slower, ENVIRONMENT.md).
-    """
+def _mono_image(image: np.ndarray) -> tuple[np.ndarray, str]:
+    """A 2-D uint8/uint16 array as contiguous little-endian pixels and its encoding."""
     a = np.asarray(image)
     if a.ndim != 2:
         raise ValueError(f"image must be 2-D (rows, columns), got shape {a.shape}")
@@ -296,7 +293,15 @@ def image_to_msg(image: np.ndarray, stamp_ns: int, *, frame: str, index: int | N
         enc = "mono16"
     else:
         raise ValueError(f"image dtype must be uint8 or uint16, got {a.dtype}")
-    a = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<"))
+    return np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<")), enc
+
+
+def image_to_msg(image: np.ndarray, stamp_ns: int, *, frame: str, index: int | None = None) -> Image:
+    """2-D uint8/uint16 array -> ``sensor_msgs/Image`` (mono8/mono16, little endian).
+
+    Built from ``bytes`` (assigning an ndarray to ``data`` is ~60x slower, ENVIRONMENT.md).
+    """
+    a, enc = _mono_image(image)
     msg = Image()
     msg.header.stamp = ns_to_time(stamp_ns)
     msg.header.frame_id = join_frame_id(frame, index)
@@ -312,16 +317,7 @@ def image_to_cdr(image: np.ndarray, stamp_ns: int, *, frame: str, index: int | N
     """The serialised (CDR) ``image_to_msg(image, stamp_ns, frame=, index=)``: one copy of the pixels
     (a 1296x1328 mono16 frame: ~0.5 ms instead of ~5 ms to build the message and let rclpy serialise
     it). Publish the bytes with ``publisher.publish(data)``."""
-    a = np.asarray(image)
-    if a.ndim != 2:
-        raise ValueError(f"image must be 2-D (rows, columns), got shape {a.shape}")
-    if a.dtype == np.uint8:
-        enc = "mono8"
-    elif a.dtype == np.uint16:
-        enc = "mono16"
-    else:
-        raise ValueError(f"image dtype must be uint8 or uint16, got {a.dtype}")
-    a = np.ascontiguousarray(a, dtype=a.dtype.newbyteorder("<"))
+    a, enc = _mono_image(image)
     stamp = ns_to_time(stamp_ns)
     head = _CDR_LE + _STAMP.pack(stamp.sec, stamp.nanosec) + _cdr_string(join_frame_id(frame, index))
     rows, cols = a.shape

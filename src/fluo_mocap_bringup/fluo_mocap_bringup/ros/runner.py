@@ -180,6 +180,14 @@ def _await_recorder(recorder, monitor, timeout_s: float = 5.0) -> None:
         time.sleep(0.05)
 
 
+def _close_recorder(recorder) -> dict:
+    """Close the bag; a failure becomes the recording's ``error`` rather than an exception at exit."""
+    try:
+        return recorder.close()
+    except Exception as exc:
+        return {"error": f"{exc.__class__.__name__}: {exc}"}
+
+
 def _make_monitor(context, roles: list[str]):
     """A node that counts every contract topic (raw, no deserialisation) and follows /fluo/progress;
     it reports ``ready`` (role ``runner``) once it is matched to the writers of the roles' streams."""
@@ -472,10 +480,7 @@ def _run_in_process(args, roles, skipped, domain_id) -> dict:
         summaries = {}
         for role, node in nodes.items():
             if role == "recorder":
-                try:
-                    recording = node.close()
-                except Exception as exc:
-                    recording = {"error": f"{exc.__class__.__name__}: {exc}"}
+                recording = _close_recorder(node)
                 continue
             close = getattr(node, "close", None)
             if callable(close):
@@ -571,10 +576,7 @@ def _run_processes(args, roles, skipped, domain_id) -> dict:
         if recorder is not None:
             if "monitor" in locals():
                 _await_recorder(recorder, monitor)
-            try:
-                recording = recorder.close()
-            except Exception as exc:
-                recording = {"error": f"{exc.__class__.__name__}: {exc}"}
+            recording = _close_recorder(recorder)
         counts = dict(monitor.counts) if "monitor" in locals() else {}
         spinners.stop()
         context.try_shutdown()
