@@ -11,13 +11,14 @@ STAMP := $(VENV)/.fluo-installed
 PYTEST_ARGS ?=
 RUN_DIR ?= runs/latest
 
-.PHONY: help venv run test test-all bench lint lock clean
+.PHONY: help venv run test test-all bench segment-long lint lock clean
 
 help:
 	@echo "make run       set up, generate a phantom session if needed, run the graph, record MCAP, write a report"
 	@echo "make test      set up and run the default test suite (about 10-20 min on 2 cores)"
 	@echo "make test-all  also the slow scenarios (marker: slow)"
 	@echo "make bench     benchmarks, JSON results under runs/bench/"
+	@echo "make segment-long  the longer nnU-Net run of docs/segmentation.md (about 45 min on 2 cores)"
 	@echo "make lint      ruff"
 	@echo "VENV=$(VENV)  PYTHON=$(PYTHON)"
 
@@ -45,6 +46,9 @@ test-all: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m pytest -m bench tests/bench $(PYTEST_ARGS)
+
+segment-long: $(STAMP)
+	PYTHON=$(PY) FLUO=$(VENV)/bin/fluo tests/bench/segment_long_run.sh runs/segment/long
 
 lint: $(STAMP)
 	$(PY) -m ruff check src tests

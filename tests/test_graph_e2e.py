@@ -75,6 +75,10 @@ def test_fast_run_with_drops_and_spurious_pulses(hard, tmp_path):
     assert sorted(paired_pulses | set(out["unpaired_pulses"])) == list(range(n_pulse))
     assert out["topics"]["/mocap/markers"] == n_mocap and out["topics"]["/fluoro/image"] == n_img
     assert out["topics"]["/sync/image"] == len(truth) and out["dropped"] == 0
+    # --fast: the runner leaves the image topics to their publishers' counts, checked by their readers
+    assert out["counted_by_publishers"] == ["/fluoro/image", "/sync/image"]
+    assert out["nodes"]["sync"]["received"]["/fluoro/image"] == n_img
+    assert 0 < out["pipeline_real_time_factor"] <= out["real_time_factor"] * 1.5
     assert out["clock_drift_ppm"] == pytest.approx(-40.0, abs=150.0)
     # exposure stamps are the detected pulse times (sub-ms from the true exposure instants)
     from fluo_mocap_bringup.phantom.truth import load_truth

@@ -142,6 +142,32 @@ def test_runner_fast_settings_and_dds_profile(tmp_path, monkeypatch):
     assert p["use_sim_time"] is False and p["pace_by"] == "fluoro_replay,sync"
     assert runner._node_params("sync", roles, args, processes=False, tmp=None)["use_sim_time"] is True
     assert runner._node_params("segmentation", roles, args, processes=False, tmp=None)["queue_size"] >= 25
+    assert runner._not_monitored(args) == {"/fluoro/image", "/sync/image"}
+    assert runner._not_monitored(runner.build_parser().parse_args(["S"])) == frozenset()  # real time: all
+
+
+def test_executor_choice(monkeypatch):
+    from rclpy.executors import SingleThreadedExecutor
+
+    from fluo_common.ros.executors import EXECUTOR_ENV, executor_kind, make_executor
+
+    monkeypatch.delenv(EXECUTOR_ENV, raising=False)
+    assert executor_kind() == "events"
+    monkeypatch.setenv(EXECUTOR_ENV, "single")
+    assert executor_kind() == "single" and executor_kind("events") == "events"
+    monkeypatch.setenv(EXECUTOR_ENV, "multi")
+    with pytest.raises(ValueError, match="FLUO_EXECUTOR='multi'"):
+        executor_kind()
+    import rclpy
+
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    try:
+        assert isinstance(make_executor(ctx, "single"), SingleThreadedExecutor)
+        ev = make_executor(ctx, "events")
+        assert not isinstance(ev, SingleThreadedExecutor) and hasattr(ev, "spin_once")
+    finally:
+        ctx.try_shutdown()
 
 
 # ---------------------------------------------------------------- ROS

@@ -55,6 +55,25 @@ def test_isolation_keeps_the_component_at_the_knee():
     assert same.ok and np.array_equal(same.mask, both)
 
 
+def test_isolation_ignores_fragments_nearer_the_knee():
+    """Knee just outside the image (condyles out of view): a few edge pixels lie nearer to it than the
+    shaft; the shaft is the femur (phantom frames where this gave Dice 0.01)."""
+    shape = (120, 160)
+    shaft = np.zeros(shape, bool)
+    shaft[10:105, 2:18] = True
+    crumb = np.zeros(shape, bool)
+    crumb[108:111, 0:3] = True
+    knee = np.array([-8.0, 112.0])
+    r = isolate_target(shaft | crumb, knee)
+    assert r.ok and np.array_equal(r.mask, shaft) and r.n_components == 2
+    # fragments are fragments only beside a femur: a small mask alone is still kept
+    assert np.array_equal(isolate_target(crumb, knee).mask, crumb)
+    keep_all = isolate_target(shaft | crumb, knee, config=IsolationConfig(min_fragment_frac=0.0))
+    assert np.array_equal(keep_all.mask, crumb)  # the old choice, for comparison
+    with pytest.raises(ValueError, match="min_fragment_frac"):
+        IsolationConfig(min_fragment_frac=1.0)
+
+
 def test_isolation_corridor_separates_touching_femurs():
     shape = (128, 128)
     target = np.zeros(shape, bool)

@@ -69,7 +69,9 @@ def test_predict_cli_writes_masks_overlays_and_nifti(tiny_model, tmp_path):
     cv2.imwrite(str(png), (np.asarray(synthetic_frames(1, SIZE, seed=3)[0].image) >> 4).astype(np.uint8))
     out = tmp_path / "out"
     assert main(["predict", str(tiny_model["model"]), *map(str, imgs), str(png), "--out", str(out),
-                 "--rotate", "1"]) == 0
+                 "--rotate", "1", "--figure", str(tmp_path / "fig.jpg")]) == 0
+    fig = cv2.imread(str(tmp_path / "fig.jpg"))
+    assert fig is not None and fig.shape[1] > fig.shape[0]  # three panels side by side
     for p in imgs:
         stem = p.name.split(".")[0]
         assert (out / f"{stem}_overlay.png").is_file() and (out / f"{stem}_mask.png").is_file()

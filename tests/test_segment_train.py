@@ -39,7 +39,7 @@ def trained(tmp_path_factory):
     for s in sessions[:-1]:
         cases += cases_from_session(s, max_frames=FRAMES_PER_SUBJECT, skip_empty=True)
     d = export_dataset(cases, root / "nnUNet_raw", dataset_id=503)
-    model = train(TrainConfig(d, fold=0, epochs=EPOCHS, iterations=ITERATIONS))
+    model = train(TrainConfig(d, fold=0, epochs=EPOCHS, iterations=ITERATIONS, batch_size=2))
     return {"model": model, "dataset": d, "test_session": sessions[-1], "train_sessions": sessions[:-1],
             "train_s": time.monotonic() - t0}
 
@@ -52,6 +52,7 @@ def test_model_folder_is_nnunets_standard_one(trained):
         assert (m / rel).is_file(), rel
     debug = json.loads((m / "fold_0" / "debug.json").read_text())
     assert int(debug["num_epochs"]) == EPOCHS and int(debug["num_iterations_per_epoch"]) == ITERATIONS
+    assert int(debug["batch_size"]) == 2
     splits = json.loads((trained["dataset"] / "splits_final.json").read_text())
     assert len(splits) == 5
 

@@ -3,7 +3,8 @@
 The 4 s walk at 1296x1328 is rendered once into ``runs/bench/sessions/`` and reused. Measured, each
 on the same session: the two replays alone; replays + sync in one process (the default); the same
 with ``--processes``. The real-time factor is the MoCap replay's (simulated span / wall time from
-its first to its last frame); ``cpu_s`` is the runner process's CPU over the run (one process:
+its first to its last frame); the pipeline real-time factor runs to the sync's last ``/sync/image``
+(the graph's tail included); ``cpu_s`` is the runner process's CPU over the run (one process:
 every node; ``--processes``: the runner only). Writes ``runs/bench/replay_fast.json``.
 """
 
@@ -26,7 +27,8 @@ REPEATS = 3
 
 def _figures(out: dict) -> dict:
     mocap = out["nodes"]["mocap_replay"]
-    return {"real_time_factor": out["real_time_factor"], "dropped": out["dropped"],
+    return {"real_time_factor": out["real_time_factor"],
+            "pipeline_real_time_factor": out.get("pipeline_real_time_factor"), "dropped": out["dropped"],
             "dropped_detail": out["dropped_detail"], "n_pairs": out["n_pairs"],
             "replay_wall_s": mocap.get("wall_s"), "flow_control_wait_s": mocap.get("flow_control_wait_s"),
             "run_wall_s": out["wall_s"], "cpu_s": out.get("cpu_s"),
@@ -41,7 +43,9 @@ def test_bench_replay_fast_full_resolution(tmp_path):
                                 ("replays_sync_processes", "mocap_replay,fluoro_replay,sync", ("--processes",))):
         runs = [_figures(run(session, tmp_path, "--nodes", nodes, "--fast", *extra)) for _ in range(REPEATS)]
         rtf = [r["real_time_factor"] for r in runs]
+        pipe = [r["pipeline_real_time_factor"] for r in runs if r["pipeline_real_time_factor"]]
         res[label] = {"real_time_factor_median": float(np.median(rtf)), "real_time_factor_runs": rtf,
+                      "pipeline_real_time_factor_median": float(np.median(pipe)) if pipe else None,
                       "dropped_max": max(r["dropped"] for r in runs), "runs": runs}
     BENCH.mkdir(parents=True, exist_ok=True)
     (BENCH / "replay_fast.json").write_text(json.dumps(

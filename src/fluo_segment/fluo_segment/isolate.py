@@ -4,7 +4,7 @@ The thesis saw nnU-Net mark whatever femur was visible once both legs entered th
 markers tell us where the target knee is: the knee marker(s) of the target leg, projected with the
 calibrated camera, land on the target femur's condyles; the thigh markers give the direction of the
 shaft. :func:`isolate_target` keeps the connected component of the mask that holds (or lies nearest
-to) the projected knee; when a thigh point is known it first cuts the mask to a corridor around the
+to) the projected knee, fragments aside; when a thigh point is known it first cuts the mask to a corridor around the
 knee->thigh line, which separates two femurs that touch in the image.
 """
 
@@ -75,16 +75,23 @@ class IsolationConfig:
     corridor_frac : float
         Half-width of the knee->thigh corridor as a fraction of the image diagonal (default 0.12); 0
         disables the corridor.
+    min_fragment_frac : float
+        Components smaller than this fraction of the largest one (in the corridor) are fragments, not
+        a femur, and are never chosen (default 0.05). With the knee just outside the image a few
+        edge pixels lay nearer to it than the shaft and were kept instead (phantom frames, Dice 0.01).
     """
 
     max_distance_frac: float = 0.1
     corridor_frac: float = 0.12
+    min_fragment_frac: float = 0.05
 
     def __post_init__(self) -> None:
         if not self.max_distance_frac > 0:
             raise ValueError(f"max_distance_frac must be positive, got {self.max_distance_frac}")
         if self.corridor_frac < 0:
             raise ValueError(f"corridor_frac must be >= 0, got {self.corridor_frac}")
+        if not 0 <= self.min_fragment_frac < 1:
+            raise ValueError(f"min_fragment_frac must be in [0, 1), got {self.min_fragment_frac}")
 
 
 @dataclass(frozen=True)
@@ -150,14 +157,17 @@ def isolate_target(
         return IsolationResult(False, np.zeros_like(m), 0, float("inf"), "mask is empty near the target leg")
     ku, kv = float(knee_uv[0]), float(knee_uv[1])
     r, c = round(kv), round(ku)
-    if 0 <= r < m.shape[0] and 0 <= c < m.shape[1] and labels[r, c] > 0:
+    sizes = np.bincount(labels.ravel(), minlength=n + 1)[1:]
+    big = sizes >= cfg.min_fragment_frac * sizes.max()  # candidates: not fragments
+    if 0 <= r < m.shape[0] and 0 <= c < m.shape[1] and labels[r, c] > 0 and big[labels[r, c] - 1]:
         best, dist = int(labels[r, c]), 0.0
     else:
-        # distance from the knee point to each component's nearest pixel
+        # distance from the knee point to each candidate component's nearest pixel
         rr, cc = np.nonzero(labels)
         d2 = (rr - kv) ** 2 + (cc - ku) ** 2
         lab = labels[rr, cc]
         mins = ndimage.minimum(d2, labels=lab, index=np.arange(1, n + 1))
+        mins = np.where(big, mins, np.inf)
         best = int(np.argmin(mins)) + 1
         dist = float(np.sqrt(mins[best - 1]))
     if dist > cfg.max_distance_frac * diag:

@@ -275,7 +275,31 @@ def build_parser(prog: str = "fluo segment predict") -> argparse.ArgumentParser:
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     p.add_argument("--threads", type=int, default=DEFAULT_THREADS)
     p.add_argument("--mirroring", action="store_true", help="nnU-Net test-time mirroring (slower)")
+    p.add_argument("--figure", default=None, metavar="FILE",
+                   help="also write every overlay side by side into one figure (PNG or JPEG)")
     return p
+
+
+def write_figure(path: str | Path, panels: list[tuple[str, np.ndarray]], *, title: str = "",
+                 panel_px: int = 600) -> None:
+    """The overlays ``[(name, rgb (H, W, 3) uint8)]`` side by side, each shrunk to ``panel_px``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(panels)
+    fig, axes = plt.subplots(1, n, figsize=(4.0 * n, 4.4), squeeze=False)
+    for ax, (name, rgb) in zip(axes[0], panels, strict=True):
+        step = max(1, int(np.ceil(max(rgb.shape[:2]) / panel_px)))
+        ax.imshow(rgb[::step, ::step], interpolation="antialiased")
+        ax.set_title(name, fontsize=9)
+        ax.set_axis_off()
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(str(path), dpi=110)
+    plt.close(fig)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -290,6 +314,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     times = []
+    panels: list[tuple[str, np.ndarray]] = []
     for f in args.images:
         for name, image, sp in read_image_file(f):
             spacing = tuple(args.spacing_mm) if args.spacing_mm else sp
@@ -300,7 +325,10 @@ def main(argv: list[str] | None = None) -> int:
                 mask = seg.predict(image, spacing_mm=spacing)
             times.append(seg.last_ms)
             write_png(out / f"{name}_mask.png", mask.astype(np.uint8) * 255)
-            write_png(out / f"{name}_overlay.png", overlay(image, mask))
+            ov = overlay(image, mask)
+            write_png(out / f"{name}_overlay.png", ov)
+            if args.figure:
+                panels.append((name, ov))
             if str(f).lower().endswith((".nii", ".nii.gz")):
                 import SimpleITK as sitk  # noqa: N813 (the library's usual alias)
 
@@ -311,6 +339,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{name}: {int(mask.sum())} femur pixels, {seg.last_ms:.0f} ms")
     if times:
         print(f"{len(times)} image(s), {np.mean(times):.0f} ms per image; outputs in {out}")
+    if args.figure and panels:
+        write_figure(args.figure, panels, title=f"femur masks (green) by {Path(args.model_dir).name}")
+        print(f"figure: {args.figure}")
     return 0
 
 

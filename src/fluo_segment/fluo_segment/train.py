@@ -62,6 +62,8 @@ class TrainConfig:
         nnU-Net trainer class name; None = ``nnUNetTrainerFluoCPU`` on CPU, ``nnUNetTrainer`` on CUDA.
     epochs, iterations : int or None
         Schedule of the Fluo trainers (None = the trainer's default).
+    batch_size : int or None
+        Patches per iteration for the Fluo trainers (None = the plan's batch size).
     device : {"cpu", "cuda"}
     plans : str
         Plans identifier (``nnUNetPlans``, or the name written with ``target_spacing_mm``).
@@ -70,6 +72,9 @@ class TrainConfig:
         resamples inputs and outputs (a coarser spacing makes inference faster).
     replan : bool
         Run planning/preprocessing again even when plans exist.
+    resume : bool
+        nnU-Net's ``--c``: go on from the fold's latest checkpoint (an interrupted run, or a finished
+        one given more ``epochs``: the learning-rate schedule is then that of the new length).
     threads : int
     preprocessed, results : Path or None
         Override the nnU-Net folders (default: beside the raw folder, see ``NnunetFolders.beside``).
@@ -80,10 +85,12 @@ class TrainConfig:
     trainer: str | None = None
     epochs: int | None = None
     iterations: int | None = None
+    batch_size: int | None = None
     device: str = "cpu"
     plans: str = "nnUNetPlans"
     target_spacing_mm: tuple[float, float] | None = None
     replan: bool = False
+    resume: bool = False
     threads: int = 2
     preprocessed: Path | None = None
     results: Path | None = None
@@ -98,7 +105,7 @@ class TrainConfig:
             raise ValueError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
         if self.fold != "all" and (not isinstance(self.fold, int) or self.fold < 0):
             raise ValueError(f"fold must be a non-negative integer or 'all', got {self.fold!r}")
-        for name in ("epochs", "iterations"):
+        for name in ("epochs", "iterations", "batch_size"):
             v = getattr(self, name)
             if v is not None and (not isinstance(v, int) or v < 1):
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
@@ -114,7 +121,8 @@ class TrainConfig:
     @property
     def trainer_name(self) -> str:
         t = self.trainer or (CPU_TRAINER if self.device == "cpu" else GPU_TRAINER)
-        if t == GPU_TRAINER and (self.epochs is not None or self.iterations is not None):
+        if t == GPU_TRAINER and (self.epochs is not None or self.iterations is not None
+                                 or self.batch_size is not None):
             return "nnUNetTrainerFluoEpochs"
         return t
 
@@ -200,15 +208,19 @@ def train(cfg: TrainConfig, *, log=None) -> Path:
             raise ValueError(f"{sf} has {len(splits)} folds; fold {cfg.fold} does not exist")
     env = nnunet_env(cfg.folders, device=cfg.device, training=True, threads=cfg.threads)
     if cfg.trainer_name in _FLUO_TRAINERS:
-        for key, v in (("FLUO_NNUNET_EPOCHS", cfg.epochs), ("FLUO_NNUNET_ITERATIONS", cfg.iterations)):
+        for key, v in (("FLUO_NNUNET_EPOCHS", cfg.epochs), ("FLUO_NNUNET_ITERATIONS", cfg.iterations),
+                       ("FLUO_NNUNET_BATCH_SIZE", cfg.batch_size)):
             if v is not None:
                 env[key] = str(v)
             else:
                 env.pop(key, None)
-    elif cfg.epochs is not None or cfg.iterations is not None:
-        raise ValueError(f"--epochs/--iterations apply to {', '.join(_FLUO_TRAINERS)}, not {cfg.trainer_name}")
+    elif cfg.epochs is not None or cfg.iterations is not None or cfg.batch_size is not None:
+        raise ValueError(f"--epochs/--iterations/--batch-size apply to {', '.join(_FLUO_TRAINERS)}, "
+                         f"not {cfg.trainer_name}")
     cmd = [_tool("nnUNetv2_train"), str(cfg.dataset_id), "2d", str(cfg.fold), "-tr", cfg.trainer_name,
            "-p", cfg.plans_name, "-device", cfg.device]
+    if cfg.resume:
+        cmd.append("--c")
     t0 = time.monotonic()
     _run(cmd, env, log=log)
     out = model_folder(cfg)
@@ -239,6 +251,8 @@ def build_parser(prog: str = "fluo segment train") -> argparse.ArgumentParser:
     p.add_argument("--trainer", default=None, help="nnU-Net trainer class name (default: see below)")
     p.add_argument("--epochs", type=int, default=None, help="epochs (Fluo trainers)")
     p.add_argument("--iterations", type=int, default=None, help="training iterations per epoch (Fluo trainers)")
+    p.add_argument("--batch-size", type=int, default=None,
+                   help="patches per iteration instead of the plan's (Fluo trainers; 2 suits CPUs)")
     default_device = "cpu"
     try:
         import torch
@@ -251,6 +265,9 @@ def build_parser(prog: str = "fluo segment train") -> argparse.ArgumentParser:
     p.add_argument("--target-spacing-mm", type=float, nargs=2, metavar=("ROW", "COL"), default=None,
                    help="nnU-Net -overwrite_target_spacing: pixel size (mm) the network works at")
     p.add_argument("--replan", action="store_true", help="plan and preprocess again")
+    p.add_argument("--continue", dest="resume", action="store_true",
+                   help="go on from the latest checkpoint (nnU-Net --c): after an interruption, or with a "
+                        "larger --epochs to train a finished model longer")
     p.add_argument("--threads", type=int, default=2, help="CPU threads (default 2)")
     p.add_argument("--preprocessed", default=None, help="nnUNet_preprocessed folder")
     p.add_argument("--results", default=None, help="nnUNet_results folder")
@@ -266,9 +283,9 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
             raise ValueError(f"--fold must be an integer or 'all', got {args.fold!r}") from None
     return TrainConfig(
         dataset_dir=Path(args.dataset_dir), fold=fold, trainer=args.trainer, epochs=args.epochs,
-        iterations=args.iterations, device=args.device,
+        iterations=args.iterations, batch_size=args.batch_size, device=args.device,
         target_spacing_mm=tuple(args.target_spacing_mm) if args.target_spacing_mm else None,
-        replan=args.replan, threads=args.threads,
+        replan=args.replan, resume=args.resume, threads=args.threads,
         preprocessed=Path(args.preprocessed) if args.preprocessed else None,
         results=Path(args.results) if args.results else None,
     )

@@ -13,10 +13,13 @@ __all__ = ["run_node"]
 def run_node(node_cls, args: list[str] | None = None, *, multithreaded: bool = False) -> int:
     """``rclpy.init``, construct ``node_cls()``, spin until Ctrl-C or the node calls ``rclpy.shutdown``.
 
-    ``--help`` prints the node class docstring (its parameters) without starting ROS.
+    ``--help`` prints the node class docstring (its parameters) without starting ROS. The executor is
+    :func:`fluo_common.ros.executors.make_executor`'s (``FLUO_EXECUTOR``), or a multi-threaded one.
     """
     import rclpy
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
+    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+
+    from fluo_common.ros.executors import make_executor
 
     argv = list(sys.argv if args is None else ["node", *args])
     if any(a in ("-h", "--help") for a in argv[1:] if a != "--ros-args") and "--ros-args" not in argv[:2]:
@@ -26,9 +29,12 @@ def run_node(node_cls, args: list[str] | None = None, *, multithreaded: bool = F
     node = None
     try:
         node = node_cls()
-        executor = MultiThreadedExecutor() if multithreaded else SingleThreadedExecutor()
+        executor = MultiThreadedExecutor() if multithreaded else make_executor()
         executor.add_node(node)
-        executor.spin()
+        # spin_once in a loop, not spin(): under spin() of rclpy's events executor the nodes' own threads
+        # (the replay loops) never ran and each process sat at 60 % CPU; spin_once waits as it should
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:

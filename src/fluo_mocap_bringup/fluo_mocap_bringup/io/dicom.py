@@ -341,13 +341,14 @@ def _decode(info: _FileInfo, j: int) -> np.ndarray:
                              f"{exc.__class__.__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
                              ) from None
         return _finish(info, np.asarray(arr))
-    with info.path.open("rb") as f:
+    # read into a buffer of our own (writable): for native-order data _finish then works in place
+    arr = np.empty((info.rows, info.columns), dtype=info.dtype)
+    with info.path.open("rb", buffering=0) as f:
         f.seek(info.pixel_offset + j * info.frame_bytes)
-        buf = f.read(info.frame_bytes)
-    if len(buf) != info.frame_bytes:
+        got = f.readinto(memoryview(arr).cast("B"))
+    if got != info.frame_bytes:
         raise ValueError(f"{info.path}: truncated pixel data in frame {j}")
-    arr = np.frombuffer(buf, dtype=info.dtype).reshape(info.rows, info.columns)
-    return _finish(info, arr)
+    return _finish(info, arr, owned=True)
 
 
 def _iter_encapsulated(info: _FileInfo) -> Iterator[np.ndarray]:
@@ -361,12 +362,13 @@ def _iter_encapsulated(info: _FileInfo) -> Iterator[np.ndarray]:
                          f"{exc.__class__.__name__}: {exc})") from None
 
 
-def _finish(info: _FileInfo, arr: np.ndarray) -> np.ndarray:
+def _finish(info: _FileInfo, arr: np.ndarray, *, owned: bool = False) -> np.ndarray:
     if arr.shape != (info.rows, info.columns):
         raise ValueError(f"{info.path}: decoded frame has shape {arr.shape}, expected "
                          f"({info.rows}, {info.columns})")
     out_dtype = np.dtype(f"{'i' if info.signed else 'u'}{info.bits_allocated // 8}")
-    arr = arr.astype(out_dtype, copy=True)
+    if not (owned and arr.dtype == out_dtype):  # a buffer of our own is used as it is
+        arr = arr.astype(out_dtype, copy=True)
     if not info.signed and info.bits_stored < info.bits_allocated:
         arr &= out_dtype.type((1 << info.bits_stored) - 1)
     return arr

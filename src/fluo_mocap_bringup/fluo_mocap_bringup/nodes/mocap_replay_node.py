@@ -111,6 +111,7 @@ class MocapReplayNode(Node):
         self.published = {"/mocap/markers": 0, "/clock": 0}
         self.done = False
         self.started_wall: float | None = None
+        self.started_epoch_ns: int | None = None
         self.finished_wall: float | None = None
         self.waited_s = 0.0
         self._stop = threading.Event()
@@ -153,6 +154,7 @@ class MocapReplayNode(Node):
         pacer = Pacer(int(times[0]) if times.size else 0, self.rate)
         pacer.start()
         self.started_wall = time.monotonic()
+        self.started_epoch_ns = time.time_ns()  # comparable with other nodes' (processes') wall stamps
         for k in range(times.size):
             if self._stop.is_set():
                 return
@@ -194,6 +196,7 @@ class MocapReplayNode(Node):
             "real_time_factor": (sim / wall) if wall else None,
             "fast": self.fast,
             "flow_control_wait_s": self.waited_s,
+            "started_epoch_ns": self.started_epoch_ns,
         }
 
     def close(self) -> None:

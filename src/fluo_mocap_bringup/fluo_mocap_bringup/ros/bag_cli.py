@@ -86,9 +86,11 @@ def _sigterm(signum, frame):
 
 def _spin(node, until) -> None:
     """Spin ``node`` until ``until()`` is true or Ctrl-C / SIGTERM."""
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import ExternalShutdownException
 
-    executor = SingleThreadedExecutor(context=node.context)
+    from fluo_common.ros.executors import make_executor
+
+    executor = make_executor(node.context)
     executor.add_node(node)
     try:
         while node.context.ok() and not until():

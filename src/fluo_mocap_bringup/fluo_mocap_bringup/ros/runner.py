@@ -49,6 +49,8 @@ DEFAULT_DRAIN_S = 0.5
 SEGMENT_QUEUE = 32
 #: ``--fast``: frames the MoCap replay may run ahead of the slowest paced consumer (1.5 s of 100 Hz).
 FAST_WINDOW_FRAMES = 150
+#: ``--fast``: topics the runner does not subscribe to (full-resolution images); counted by their publishers.
+FAST_NOT_MONITORED = frozenset({"/fluoro/image", "/sync/image"})
 #: ``--fast``: /clock with every n-th MoCap frame (20 Hz of simulated time); real time ticks at 100 Hz.
 FAST_CLOCK_EVERY = 5
 
@@ -80,6 +82,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help=f"quiet time that ends the run once the replay is done (default {DEFAULT_DRAIN_S})")
     ap.add_argument("--image-latency-ms", type=float, default=0.0,
                     help="fluoroscopy read-out delay: images are sent this long after their exposure")
+    ap.add_argument("--executor", choices=("events", "single"), default=None,
+                    help="rclpy executor of every node: events (rclpy's events executor, the default) or "
+                         "single (SingleThreadedExecutor); also FLUO_EXECUTOR")
     ap.add_argument("--quiet", action="store_true", help="do not print the summary")
     return ap
 
@@ -168,13 +173,15 @@ def _ros_value(v) -> str:
 
 
 # ---------------------------------------------------------------- the runner's own node
-def _await_recorder(recorder, monitor, timeout_s: float = 5.0) -> None:
+def _await_recorder(recorder, expected, timeout_s: float = 5.0) -> None:
     """Before the executors stop: let the recorder take what is still in its readers, until it has
-    received at least what the runner's own counter saw on every recorded topic (or ``timeout_s``)."""
+    received at least ``expected()`` (topic -> count: what the runner's own counter saw, and the
+    publishers' counts of topics it does not follow) on every recorded topic (or ``timeout_s``)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         received = recorder.summary().get("received", {})
-        behind = [t for t, n in received.items() if monitor.counts.get(t, 0) > n]
+        want = expected()
+        behind = [t for t, n in received.items() if want.get(t, 0) > n]
         if not behind:
             return
         time.sleep(0.05)
@@ -188,9 +195,20 @@ def _close_recorder(recorder) -> dict:
         return {"error": f"{exc.__class__.__name__}: {exc}"}
 
 
-def _make_monitor(context, roles: list[str]):
-    """A node that counts every contract topic (raw, no deserialisation) and follows /fluo/progress;
-    it reports ``ready`` (role ``runner``) once it is matched to the writers of the roles' streams."""
+def _publisher_counts(published: list, topics) -> dict[str, int]:
+    """topic -> messages the nodes say they published (``published`` dicts of their summaries)."""
+    return {t: sum(int(p.get(t, 0)) for p in published if isinstance(p, dict)) for t in topics}
+
+
+def _expected_counts(monitor, published: list, not_monitored: frozenset[str]) -> dict[str, int]:
+    """Messages a complete recording holds: the runner's counts, the publishers' for ``not_monitored``."""
+    return {**monitor.counts, **_publisher_counts(published, not_monitored)}
+
+
+def _make_monitor(context, roles: list[str], *, skip: frozenset[str] = frozenset()):
+    """A node that counts every contract topic but ``skip`` (raw, no deserialisation) and follows
+    /fluo/progress; it reports ``ready`` (role ``runner``) once it is matched to the writers of the
+    roles' streams."""
     from rclpy.node import Node
 
     from fluo_common.topics import TOPICS
@@ -204,6 +222,8 @@ def _make_monitor(context, roles: list[str]):
             self.last_change = time.monotonic()
             self._by_topic: dict = {}
             for name, spec in TOPICS.items():
+                if name in skip:
+                    continue
                 try:
                     cls = import_message_type(spec.type_name)
                 except ImportError:
@@ -214,7 +234,7 @@ def _make_monitor(context, roles: list[str]):
             streams = {"mocap_replay": ["/mocap/markers", "/clock"],
                        "fluoro_replay": ["/fluoro/image", "/fluoro/exposure"],
                        "sync": ["/sync/image", "/sync/markers"]}
-            self._need = [t for r in roles for t in streams.get(r, [])]
+            self._need = [t for r in roles for t in streams.get(r, []) if t not in skip]
             self._subs = {s.topic_name: s for s in self.subscriptions}
             self._ready = False
             self._timer = self.create_timer(0.05, self._check_ready)
@@ -247,9 +267,13 @@ def _finished(monitor, roles: list[str], drain_s: float) -> bool:
 
 
 # ---------------------------------------------------------------- summary
-def _summarize(monitor_counts: dict, node_summaries: dict, roles, skipped, recording, wall_s) -> dict:
+def _summarize(monitor_counts: dict, node_summaries: dict, roles, skipped, recording, wall_s,
+               *, not_monitored: frozenset[str] = frozenset()) -> dict:
     sync = node_summaries.get("sync") or {}
     mocap = node_summaries.get("mocap_replay") or {}
+    # --fast: images counted by their publishers (their readers check what they miss)
+    monitor_counts = {**monitor_counts, **_publisher_counts(
+        [v.get("published") for v in node_summaries.values() if isinstance(v, dict)], not_monitored)}
     topics = {k: v for k, v in monitor_counts.items() if v or k != "/fluo/status"}
     dropped = 0
     lost: dict[str, int] = {}
@@ -257,6 +281,8 @@ def _summarize(monitor_counts: dict, node_summaries: dict, roles, skipped, recor
     for role in ("mocap_replay", "fluoro_replay", "sync"):
         for topic, n in ((node_summaries.get(role) or {}).get("published") or {}).items():
             if topic == "/fluoro/camera_info":
+                continue
+            if topic in not_monitored:
                 continue
             miss = max(0, int(n) - int(monitor_counts.get(topic, 0)))
             if miss:
@@ -291,6 +317,7 @@ def _summarize(monitor_counts: dict, node_summaries: dict, roles, skipped, recor
         "clock_offset_ms": sync.get("clock_offset_ms"),
         "clock_drift_ppm": sync.get("clock_drift_ppm"),
         "real_time_factor": mocap.get("real_time_factor"),
+        "pipeline_real_time_factor": _pipeline_rtf(mocap, sync),
         "dropped": dropped,
         "dropped_detail": lost,
         "wall_s": wall_s,
@@ -298,12 +325,24 @@ def _summarize(monitor_counts: dict, node_summaries: dict, roles, skipped, recor
         "skipped": list(skipped),
         "recording": recording,
         "nodes": node_summaries,
+        "counted_by_publishers": sorted(not_monitored),
     }
+
+
+def _pipeline_rtf(mocap: dict, sync: dict) -> float | None:
+    """MoCap span / wall time from the first MoCap frame to the sync's last ``/sync/image``: the whole
+    graph's pace, tail included (``real_time_factor`` is the MoCap replay's own)."""
+    start = mocap.get("started_epoch_ns")
+    out = [int(v) for v in (sync.get("sync_publish_wall_ns") or {}).values()]
+    sim = mocap.get("sim_duration_s")
+    if not (start and out and sim) or max(out) <= start:
+        return None
+    return float(sim) / ((max(out) - int(start)) / 1e9)
 
 
 # ---------------------------------------------------------------- executors
 class _Spinners:
-    """One SingleThreadedExecutor per node, each spun on its own thread.
+    """One executor per node (:func:`fluo_common.ros.executors.make_executor`), each on its own thread.
 
     One executor for the whole graph rebuilds a wait set of every node's entities for each callback
     and lets one slow callback (a 3 MB image, a marker decode) hold up everyone's queue; separate
@@ -322,9 +361,9 @@ class _Spinners:
     def add(self, node) -> None:
         import threading
 
-        from rclpy.executors import SingleThreadedExecutor
+        from fluo_common.ros.executors import make_executor
 
-        ex = SingleThreadedExecutor(context=self._context)
+        ex = make_executor(self._context)
         ex.add_node(node)
         th = threading.Thread(target=self._spin, args=(ex, node.get_name()), name=f"spin-{node.get_name()}",
                               daemon=True)
@@ -453,7 +492,7 @@ def _run_in_process(args, roles, skipped, domain_id) -> dict:
     t0 = time.monotonic()
     cpu0 = _cpu_s()
     try:
-        monitor = _make_monitor(context, roles)
+        monitor = _make_monitor(context, roles, skip=_not_monitored(args))
         spinners.add(monitor)
         for role in roles:
             params = _node_params(role, roles, args, processes=False, tmp=None)
@@ -474,7 +513,8 @@ def _run_in_process(args, roles, skipped, domain_id) -> dict:
         wall = time.monotonic() - t0
         cpu = _cpu_s() - cpu0
         if "recorder" in nodes and "monitor" in locals():
-            _await_recorder(nodes["recorder"], monitor)
+            _await_recorder(nodes["recorder"], partial(_expected_counts, monitor, [
+                getattr(n, "published", None) for n in nodes.values()], _not_monitored(args)))
         counts = dict(monitor.counts) if "monitor" in locals() else {}
         spinners.stop()
         summaries = {}
@@ -497,7 +537,7 @@ def _run_in_process(args, roles, skipped, domain_id) -> dict:
         if "monitor" in locals():
             monitor.destroy_node()
         context.try_shutdown()
-    out = _summarize(counts, summaries, roles, skipped, recording, wall)
+    out = _summarize(counts, summaries, roles, skipped, recording, wall, not_monitored=_not_monitored(args))
     out["cpu_s"] = cpu
     out["executor_errors"] = list(spinners.errors)
     if spinners.errors:  # a message whose callback failed was not processed: lost, and said so
@@ -529,7 +569,7 @@ def _run_processes(args, roles, skipped, domain_id) -> dict:
     t0 = time.monotonic()
     cpu0 = _cpu_s()
     try:
-        monitor = _make_monitor(context, roles)
+        monitor = _make_monitor(context, roles, skip=_not_monitored(args))
         spinners.add(monitor)
         if "recorder" in roles:  # the recorder lives in the runner, so its close() result is at hand
             params = _node_params("recorder", roles, args, processes=True, tmp=tmp)
@@ -573,23 +613,24 @@ def _run_processes(args, roles, skipped, domain_id) -> dict:
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
+        summaries = {}
+        for role in procs:  # written by each child at exit
+            f = tmp / f"{role}.json"
+            try:
+                summaries[role] = json.loads(f.read_text())
+            except (OSError, ValueError):
+                summaries[role] = {"error": "no summary written", "log": str(tmp / f"{role}.log")}
         if recorder is not None:
             if "monitor" in locals():
-                _await_recorder(recorder, monitor)
+                _await_recorder(recorder, partial(_expected_counts, monitor, [
+                    v.get("published") for v in summaries.values()], _not_monitored(args)))
             recording = _close_recorder(recorder)
         counts = dict(monitor.counts) if "monitor" in locals() else {}
         spinners.stop()
         context.try_shutdown()
-    summaries = {}
-    for role in procs:
-        f = tmp / f"{role}.json"
-        try:
-            summaries[role] = json.loads(f.read_text())
-        except (OSError, ValueError):
-            summaries[role] = {"error": "no summary written", "log": str(tmp / f"{role}.log")}
     for k in dds:
         os.environ.pop(k, None)
-    out = _summarize(counts, summaries, roles, skipped, recording, wall)
+    out = _summarize(counts, summaries, roles, skipped, recording, wall, not_monitored=_not_monitored(args))
     out["cpu_s"] = _cpu_s() - cpu0
     out["executor_errors"] = list(spinners.errors)
     if spinners.errors:  # a message whose callback failed was not processed: lost, and said so
@@ -602,8 +643,16 @@ def _run_processes(args, roles, skipped, domain_id) -> dict:
     return out
 
 
+def _not_monitored(args) -> frozenset[str]:
+    """Topics the runner's own counter leaves alone: with ``--fast`` the image topics (a third 3.4 MB
+    copy of every frame in the runner would cost ~10 % of the pace); their publishers' counts stand in
+    and their readers (sync, recorder, segmentation) count what they miss."""
+    return FAST_NOT_MONITORED if args.fast else frozenset()
+
+
 def run_graph(args) -> dict:
     """Run the graph for parsed ``args`` (see :func:`build_parser`); returns the summary."""
+    from fluo_common.ros.executors import EXECUTOR_ENV, executor_kind
     from fluo_common.session import load_session
 
     load_session(args.session)  # fail early, naming the file and the field
@@ -619,6 +668,9 @@ def run_graph(args) -> dict:
     import fluo_common.ros  # noqa: F401 - sets AMENT_PREFIX_PATH and friends
 
     tune_malloc()
+    if args.executor:  # for the nodes of this process and the children of --processes
+        os.environ[EXECUTOR_ENV] = args.executor
+    executor_kind()  # a bad FLUO_EXECUTOR fails here, naming the variable
 
     if args.processes:
         return _run_processes(args, roles, skipped, domain_id)

@@ -11,7 +11,9 @@ model folder layout are nnU-Net's own.
 
 Schedule overrides (environment, read when the trainer is built; the values are written to the
 trainer's ``debug.json`` and log): ``FLUO_NNUNET_EPOCHS``, ``FLUO_NNUNET_ITERATIONS`` (training
-iterations per epoch), ``FLUO_NNUNET_VAL_ITERATIONS``.
+iterations per epoch), ``FLUO_NNUNET_VAL_ITERATIONS`` and ``FLUO_NNUNET_BATCH_SIZE`` (patches per
+iteration instead of the plan's batch size: nnU-Net sizes it for a GPU's memory, up to 5 % of the
+dataset, which makes a CPU iteration several times slower).
 
 This module is imported by nnU-Net as a top-level module: keep it free of ``fluo_segment`` imports.
 """
@@ -39,6 +41,14 @@ def _env_int(name: str, default: int) -> int:
     if value < 1:
         raise ValueError(f"environment variable {name} must be a positive integer, got {raw!r}")
     return value
+
+
+def _override_batch_size(trainer: nnUNetTrainer) -> None:
+    """Apply ``FLUO_NNUNET_BATCH_SIZE`` (single-device training only) and log it."""
+    if os.environ.get("FLUO_NNUNET_BATCH_SIZE") and not trainer.is_ddp:
+        planned = trainer.batch_size
+        trainer.batch_size = _env_int("FLUO_NNUNET_BATCH_SIZE", planned)
+        trainer.print_to_log_file(f"Fluo trainer: batch size {trainer.batch_size} (plan: {planned})")
 
 
 class nnUNetTrainerFluoCPU(nnUNetTrainer):  # noqa: N801 (nnU-Net's naming)
@@ -79,6 +89,10 @@ class nnUNetTrainerFluoCPU(nnUNetTrainer):  # noqa: N801 (nnU-Net's naming)
         # keep a checkpoint_latest.pth every few epochs so that an interrupted run can continue (--c)
         self.save_every = max(1, min(50, self.num_epochs // 4 or 1))
 
+    def _set_batch_size_and_oversample(self):
+        super()._set_batch_size_and_oversample()
+        _override_batch_size(self)
+
 
 class nnUNetTrainerFluoEpochs(nnUNetTrainer):  # noqa: N801
     """nnUNetTrainer (250 iterations per epoch) with ``FLUO_NNUNET_EPOCHS`` epochs (default 1000, nnU-Net's).
@@ -92,3 +106,7 @@ class nnUNetTrainerFluoEpochs(nnUNetTrainer):  # noqa: N801
         self.num_epochs = _env_int("FLUO_NNUNET_EPOCHS", 1000)
         self.num_iterations_per_epoch = _env_int("FLUO_NNUNET_ITERATIONS", 250)
         self.num_val_iterations_per_epoch = _env_int("FLUO_NNUNET_VAL_ITERATIONS", 50)
+
+    def _set_batch_size_and_oversample(self):
+        super()._set_batch_size_and_oversample()
+        _override_batch_size(self)
