@@ -166,6 +166,10 @@ def test_executor_choice(monkeypatch):
         assert isinstance(make_executor(ctx, "single"), SingleThreadedExecutor)
         ev = make_executor(ctx, "events")
         assert not isinstance(ev, SingleThreadedExecutor) and hasattr(ev, "spin_once")
+        from fluo_mocap_bringup.ros.recorder import RecorderNode
+
+        assert RecorderNode.EXECUTOR == "single"  # raw callbacks with message info: not on events
+        assert isinstance(make_executor(ctx, "events", node=RecorderNode), SingleThreadedExecutor)
     finally:
         ctx.try_shutdown()
 

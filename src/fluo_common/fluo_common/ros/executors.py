@@ -30,10 +30,18 @@ def executor_kind(kind: str | None = None) -> str:
     return k
 
 
-def make_executor(context=None, kind: str | None = None):
-    """A new single-threaded executor of ``kind`` (see :func:`executor_kind`) on ``context``."""
+def make_executor(context=None, kind: str | None = None, *, node=None):
+    """A new single-threaded executor of ``kind`` (see :func:`executor_kind`) on ``context``.
+
+    A ``node`` whose class sets ``EXECUTOR = "single"`` always gets the ``SingleThreadedExecutor``:
+    the events executor of rclpy 7.1.6 fails on raw subscriptions whose callback also takes the
+    message info (``SystemError: null argument to internal routine``), which the MCAP recorder needs
+    for the publication times.
+    """
     from rclpy.executors import SingleThreadedExecutor
 
+    if getattr(node, "EXECUTOR", None) == "single":
+        return SingleThreadedExecutor(context=context)
     if executor_kind(kind) == "events":
         try:
             from rclpy.experimental import EventsExecutor

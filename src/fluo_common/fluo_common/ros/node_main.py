@@ -29,7 +29,7 @@ def run_node(node_cls, args: list[str] | None = None, *, multithreaded: bool = F
     node = None
     try:
         node = node_cls()
-        executor = MultiThreadedExecutor() if multithreaded else make_executor()
+        executor = MultiThreadedExecutor() if multithreaded else make_executor(node=node)
         executor.add_node(node)
         # spin_once in a loop, not spin(): under spin() of rclpy's events executor the nodes' own threads
         # (the replay loops) never ran and each process sat at 60 % CPU; spin_once waits as it should

@@ -90,7 +90,7 @@ def _spin(node, until) -> None:
 
     from fluo_common.ros.executors import make_executor
 
-    executor = make_executor(node.context)
+    executor = make_executor(node.context, node=node)
     executor.add_node(node)
     try:
         while node.context.ok() and not until():

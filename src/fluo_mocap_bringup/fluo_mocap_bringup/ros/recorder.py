@@ -139,6 +139,9 @@ class RecorderNode(Node):
     summary: ``files``, ``topics`` (topic -> messages written), ``bytes``, ``dropped`` ...
     """
 
+    #: rclpy's events executor fails on raw callbacks that take the message info (fluo_common.ros.executors)
+    EXECUTOR = "single"
+
     def __init__(self, **kwargs):
         super().__init__(kwargs.pop("node_name", "recorder"), **kwargs)
         ensure_ros_environment()

@@ -363,7 +363,7 @@ class _Spinners:
 
         from fluo_common.ros.executors import make_executor
 
-        ex = make_executor(self._context)
+        ex = make_executor(self._context, node=node)
         ex.add_node(node)
         th = threading.Thread(target=self._spin, args=(ex, node.get_name()), name=f"spin-{node.get_name()}",
                               daemon=True)
