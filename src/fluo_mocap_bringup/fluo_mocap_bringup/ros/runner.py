@@ -476,6 +476,37 @@ def _cpu_s() -> float:
     return ru.ru_utime + ru.ru_stime
 
 
+def _wait_for_end(monitor, roles: list[str], args, t0: float, check=None) -> None:
+    """Poll until the run is over (:func:`_finished`) or ``--timeout``; ``check()`` may raise."""
+    while True:
+        time.sleep(0.05)
+        if _finished(monitor, roles, args.drain_s):
+            return
+        if check is not None:
+            check()
+        if args.timeout and time.monotonic() - t0 > args.timeout:
+            print(f"fluo run: --timeout {args.timeout:g} s reached, stopping", file=sys.stderr)
+            return
+
+
+def _check_children(procs: dict, tmp: Path) -> None:
+    """Raise, with the last line of each log, if a node process has exited before the end."""
+    dead = [r for r, p in procs.items() if p.poll() is not None]
+    if dead:
+        logs = {r: (tmp / f"{r}.log").read_text(errors="replace")[-2000:] for r in dead}
+        raise RuntimeError(f"node process(es) {', '.join(dead)} exited early: "
+                           + " | ".join(f"{r}: {t.strip().splitlines()[-1] if t.strip() else '?'}"
+                                        for r, t in logs.items()))
+
+
+def _add_callback_errors(out: dict, spinners) -> None:
+    """A message whose callback failed was not processed: lost, and said so in the summary."""
+    out["executor_errors"] = list(spinners.errors)
+    if spinners.errors:
+        out["dropped_detail"]["callback errors"] = len(spinners.errors)
+        out["dropped"] += len(spinners.errors)
+
+
 # ---------------------------------------------------------------- one process
 def _run_in_process(args, roles, skipped, domain_id) -> dict:
     import rclpy
@@ -500,13 +531,7 @@ def _run_in_process(args, roles, skipped, domain_id) -> dict:
             node = load_node_class(role)(context=context, parameter_overrides=overrides)
             nodes[role] = node
             spinners.add(node)
-        while True:
-            time.sleep(0.05)
-            if _finished(monitor, roles, args.drain_s):
-                break
-            if args.timeout and time.monotonic() - t0 > args.timeout:
-                print(f"fluo run: --timeout {args.timeout:g} s reached, stopping", file=sys.stderr)
-                break
+        _wait_for_end(monitor, roles, args, t0)
     except KeyboardInterrupt:
         print("fluo run: interrupted, stopping", file=sys.stderr)
     finally:
@@ -539,10 +564,7 @@ def _run_in_process(args, roles, skipped, domain_id) -> dict:
         context.try_shutdown()
     out = _summarize(counts, summaries, roles, skipped, recording, wall, not_monitored=_not_monitored(args))
     out["cpu_s"] = cpu
-    out["executor_errors"] = list(spinners.errors)
-    if spinners.errors:  # a message whose callback failed was not processed: lost, and said so
-        out["dropped_detail"]["callback errors"] = len(spinners.errors)
-        out["dropped"] += len(spinners.errors)
+    _add_callback_errors(out, spinners)
     return out
 
 
@@ -586,19 +608,7 @@ def _run_processes(args, roles, skipped, domain_id) -> dict:
             log = open(tmp / f"{role}.log", "wb")  # the child keeps its own descriptor
             procs[role] = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
             log.close()
-        while True:
-            time.sleep(0.05)
-            if _finished(monitor, roles, args.drain_s):
-                break
-            dead = [r for r, p in procs.items() if p.poll() is not None]
-            if dead:
-                logs = {r: (tmp / f"{r}.log").read_text(errors="replace")[-2000:] for r in dead}
-                raise RuntimeError(f"node process(es) {', '.join(dead)} exited early: "
-                                   + " | ".join(f"{r}: {t.strip().splitlines()[-1] if t.strip() else '?'}"
-                                                for r, t in logs.items()))
-            if args.timeout and time.monotonic() - t0 > args.timeout:
-                print(f"fluo run: --timeout {args.timeout:g} s reached, stopping", file=sys.stderr)
-                break
+        _wait_for_end(monitor, roles, args, t0, check=partial(_check_children, procs, tmp))
     except KeyboardInterrupt:
         print("fluo run: interrupted, stopping", file=sys.stderr)
     finally:
@@ -632,10 +642,7 @@ def _run_processes(args, roles, skipped, domain_id) -> dict:
         os.environ.pop(k, None)
     out = _summarize(counts, summaries, roles, skipped, recording, wall, not_monitored=_not_monitored(args))
     out["cpu_s"] = _cpu_s() - cpu0
-    out["executor_errors"] = list(spinners.errors)
-    if spinners.errors:  # a message whose callback failed was not processed: lost, and said so
-        out["dropped_detail"]["callback errors"] = len(spinners.errors)
-        out["dropped"] += len(spinners.errors)
+    _add_callback_errors(out, spinners)
     if all("error" not in v for v in summaries.values()):
         shutil.rmtree(tmp, ignore_errors=True)
     else:
