@@ -206,9 +206,14 @@ def test_each_node_alone_in_its_own_process(walk, tmp_path):
     rclpy.init(context=ctx, domain_id=dom)
     node = rclpy.create_node("listener", context=ctx)
     got = []
+    matched = []
+    from rclpy.event_handler import SubscriptionEventCallbacks
+
     # deep: the sync releases the images held for its clock lock at once
     node.create_subscription(Image, "/sync/image", lambda m: got.append(m.header.frame_id),
-                             deep_qos("/sync/image", 100))
+                             deep_qos("/sync/image", 100),
+                             event_callbacks=SubscriptionEventCallbacks(
+                                 matched=lambda st: matched.append(st.current_count)))
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     base = ["--ros-args", "-p", f"session:={walk}", "-p", "use_sim_time:=true"]
@@ -216,11 +221,17 @@ def test_each_node_alone_in_its_own_process(walk, tmp_path):
         subprocess.Popen([*_console_script("sync_node", "fluo_mocap_bringup.nodes.sync_node"), *base,
                           "-p", f"summary_json:={tmp_path / 'sync.json'}"], env=env),
         subprocess.Popen([sys.executable, "-m", "fluo_mocap_bringup.nodes.fluoro_replay_node", *base], env=env),
-        subprocess.Popen([*_console_script("mocap_replay_node", "fluo_mocap_bringup.nodes.mocap_replay_node"), *base,
-                          "-p", "wait_for:=fluoro_replay,sync", "-p", "start_delay_s:=1.0"], env=env),
     ]
     truth, _ = truth_pairs(walk)
     try:
+        # the listener is no role the MoCap replay waits for: the clock starts only once it hears the sync
+        deadline = time.monotonic() + 60
+        while not (matched and matched[-1] > 0) and time.monotonic() < deadline:
+            ex.spin_once(timeout_sec=0.1)
+        assert matched and matched[-1] > 0, "the listener never matched the sync node's /sync/image"
+        procs.append(subprocess.Popen(
+            [*_console_script("mocap_replay_node", "fluo_mocap_bringup.nodes.mocap_replay_node"), *base,
+             "-p", "wait_for:=fluoro_replay,sync", "-p", "start_delay_s:=1.0"], env=env))
         deadline = time.monotonic() + 60
         while len(got) < len(truth) and time.monotonic() < deadline:
             ex.spin_once(timeout_sec=0.1)
