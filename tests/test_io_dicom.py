@@ -293,3 +293,32 @@ def test_empty_folder_and_missing_path(tmp_path):
         read_fluoro(tmp_path)
     with pytest.raises(OSError, match="nothere"):
         read_fluoro(tmp_path / "nothere")
+
+
+def test_iter_frames_into_given_arrays_masks_in_place():
+    """``out=``: native frames are read straight into the caller's arrays (the replay's message
+    buffers); the bits above BitsStored are cleared there too; a wrong shape is refused."""
+    s = read_fluoro(MULTI)
+    given = []
+
+    def out(i):
+        given.append(np.full((s.rows, s.columns), 0xFFFF, dtype=s.dtype))
+        return given[-1]
+
+    frames = list(s.iter_frames(out=out))
+    assert len(frames) == s.n_frames == len(given)
+    assert all(f is g for f, g in zip(frames, given, strict=True))
+    assert all(np.array_equal(f, s.frame(i)) for i, f in enumerate(frames))
+    assert max(int(f.max()) for f in frames) <= 4095
+    with pytest.raises(ValueError, match="shape"):
+        next(s.iter_frames(out=lambda i: np.zeros((s.rows, s.columns + 1), dtype=s.dtype)))
+
+
+def test_real_xa_iter_frames_into_given_arrays(shared_data):
+    """Compressed frames are decoded, then copied into the given array."""
+    s = read_fluoro(shared_file(shared_data, XA))
+    for i, f in enumerate(s.iter_frames(out=lambda i: np.empty((s.rows, s.columns), dtype=s.dtype))):
+        if i in (0, 50):
+            assert np.array_equal(f, s.frame(i))
+        if i == 50:
+            break

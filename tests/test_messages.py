@@ -113,3 +113,35 @@ def test_contract_types_exist_and_lookup_errors_list_topics():
     assert topic("/calib/camera").qos.durability == "transient_local"
     with pytest.raises(KeyError, match="/mocap/markers"):
         topic("/nope")
+
+
+# ---------------------------------------------------------------- serialised images made before their pixels
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+@pytest.mark.parametrize("index", [None, 7, 123456])
+def test_image_cdr_is_image_to_cdr_once_filled(dtype, index):
+    from fluo_common.ros.messages import ImageCdr, image_to_cdr
+
+    rng = np.random.default_rng(3)
+    img = rng.integers(0, np.iinfo(dtype).max, size=(13, 11), dtype=dtype)
+    m = ImageCdr(img.shape, dtype, 5_000_000_123, frame="xray_detector", index=index)
+    assert m.pixels.shape == img.shape and m.pixels.dtype == img.dtype and m.pixels.flags.writeable
+    m.pixels[:] = img
+    data = m.data()
+    assert type(data) is bytes and data == image_to_cdr(img, 5_000_000_123, frame="xray_detector", index=index)
+    from rclpy.serialization import deserialize_message
+    from sensor_msgs.msg import Image
+
+    back, stamp, idx = msg_to_image(deserialize_message(data, Image))
+    assert np.array_equal(back, img) and stamp == 5_000_000_123 and idx == index
+
+
+def test_image_cdr_without_the_c_api_builds_the_bytes_from_an_array(monkeypatch):
+    import fluo_common.ros.messages as messages
+
+    monkeypatch.setattr(messages, "_NEW_BYTES", None)
+    img = np.arange(12, dtype=np.uint16).reshape(3, 4)
+    m = messages.ImageCdr(img.shape, np.uint16, 9, frame="a", index=2)
+    m.pixels[:] = img
+    assert m.data() == messages.image_to_cdr(img, 9, frame="a", index=2)
+    with pytest.raises(ValueError, match="uint8 or uint16"):
+        messages.ImageCdr((2, 2), np.int16, 0, frame="a")

@@ -61,6 +61,45 @@ def test_markers_to_cdr_is_the_message_rclpy_would_send():
         assert ours == ref, k
 
 
+def test_marker_cdr_layouts_are_reused_only_where_they_fit():
+    """A stream repeats its layout: the encoder's template and the decoder's kept layout serve every
+    frame; a message of the same length laid out otherwise (other labels, a DELETE) is parsed in full."""
+    from rclpy.serialization import deserialize_message, serialize_message
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    import fluo_common.ros.messages as messages
+    from fluo_common.ros.messages import markers_from_cdr, markers_to_cdr, markers_to_msg, msg_to_markers
+
+    def same(a, b):
+        return a[1:] == b[1:] and list(a[0]) == list(b[0]) and all(np.array_equal(a[0][k], b[0][k]) for k in a[0])
+
+    rng = np.random.default_rng(9)
+    labels = ["LASI", "RASI", "LTHI", "LKNE", "LTHAD"]
+    before = messages._encoder_layout.cache_info().hits
+    for k in range(30):
+        mk = {lb: rng.normal(size=3) * 500 for lb in labels}
+        if k % 10 == 3:
+            mk["LKNE"] = np.array([np.nan, 0.0, 0.0])  # occluded: another template
+        stamp, index = 10**9 + k * 10**7, 100 + k  # index: the same number of digits
+        data = markers_to_cdr(mk, stamp, index=index)
+        ref = markers_to_msg(mk, stamp, index=index)
+        assert deserialize_message(data, MarkerArray) == deserialize_message(serialize_message(ref), MarkerArray)
+        assert same(markers_from_cdr(data), msg_to_markers(ref)), k
+    assert messages._encoder_layout.cache_info().hits - before >= 25
+    # same length, other labels (one letter changed) and a DELETE in place of an ADD
+    mk = {lb: rng.normal(size=3) * 500 for lb in labels}
+    base = markers_to_cdr(mk, 10**9, index=100)
+    other = markers_to_cdr({lb.replace("A", "Z"): v for lb, v in mk.items()}, 10**9, index=100)
+    assert len(other) == len(base)
+    assert list(markers_from_cdr(base)[0]) == labels
+    assert len(base) in messages._DECODER_LAYOUTS  # kept for this length
+    assert list(markers_from_cdr(other)[0]) == [lb.replace("A", "Z") for lb in labels]
+    msg = markers_to_msg(mk, 10**9, index=100)
+    msg.markers[2].action = Marker.DELETE
+    got = markers_from_cdr(serialize_message(msg))
+    assert same(got, msg_to_markers(msg)) and "LTHI" not in got[0]
+
+
 def test_markers_from_cdr_matches_msg_to_markers_on_any_marker_array():
     from geometry_msgs.msg import Point
     from rclpy.serialization import serialize_message

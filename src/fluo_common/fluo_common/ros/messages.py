@@ -6,9 +6,10 @@ acquisition frame index travels in ``frame_id`` (see :mod:`fluo_common.frames`).
 
 from __future__ import annotations
 
+import ctypes
 import functools
-import math
 import struct
+import sys
 
 import numpy as np
 from builtin_interfaces.msg import Time
@@ -22,6 +23,7 @@ from fluo_common.transforms import RigidTransform
 
 __all__ = [
     "MARKER_DIAMETER_M",
+    "ImageCdr",
     "camera_info_to_intrinsics",
     "image_cdr_header",
     "image_cdr_restamp",
@@ -156,27 +158,67 @@ def markers_to_cdr(
     """The serialised (CDR) ``markers_to_msg(markers_mm, stamp_ns, frame=, index=)``, ~15x faster.
 
     Returns bytes that rclpy's ``deserialize_message`` reads as that message (publish them as they
-    are; padding bytes are zero where rclpy leaves them undefined).
+    are; padding bytes are zero where rclpy leaves them undefined). The bytes of a frame are a cached
+    template for its labels, visibility and ``frame_id`` length (:func:`_encoder_layout`) with the
+    stamp, ``frame_id`` and positions written in by three vectorised assignments: at 100 Hz only those
+    change from frame to frame.
     """
     stamp = ns_to_time(stamp_ns)
-    head = _STAMP.pack(stamp.sec, stamp.nanosec) + _cdr_string(join_frame_id(frame, index))
-    parts = [_CDR_LE, b""]
-    n = 0
-    off = 4  # bytes after the encapsulation header once the count is written
-    pack, d, isfinite = _POSE_TO_FLAG.pack, MARKER_DIAMETER_M, math.isfinite
-    for i, (label, xyz) in enumerate(markers_mm.items()):
-        x, y, z = (float(v) for v in np.asarray(xyz, dtype=float).reshape(3))
-        if not (isfinite(x) and isfinite(y) and isfinite(z)):
-            continue
-        pre = b"\x00" * (-off % 4) + head + _label_block(label, i)
-        off += len(pre)
-        pad8 = b"\x00" * (-off % 8)
-        parts.append(b"".join((pre, pad8, pack(x / MM_PER_M, y / MM_PER_M, z / MM_PER_M, 0.0, 0.0, 0.0, 1.0,
-                                                d, d, d, *_MARKER_COLOR, 0, 0, False), _TAIL)))
-        off += len(pad8) + _POSE_TO_FLAG.size + len(_TAIL)
-        n += 1
-    parts[1] = _U32.pack(n)
-    return b"".join(parts)
+    fid = join_frame_id(frame, index).encode()
+    labels = tuple(markers_mm)
+    try:
+        xyz = np.array(list(markers_mm.values()), dtype=float).reshape(len(labels), 3)
+    except ValueError:  # ragged values: each must still hold 3 numbers (the same error as markers_to_msg)
+        xyz = np.array([np.asarray(v, dtype=float).reshape(3) for v in markers_mm.values()]).reshape(-1, 3)
+    finite = np.isfinite(xyz).all(axis=1)
+    lay = _encoder_layout(labels, finite.tobytes(), len(fid))
+    buf = bytearray(lay.template)
+    if lay.n:
+        i32 = np.frombuffer(buf, dtype="<i4", count=len(buf) // 4)
+        i32[lay.sec_word] = stamp.sec
+        i32[lay.sec_word + 1] = stamp.nanosec  # < 1e9: fits the int32 view of the uint32 field
+        np.frombuffer(buf, dtype=np.uint8)[lay.fid_byte] = np.frombuffer(fid, dtype=np.uint8)
+        f64 = np.frombuffer(buf, dtype="<f8", offset=4, count=(len(buf) - 4) // 8)
+        f64[lay.xyz_word] = xyz[finite] / MM_PER_M
+    return bytes(buf)
+
+
+class _EncoderLayout:
+    """A MarkerArray's CDR bytes with zeros where the per-frame fields go, and where they go:
+    ``sec_word`` (n,) int32 words of ``header.stamp.sec`` (``nanosec`` is the next word),
+    ``fid_byte`` (n, L) bytes of ``header.frame_id``, ``xyz_word`` (n, 3) float64 words (counted from
+    byte 4, the CDR origin) of ``pose.position``."""
+
+    __slots__ = ("fid_byte", "n", "sec_word", "template", "xyz_word")
+
+    def __init__(self, template: bytes, sec: list[int], fid: list[int], fid_len: int, xyz: list[int]):
+        self.template = template
+        self.n = len(sec)
+        self.sec_word = np.asarray(sec, dtype=np.intp) // 4
+        self.fid_byte = np.asarray(fid, dtype=np.intp).reshape(-1, 1) + np.arange(fid_len)
+        self.xyz_word = (np.asarray(xyz, dtype=np.intp).reshape(-1, 1) - 4) // 8 + np.arange(3)
+
+
+@functools.lru_cache(maxsize=512)
+def _encoder_layout(labels: tuple[str, ...], finite: bytes, fid_len: int) -> _EncoderLayout:
+    """The template of :func:`markers_to_cdr` for markers ``labels`` of which those flagged in
+    ``finite`` (a bool array's bytes) are visible, with a ``frame_id`` of ``fid_len`` bytes. Marker
+    ``id`` is the label's position in ``labels`` (occluded ones included), as in markers_to_msg."""
+    visible = [(i, lb) for i, (lb, ok) in enumerate(zip(labels, finite, strict=True)) if ok]
+    out = bytearray(_CDR_LE) + _U32.pack(len(visible))
+    fid_string = _cdr_string("x" * fid_len)
+    d = MARKER_DIAMETER_M
+    fixed = _POSE_TO_FLAG.pack(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, d, d, d, *_MARKER_COLOR, 0, 0, False)
+    sec, fid, xyz = [], [], []
+    for i, label in visible:
+        out += b"\x00" * (-(len(out) - 4) % 4)  # alignment counts from the end of the encapsulation
+        sec.append(len(out))
+        fid.append(len(out) + 12)  # after sec, nanosec and the string's length
+        out += _STAMP.pack(0, 0) + fid_string + _label_block(label, i)
+        out += b"\x00" * (-(len(out) - 4) % 8)
+        xyz.append(len(out))
+        out += fixed + _TAIL
+    return _EncoderLayout(bytes(out), sec, fid, fid_len, xyz)
 
 
 @functools.lru_cache(maxsize=4096)
@@ -226,6 +268,11 @@ def markers_from_cdr(data) -> tuple[dict[str, np.ndarray], int | None, int | Non
 
     Same results and errors as ``msg_to_markers(deserialize_message(data, MarkerArray))``; data that
     is not little-endian XCDR1 (rare) goes through rclpy's deserialiser.
+
+    A stream repeats its layout (the same markers, the same ``frame_id`` length): after one full parse
+    the layout is kept by message length (:class:`_DecoderLayout`), and a message whose layout bytes
+    (marker count, string lengths, labels, actions, the empty trailing fields) are the kept ones is
+    read by two vectorised look-ups. Anything else is parsed field by field.
     """
     if not isinstance(data, bytes):
         data = bytes(data)
@@ -233,6 +280,31 @@ def markers_from_cdr(data) -> tuple[dict[str, np.ndarray], int | None, int | Non
         from rclpy.serialization import deserialize_message
 
         return msg_to_markers(deserialize_message(data, MarkerArray))
+    lay = _DECODER_LAYOUTS.get(len(data))
+    if lay is not None and np.array_equal(np.frombuffer(data, dtype=np.uint8)[lay.check_byte], lay.check_value):
+        return lay.read(data)
+    out, last, lay = _parse_markers(data)
+    if lay is not None:
+        if len(_DECODER_LAYOUTS) >= _MAX_DECODER_LAYOUTS:
+            _DECODER_LAYOUTS.pop(next(iter(_DECODER_LAYOUTS)), None)
+        _DECODER_LAYOUTS[len(data)] = lay
+    if last is None:
+        return out, None, None
+    return out, int(last[0]) * 1_000_000_000 + int(last[1]), _frame_index(last[2])
+
+
+def _frame_index(frame_id: bytes) -> int | None:
+    try:
+        text = frame_id.decode()
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"malformed MarkerArray CDR: frame_id {exc}") from None
+    return split_frame_id(text)[1]
+
+
+def _parse_markers(data: bytes):
+    """The field-by-field parse of :func:`markers_from_cdr`: (markers, (sec, nanosec, frame_id bytes)
+    of the last ADD marker or None, a :class:`_DecoderLayout` of this message or None when some
+    marker carries trailing fields of its own)."""
     out: dict[str, np.ndarray] = {}
     last = None  # (sec, nanosec, frame_id bytes) of the last ADD marker
     head, u32, i3, pos3 = _HEAD.unpack_from, _U32.unpack_from, _I32x3.unpack_from, _POS.unpack_from
@@ -240,26 +312,36 @@ def markers_from_cdr(data) -> tuple[dict[str, np.ndarray], int | None, int | Non
     n_tail = len(_TAIL)
     block = _POSE_TO_FLAG.size
     add = Marker.ADD
+    checks = [(4, 4)]  # (offset, length) of the bytes that fix the layout: count, lengths, labels, ...
+    adds = []  # (offset of header.stamp, of frame_id, its length, of pose.position) of ADD markers
+    plain = True
     try:
         pos = 8
         for _ in range(u32(data, 4)[0]):
             pos += -(pos - 4) % 4
             sec, nsec, n = head(data, pos)
             frame_id = data[pos + 12:pos + 11 + n]
+            at_stamp, at_fid, n_fid = pos, pos + 12, n - 1
+            checks.append((pos + 8, 4))
             pos += 12 + n
             pos += -(pos - 4) % 4
             n = u32(data, pos)[0]
             ns = data[pos + 4:pos + 3 + n]
+            checks.append((pos, 4 + n))
             pos += 4 + n
             pos += -(pos - 4) % 4
             action = i3(data, pos)[2]
+            checks.append((pos + 8, 4))
             pos += 12
             pos += -(pos - 4) % 8
             xyz = pos3(data, pos)
+            at_xyz = pos
             pos += block
             if data[pos + 3:pos + n_tail] == tail:
+                checks.append((pos + 3, n_tail - 3))
                 pos += n_tail
             else:
+                plain = False
                 pos = _skip_marker_tail(data, pos)
             if action != add:
                 continue
@@ -268,17 +350,43 @@ def markers_from_cdr(data) -> tuple[dict[str, np.ndarray], int | None, int | Non
                 raise ValueError(f"MarkerArray holds label {label!r} twice")
             out[label] = np.array(xyz) * MM_PER_M
             last = (sec, nsec, frame_id)
+            adds.append((at_stamp, at_fid, n_fid, at_xyz))
     except (struct.error, UnicodeDecodeError) as exc:
         raise ValueError(f"malformed MarkerArray CDR ({len(data)} bytes): {exc}") from None
     if pos > len(data):
         raise ValueError(f"malformed MarkerArray CDR: {len(data)} bytes, fields need {pos}")
-    if last is None:
-        return out, None, None
-    try:
-        frame_id = last[2].decode()
-    except UnicodeDecodeError as exc:
-        raise ValueError(f"malformed MarkerArray CDR: frame_id {exc}") from None
-    return out, int(last[0]) * 1_000_000_000 + int(last[1]), split_frame_id(frame_id)[1]
+    lay = _DecoderLayout(data, checks, list(out), adds) if plain else None
+    return out, last, lay
+
+
+class _DecoderLayout:
+    """Where :func:`markers_from_cdr` finds the per-frame fields of messages laid out like one it has
+    parsed: ``check_byte`` / ``check_value`` the layout bytes and their values; ``labels`` of the ADD
+    markers in message order, ``xyz_word`` (n, 3) their float64 position words (from the CDR origin,
+    byte 4); the last ADD marker's stamp offset, ``frame_id`` offset and length."""
+
+    __slots__ = ("check_byte", "check_value", "fid", "labels", "n_fid", "stamp", "xyz_word")
+
+    def __init__(self, data: bytes, checks: list[tuple[int, int]], labels: list[str], adds: list[tuple]):
+        self.check_byte = np.concatenate([np.arange(o, o + n, dtype=np.intp) for o, n in checks])
+        self.check_value = np.frombuffer(data, dtype=np.uint8)[self.check_byte].copy()
+        self.labels = tuple(labels)
+        at_xyz = np.asarray([a[3] for a in adds], dtype=np.intp).reshape(-1, 1)
+        self.xyz_word = (at_xyz - 4) // 8 + np.arange(3)
+        self.stamp, self.fid, self.n_fid = adds[-1][:3] if adds else (None, None, 0)
+
+    def read(self, data: bytes) -> tuple[dict[str, np.ndarray], int | None, int | None]:
+        if self.stamp is None:
+            return {}, None, None
+        f64 = np.frombuffer(data, dtype="<f8", offset=4, count=(len(data) - 4) // 8)
+        xyz = f64[self.xyz_word] * MM_PER_M
+        sec, nsec = _STAMP.unpack_from(data, self.stamp)
+        index = _frame_index(data[self.fid:self.fid + self.n_fid])
+        return dict(zip(self.labels, xyz, strict=True)), int(sec) * 1_000_000_000 + int(nsec), index
+
+
+_DECODER_LAYOUTS: dict[int, _DecoderLayout] = {}  # by message length
+_MAX_DECODER_LAYOUTS = 64
 
 
 # ---------------------------------------------------------------- images
@@ -318,14 +426,89 @@ def image_to_cdr(image: np.ndarray, stamp_ns: int, *, frame: str, index: int | N
     (a 1296x1328 mono16 frame: ~0.5 ms instead of ~5 ms to build the message and let rclpy serialise
     it). Publish the bytes with ``publisher.publish(data)``."""
     a, enc = _mono_image(image)
+    head = _image_cdr_head(a.shape, enc, a.itemsize, stamp_ns, frame, index)
+    return b"".join((head, memoryview(a).cast("B")))
+
+
+def _image_cdr_head(shape: tuple[int, int], enc: str, itemsize: int, stamp_ns: int, frame: str,
+                    index: int | None) -> bytes:
+    """Every byte of a serialised Image before its pixels."""
     stamp = ns_to_time(stamp_ns)
     head = _CDR_LE + _STAMP.pack(stamp.sec, stamp.nanosec) + _cdr_string(join_frame_id(frame, index))
-    rows, cols = a.shape
+    rows, cols = shape
     # height, width, encoding (no padding: a uint8 follows), is_bigendian, padding, step, data length
     e = enc.encode()
     rest = _U32.pack(rows) + _U32.pack(cols) + _U32.pack(len(e) + 1) + e + b"\x00\x00"
-    rest += b"\x00" * (-(len(head) + len(rest) - 4) % 4) + _U32.pack(cols * a.itemsize) + _U32.pack(a.nbytes)
-    return b"".join((head, rest, memoryview(a).cast("B")))
+    rest += b"\x00" * (-(len(head) + len(rest) - 4) % 4)
+    rest += _U32.pack(cols * itemsize) + _U32.pack(rows * cols * itemsize)
+    return head + rest
+
+
+class ImageCdr:
+    """A serialised ``sensor_msgs/Image`` (mono8/mono16) made before its pixels are known.
+
+    Write the frame into :attr:`pixels` (read it from its file straight there), then publish
+    :meth:`data`: the pixels are copied once, where :func:`image_to_cdr` copies an array that already
+    holds them. On CPython the bytes object is made the way its C API lets a new one be filled
+    (``PyBytes_FromStringAndSize(NULL, n)``, then written through ``PyBytes_AsString`` before anyone
+    else sees it) and :meth:`data` returns it as it is; elsewhere, or on a big-endian machine,
+    :attr:`pixels` is an ordinary array and :meth:`data` copies it.
+
+    Parameters
+    ----------
+    shape : (rows, columns)
+    dtype : uint8 or uint16
+    stamp_ns, frame, index
+        As :func:`image_to_cdr`.
+
+    Attributes
+    ----------
+    pixels : ndarray, shape (rows, columns), writable
+    """
+
+    __slots__ = ("_data", "_head", "pixels")
+
+    def __init__(self, shape: tuple[int, int], dtype, stamp_ns: int, *, frame: str, index: int | None = None):
+        rows, cols = (int(v) for v in shape)
+        dt = np.dtype(dtype)
+        if dt not in (np.dtype(np.uint8), np.dtype(np.uint16)):
+            raise ValueError(f"image dtype must be uint8 or uint16, got {dt}")
+        head = _image_cdr_head((rows, cols), "mono8" if dt.itemsize == 1 else "mono16", dt.itemsize,
+                               stamp_ns, frame, index)
+        n = len(head) + rows * cols * dt.itemsize
+        if _NEW_BYTES is None or sys.byteorder != "little":
+            self._data, self._head = None, head
+            self.pixels = np.empty((rows, cols), dtype=dt)
+            return
+        new, as_string = _NEW_BYTES
+        self._data = new(None, n)
+        buf = np.frombuffer((ctypes.c_ubyte * n).from_address(as_string(self._data)), dtype=np.uint8)
+        buf[:len(head)] = np.frombuffer(head, dtype=np.uint8)
+        self._head = None
+        self.pixels = buf[len(head):].view(dt).reshape(rows, cols)
+
+    def data(self) -> bytes:
+        """The message, once :attr:`pixels` holds the frame."""
+        if self._data is None:
+            return self._head + self.pixels.astype(self.pixels.dtype.newbyteorder("<"), copy=False).tobytes()
+        return self._data
+
+
+def _load_new_bytes():
+    """CPython's ``PyBytes_FromStringAndSize`` and ``PyBytes_AsString`` through ctypes, or None."""
+    try:
+        new = ctypes.pythonapi.PyBytes_FromStringAndSize
+        new.argtypes = [ctypes.c_void_p, ctypes.c_ssize_t]
+        new.restype = ctypes.py_object
+        as_string = ctypes.pythonapi.PyBytes_AsString
+        as_string.argtypes = [ctypes.py_object]
+        as_string.restype = ctypes.c_void_p
+        return new, as_string
+    except (AttributeError, OSError):
+        return None
+
+
+_NEW_BYTES = _load_new_bytes()
 
 
 def image_cdr_header(data) -> tuple[int, str, int]:

@@ -7,7 +7,21 @@ from __future__ import annotations
 
 import sys
 
-__all__ = ["run_node"]
+__all__ = ["freeze_heap", "run_node"]
+
+
+def freeze_heap() -> None:
+    """Move every object alive now (modules, the nodes, a session's arrays) out of the cyclic garbage
+    collector's reach (``gc.freeze``), once a graph is built.
+
+    The collector's full passes walk every tracked object: with numpy, scipy and pydicom imported that
+    is some hundred thousand objects, which the 100 Hz streams made it walk again and again (about a
+    tenth of a ``--fast`` run's CPU, all of it holding the GIL). Objects made later are collected as
+    usual."""
+    import gc
+
+    gc.collect()
+    gc.freeze()
 
 
 def run_node(node_cls, args: list[str] | None = None, *, multithreaded: bool = False) -> int:
@@ -31,6 +45,7 @@ def run_node(node_cls, args: list[str] | None = None, *, multithreaded: bool = F
         node = node_cls()
         executor = MultiThreadedExecutor() if multithreaded else make_executor(node=node)
         executor.add_node(node)
+        freeze_heap()
         # spin_once in a loop, not spin(): under spin() of rclpy's events executor the nodes' own threads
         # (the replay loops) never ran and each process sat at 60 % CPU; spin_once waits as it should
         while rclpy.ok():

@@ -23,6 +23,7 @@ A C3D file marks a gap with a negative residual; some writers also leave the coo
 
 from __future__ import annotations
 
+import functools
 import os
 import struct
 from dataclasses import dataclass
@@ -143,11 +144,15 @@ class C3DTrial:
 
     def markers_at(self, frame: int) -> dict[str, np.ndarray]:
         """``{label: xyz_mm}`` of the visible physical markers of one frame (occluded ones absent)."""
-        out = {}
-        for n, (lab, kind) in enumerate(zip(self.labels, self.kinds, strict=True)):
-            if kind == "marker" and self.visible[frame, n]:
-                out[lab] = self.points_mm[frame, n].copy()
-        return out
+        cols = self._marker_columns
+        cols = cols[self.visible[frame, cols]]
+        labels = self.labels
+        return dict(zip([labels[c] for c in cols], self.points_mm[frame, cols], strict=True))  # a copy
+
+    @functools.cached_property
+    def _marker_columns(self) -> np.ndarray:
+        """Point columns of the physical markers, shape (M,) int."""
+        return np.flatnonzero(np.array([k == "marker" for k in self.kinds], dtype=bool))
 
 
 def point_kinds(labels_raw: list[str], point_params: dict) -> list[str]:

@@ -36,7 +36,7 @@ import datetime as _dt
 import os
 import struct
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -170,18 +170,23 @@ class FluoroSeries:
         k, j = self._refs[i]
         return _decode(self._infos[k], j)
 
-    def iter_frames(self) -> Iterator[np.ndarray]:
-        """Every frame in order (compressed multi-frame files are decoded in one pass)."""
+    def iter_frames(self, out: Callable[[int], np.ndarray] | None = None) -> Iterator[np.ndarray]:
+        """Every frame in order (compressed multi-frame files are decoded in one pass).
+
+        ``out(i)``, when given, returns the array frame ``i`` is written into (shape (rows, columns),
+        the frame dtype of :meth:`frame`, writable) and that array is yielded: uncompressed pixels are
+        read straight into it (the fluoroscopy replay reads them into the message it publishes).
+        """
         i = 0
         while i < self.n_frames:
             k, j = self._refs[i]
             info = self._infos[k]
             if info.encapsulated and info.n_frames > 1 and j == 0:
                 for arr in _iter_encapsulated(info):
-                    yield arr
+                    yield arr if out is None else _copy_into(out(i), arr)
                     i += 1
                 continue
-            yield _decode(info, j)
+            yield _decode(info, j, None if out is None else out(i))
             i += 1
 
 
@@ -330,7 +335,9 @@ def _check_fragments(path: Path, offset: int, n_frames: int, size: int, *, littl
                          f"{n_frames} frames")
 
 
-def _decode(info: _FileInfo, j: int) -> np.ndarray:
+def _decode(info: _FileInfo, j: int, out: np.ndarray | None = None) -> np.ndarray:
+    if out is not None and (info.encapsulated or out.dtype != info.dtype or out.shape != (info.rows, info.columns)):
+        return _copy_into(out, _decode(info, j))
     if info.encapsulated:
         import pydicom.pixels
 
@@ -342,13 +349,21 @@ def _decode(info: _FileInfo, j: int) -> np.ndarray:
                              ) from None
         return _finish(info, np.asarray(arr))
     # read into a buffer of our own (writable): for native-order data _finish then works in place
-    arr = np.empty((info.rows, info.columns), dtype=info.dtype)
+    arr = np.empty((info.rows, info.columns), dtype=info.dtype) if out is None else out
     with info.path.open("rb", buffering=0) as f:
         f.seek(info.pixel_offset + j * info.frame_bytes)
         got = f.readinto(memoryview(arr).cast("B"))
     if got != info.frame_bytes:
         raise ValueError(f"{info.path}: truncated pixel data in frame {j}")
-    return _finish(info, arr, owned=True)
+    res = _finish(info, arr, owned=True)
+    return res if out is None or res is out else _copy_into(out, res)
+
+
+def _copy_into(out: np.ndarray, arr: np.ndarray) -> np.ndarray:
+    if out.shape != arr.shape:
+        raise ValueError(f"frame of shape {arr.shape} cannot go into an array of shape {out.shape}")
+    np.copyto(out, arr, casting="same_kind")
+    return out
 
 
 def _iter_encapsulated(info: _FileInfo) -> Iterator[np.ndarray]:

@@ -20,9 +20,16 @@ from sensor_msgs.msg import CameraInfo, Image, TimeReference
 
 from fluo_common.camera import Intrinsics
 from fluo_common.frames import MOCAP, XRAY_DETECTOR, join_frame_id
-from fluo_common.ros.messages import image_to_cdr, intrinsics_to_camera_info, time_reference_to_msg, time_to_ns
+from fluo_common.ros.messages import (
+    ImageCdr,
+    image_to_cdr,
+    intrinsics_to_camera_info,
+    time_reference_to_msg,
+    time_to_ns,
+)
 from fluo_common.ros.node_main import run_node
 from fluo_common.ros.qos import qos_for
+from fluo_common.ros.raw_publish import RawPublisher
 from fluo_common.ros.status import StatusReporter
 from fluo_common.session import load_session
 from fluo_mocap_bringup.io.c3d import read_c3d
@@ -105,7 +112,8 @@ class FluoroReplayNode(Node):
 
         # deeper writer queues than the contract's 10 (depth is not matched): the images of a --fast
         # burst stay until a slow reader (another process) has them
-        self._image_pub = self.create_publisher(Image, "/fluoro/image", deep_qos("/fluoro/image", 30))
+        # RawPublisher: one copy of the serialised frame, made with the GIL released
+        self._image_pub = RawPublisher(self.create_publisher(Image, "/fluoro/image", deep_qos("/fluoro/image", 30)))
         self._pulse_pub = self.create_publisher(TimeReference, "/fluoro/exposure", deep_qos("/fluoro/exposure", 100))
         self._info_pub = self.create_publisher(CameraInfo, "/fluoro/camera_info", qos_for("/fluoro/camera_info"))
         self._info_pub.publish(intrinsics_to_camera_info(self.intrinsics, int(t0[0]) if t0.size else 0,
@@ -167,9 +175,18 @@ class FluoroReplayNode(Node):
         send = self.schedule.image_send_ns
         acq = self.series.acquisition_indices
         stamps = self.series.frame_times_ns
-        frames = self.series.iter_frames()
-        # serialised Images (image_to_cdr: one copy of the pixels), decoded ahead on a worker thread:
-        # file reads and numpy copies release the GIL, so decoding overlaps the rest of the graph
+        # serialised Images, decoded ahead on a worker thread: each frame is read from its file straight
+        # into the message bytes (ImageCdr; one copy), file reads and numpy release the GIL, so decoding
+        # overlaps the rest of the graph. Signed or 32-bit data are refused by image_to_cdr's checks.
+        making: deque[ImageCdr] = deque()
+        shape = (self.series.rows, self.series.columns)
+        direct = self.series.dtype in (np.dtype(np.uint8), np.dtype(np.uint16))
+
+        def into(k: int) -> np.ndarray:
+            making.append(ImageCdr(shape, self.series.dtype, int(stamps[k]), frame=XRAY_DETECTOR, index=int(acq[k])))
+            return making[-1].pixels
+
+        frames = self.series.iter_frames(out=into if direct else None)
         ready: deque[Future] = deque()
         jp = ji = 0
         decoded = 0
@@ -178,7 +195,10 @@ class FluoroReplayNode(Node):
         reported = -1
 
         def encode(k: int) -> bytes:
-            return image_to_cdr(next(frames), int(stamps[k]), frame=XRAY_DETECTOR, index=int(acq[k]))
+            if not direct:
+                return image_to_cdr(next(frames), int(stamps[k]), frame=XRAY_DETECTOR, index=int(acq[k]))
+            next(frames)
+            return making.popleft().data()
 
         while True:
             while decoded < send.size and len(ready) < self.prefetch and not self._stop.is_set():

@@ -29,6 +29,7 @@ from fluo_common.ros.messages import (
 )
 from fluo_common.ros.node_main import run_node
 from fluo_common.ros.qos import qos_for
+from fluo_common.ros.raw_publish import RawPublisher
 from fluo_common.ros.status import StatusReporter
 from fluo_mocap_bringup.ros.progress import ProgressChannel, deep_qos, drain, parse_roles
 from fluo_mocap_bringup.sync import (
@@ -121,7 +122,7 @@ class SyncNode(Node):
         self._inputs_done_wall: float | None = None
         self._markers_ended = False
 
-        self._image_pub = self.create_publisher(Image, "/sync/image", qos_for("/sync/image"))
+        self._image_pub = RawPublisher(self.create_publisher(Image, "/sync/image", qos_for("/sync/image")))
         self._markers_pub = self.create_publisher(MarkerArray, "/sync/markers", qos_for("/sync/markers"))
         self.status = StatusReporter(self, ROLE)
         # pulses subscribed before progress: when both are ready the executor takes pulses first

@@ -513,6 +513,7 @@ def _run_in_process(args, roles, skipped, domain_id) -> dict:
     from rclpy.parameter import Parameter
     from rclpy.signals import SignalHandlerOptions
 
+    from fluo_common.ros.node_main import freeze_heap
     from fluo_mocap_bringup.ros.graph import load_node_class
 
     context = rclpy.Context()
@@ -531,6 +532,7 @@ def _run_in_process(args, roles, skipped, domain_id) -> dict:
             node = load_node_class(role)(context=context, parameter_overrides=overrides)
             nodes[role] = node
             spinners.add(node)
+        freeze_heap()
         _wait_for_end(monitor, roles, args, t0)
     except KeyboardInterrupt:
         print("fluo run: interrupted, stopping", file=sys.stderr)
