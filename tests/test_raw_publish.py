@@ -7,7 +7,6 @@ import threading
 
 import numpy as np
 import pytest
-
 from _ros import spin_until
 
 pytestmark = pytest.mark.ros
