@@ -2,9 +2,11 @@
 
 The 4 s walk at 1296x1328 is rendered once into ``runs/bench/sessions/`` and reused. Measured, each
 on the same session: the two replays alone; replays + sync in one process (the default); the same
-with ``--processes``. The real-time factor is the MoCap replay's (simulated span / wall time from
-its first to its last frame); the pipeline real-time factor runs to the sync's last ``/sync/image``
-(the graph's tail included); ``cpu_s`` is the runner process's CPU over the run (one process:
+with ``--processes``. A 16 s walk (240 frames; rendered once too, ~3 min) gives the one-process rate
+of a trial of a more usual length, where the replay's start and the graph's tail weigh less. The
+real-time factor is the MoCap replay's (simulated span / wall time from its first to its last
+frame); the pipeline real-time factor runs to the sync's last ``/sync/image`` (the graph's tail
+included); ``cpu_s`` is the runner process's CPU over the run (one process:
 every node; ``--processes``: the runner only). Writes ``runs/bench/replay_fast.json``.
 """
 
@@ -35,6 +37,14 @@ def _figures(out: dict) -> dict:
             "topics": {k: v for k, v in out["topics"].items() if v}}
 
 
+def _summary(runs: list[dict]) -> dict:
+    rtf = [r["real_time_factor"] for r in runs]
+    pipe = [r["pipeline_real_time_factor"] for r in runs if r["pipeline_real_time_factor"]]
+    return {"real_time_factor_median": float(np.median(rtf)), "real_time_factor_runs": rtf,
+            "pipeline_real_time_factor_median": float(np.median(pipe)) if pipe else None,
+            "dropped_max": max(r["dropped"] for r in runs), "runs": runs}
+
+
 def test_bench_replay_fast_full_resolution(tmp_path):
     session = cached_phantom("walk4s_scale1_seed2", seconds=4.0, scale=1.0, seed=2)
     res = {}
@@ -42,15 +52,18 @@ def test_bench_replay_fast_full_resolution(tmp_path):
                                 ("replays_sync", "mocap_replay,fluoro_replay,sync", ()),
                                 ("replays_sync_processes", "mocap_replay,fluoro_replay,sync", ("--processes",))):
         runs = [_figures(run(session, tmp_path, "--nodes", nodes, "--fast", *extra)) for _ in range(REPEATS)]
-        rtf = [r["real_time_factor"] for r in runs]
-        pipe = [r["pipeline_real_time_factor"] for r in runs if r["pipeline_real_time_factor"]]
-        res[label] = {"real_time_factor_median": float(np.median(rtf)), "real_time_factor_runs": rtf,
-                      "pipeline_real_time_factor_median": float(np.median(pipe)) if pipe else None,
-                      "dropped_max": max(r["dropped"] for r in runs), "runs": runs}
+        res[label] = _summary(runs)
+    long_session = cached_phantom("walk16s_scale1_seed2", seconds=16.0, scale=1.0, seed=2)
+    res["replays_sync_16s"] = _summary([
+        _figures(run(long_session, tmp_path, "--nodes", "mocap_replay,fluoro_replay,sync", "--fast"))
+        for _ in range(REPEATS)])
     BENCH.mkdir(parents=True, exist_ok=True)
     (BENCH / "replay_fast.json").write_text(json.dumps(
-        {"session": "walk 4 s, 1296x1328 mono16, 60 frames, 480 MoCap frames", "goal": ">= 10x, 0 drops",
+        {"session": "walk 4 s, 1296x1328 mono16, 60 frames, 480 MoCap frames; replays_sync_16s: walk 16 s, "
+                    "240 frames, 1680 MoCap frames", "goal": ">= 10x, 0 drops",
          "machine": f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f} at the end", **res}, indent=2))
     assert res["replays_sync"]["dropped_max"] == 0
     assert res["replays_sync_processes"]["dropped_max"] == 0
     assert all(r["n_pairs"] == 60 for r in res["replays_sync"]["runs"])
+    assert res["replays_sync_16s"]["dropped_max"] == 0
+    assert all(r["n_pairs"] == 240 for r in res["replays_sync_16s"]["runs"])

@@ -17,7 +17,8 @@ def freeze_heap() -> None:
     The collector's full passes walk every tracked object: with numpy, scipy and pydicom imported that
     is some hundred thousand objects, which the 100 Hz streams made it walk again and again (about a
     tenth of a ``--fast`` run's CPU, all of it holding the GIL). Objects made later are collected as
-    usual."""
+    usual. A process that builds graphs again and again (tests, ``fluo run`` called as a function)
+    calls ``gc.unfreeze()`` once a graph is torn down, so its nodes can be collected."""
     import gc
 
     gc.collect()

@@ -509,6 +509,8 @@ def _add_callback_errors(out: dict, spinners) -> None:
 
 # ---------------------------------------------------------------- one process
 def _run_in_process(args, roles, skipped, domain_id) -> dict:
+    import gc
+
     import rclpy
     from rclpy.parameter import Parameter
     from rclpy.signals import SignalHandlerOptions
@@ -564,6 +566,7 @@ def _run_in_process(args, roles, skipped, domain_id) -> dict:
         if "monitor" in locals():
             monitor.destroy_node()
         context.try_shutdown()
+        gc.unfreeze()  # freeze_heap(): the graph's objects can be collected again
     out = _summarize(counts, summaries, roles, skipped, recording, wall, not_monitored=_not_monitored(args))
     out["cpu_s"] = cpu
     _add_callback_errors(out, spinners)
