@@ -25,6 +25,7 @@ from rosgraph_msgs.msg import Clock
 from std_srvs.srv import Trigger
 
 from fluo_common.ros.qos import qos_profile
+from fluo_common.ros.raw_publish import RawPublisher
 from fluo_common.ros.status import StatusReporter
 from fluo_common.topics import TOPICS
 from fluo_mocap_bringup.bag.playback import PlaybackClock
@@ -154,6 +155,7 @@ class PlayerNode(Node):
         flt = TopicFilter(self.config.topics, self.config.regex, self.config.exclude)
         self._skipped: dict[str, str] = {}
         self._pubs: dict[str, object] = {}
+        self._raw: dict[str, RawPublisher] = {}
         for name, info in sorted(self._reader.topics.items()):
             if not flt.accepts(name):
                 continue
@@ -169,6 +171,7 @@ class PlayerNode(Node):
                 self._skip(name, str(exc))
                 continue
             self._pubs[name] = self.create_publisher(cls, name, self._qos(name, info.metadata))
+            self._raw[name] = RawPublisher(self._pubs[name])  # recorded bytes: one copy, no GIL
         self._published: dict[str, int] = {}
         self._loops = 0
         self._stop = threading.Event()
@@ -284,7 +287,7 @@ class PlayerNode(Node):
                 for m in self._reader.messages(topics=list(self._pubs), start_ns=start, end_ns=end):
                     if not self._wait_due(m.log_time_ns):
                         return
-                    self._pubs[m.topic].publish(m.data)
+                    self._raw[m.topic].publish(m.data)
                     self._published[m.topic] = self._published.get(m.topic, 0) + 1
                     if self._stepping:
                         self._stepping = False
