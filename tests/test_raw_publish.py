@@ -55,3 +55,60 @@ def test_raw_publisher_sends_what_rclpy_would(ctx):
         arr, stamp, index = msg_to_image(got_msg[k])
         assert np.array_equal(arr, frames[k]) and stamp == 10**9 + k and index == k
     assert (got_msg[4].height, got_msg[4].width) == (2, 3)
+
+
+@pytest.mark.parametrize("direct", [True, False])
+def test_raw_reader_delivers_every_message_in_order_under_the_lock(ctx, monkeypatch, direct):
+    """RawReader: its own thread and rcl take (direct) or the ordinary raw subscription (fallback);
+    either way every message, in order, byte for byte, the callback holding the node's lock; a callback
+    that raises is reported and the next message still comes."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import Image
+
+    import fluo_common.ros.raw_take as raw_take
+    from fluo_common.ros.messages import image_to_cdr
+    from fluo_common.ros.qos import qos_for
+    from fluo_common.ros.raw_publish import RawPublisher
+
+    if not direct:
+        monkeypatch.setattr(raw_take, "_API", None)
+    node = rclpy.create_node("raw_reader_test", context=ctx)
+    lock = threading.RLock()
+    got, held, errors = [], [], []
+
+    def on_data(data):
+        held.append(lock._is_owned())
+        if len(got) == 2 and not errors:
+            errors.append("raised once")
+            raise ValueError("a bad message")
+        got.append(data)
+
+    reader = raw_take.RawReader(node, Image, "/fluoro/image", qos_for("/fluoro/image"), on_data, lock=lock,
+                                on_error=lambda exc: errors.append(str(exc)))
+    assert reader.direct is direct
+    pub = RawPublisher(node.create_publisher(Image, "/fluoro/image", qos_for("/fluoro/image")))
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    rng = np.random.default_rng(2)
+    datas = [image_to_cdr(rng.integers(0, 4096, size=(48, 40), dtype=np.uint16), 10**9 + k, frame="x", index=k)
+             for k in range(8)]
+    try:
+        assert spin_until(ex, lambda: reader.get_publisher_count() == 1)
+        for d in datas:
+            pub.publish(d)
+        if direct:  # the executor never takes from the reader's subscription
+            assert spin_until(ex, lambda: len(got) == 7, timeout_s=10.0)
+        else:
+            with pytest.raises(ValueError, match="a bad message"):  # the executor reports it
+                spin_until(ex, lambda: len(got) == 7, timeout_s=10.0)
+            assert spin_until(ex, lambda: len(got) == 7, timeout_s=10.0)
+    finally:
+        reader.close()
+        reader.close()  # idempotent
+        ex.shutdown()
+        node.destroy_node()
+    assert got == datas[:2] + datas[3:] and all(held)
+    if direct:
+        assert errors == ["raised once", "a bad message"]
+        assert not any(t.name.startswith("raw-reader") for t in threading.enumerate())

@@ -153,7 +153,10 @@ def test_image_cdr_round_trip_and_restamp():
             assert deserialize_message(data, Image) == ref
             assert image_cdr_header(data)[:2] == (123_456_789_012, ref.header.frame_id)
             for src in (data, serialize_message(ref)):
-                out = deserialize_message(image_cdr_restamp(src, 99, "xray_detector#77"), Image)
+                # bytes: filled by memmove without the GIL; anything else: joined; the same message
+                fast = image_cdr_restamp(src, 99, "xray_detector#77")
+                assert type(fast) is bytes and fast == image_cdr_restamp(memoryview(src), 99, "xray_detector#77")
+                out = deserialize_message(fast, Image)
                 assert out.header.frame_id == "xray_detector#77" and out.header.stamp.nanosec == 99
                 assert (out.encoding, out.height, out.width, out.step) == (ref.encoding, ref.height, ref.width,
                                                                           ref.step)

@@ -534,7 +534,16 @@ def image_cdr_restamp(data, stamp_ns: int, frame_id: str) -> bytes:
     _, _, end = image_cdr_header(data)
     stamp = ns_to_time(stamp_ns)
     head = _CDR_LE + _STAMP.pack(stamp.sec, stamp.nanosec) + _cdr_string(frame_id)
-    return b"".join((head, memoryview(data)[end:]))
+    if type(data) is not bytes or _NEW_BYTES is None:
+        return b"".join((head, memoryview(data)[end:]))
+    # a new bytes object filled by memmove: a foreign call, so the 3 MB copy runs without the GIL
+    new, as_string = _NEW_BYTES
+    n = len(data) - end
+    out = new(None, len(head) + n)
+    dst = as_string(out)
+    ctypes.memmove(dst, head, len(head))
+    ctypes.memmove(dst + len(head), as_string(data) + end, n)
+    return out
 
 
 def msg_to_image(msg: Image) -> tuple[np.ndarray, int, int | None]:

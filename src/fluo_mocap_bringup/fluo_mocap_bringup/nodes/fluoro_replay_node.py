@@ -258,9 +258,10 @@ class FluoroReplayNode(Node):
                 return
 
     def _report(self, t_ns: int) -> None:
-        # with the pulse count: topics are not ordered against each other, so the sync uses t_ns only
-        # once it holds that many pulses
-        self.progress.publish("running", t_ns, {"/fluoro/exposure": self.published["/fluoro/exposure"]})
+        # with the pulse and image counts: topics are not ordered against each other, so the sync uses
+        # t_ns only once it holds that many of each
+        self.progress.publish("running", t_ns, {"/fluoro/exposure": self.published["/fluoro/exposure"],
+                                                "/fluoro/image": self.published["/fluoro/image"]})
 
     # ------------------------------------------------------------ reporting
     def summary(self) -> dict:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import sys
+import threading
 import time
 from collections import deque
 from pathlib import Path
@@ -30,6 +31,7 @@ from fluo_common.ros.messages import (
 from fluo_common.ros.node_main import run_node
 from fluo_common.ros.qos import qos_for
 from fluo_common.ros.raw_publish import RawPublisher
+from fluo_common.ros.raw_take import RawReader
 from fluo_common.ros.status import StatusReporter
 from fluo_mocap_bringup.ros.progress import ProgressChannel, deep_qos, drain, parse_roles
 from fluo_mocap_bringup.sync import (
@@ -109,7 +111,7 @@ class SyncNode(Node):
         self.markers = MarkerBuffer(max_gap_ns=int(float(p("max_gap_ms").value) * 1e6))
 
         self._pending: deque[Paired] = deque()  # paired, waiting for markers after the exposure
-        self._watermarks: deque[tuple[int | None, int]] = deque()  # (pulses announced, t_ns) to apply
+        self._watermarks: deque[tuple[int | None, int | None, int]] = deque()  # (pulses, images announced, t_ns)
         self._fluoro_ns: int | None = None  # the fluoroscopy replay's progress, applied
         self.pairs: list[tuple[int, int, int]] = []
         self.unpaired_images: list[int] = []
@@ -122,18 +124,24 @@ class SyncNode(Node):
         self._inputs_done_wall: float | None = None
         self._markers_ended = False
 
+        # the image reader's thread and the executor's callbacks take turns (RawReader); held until the
+        # end of __init__, so no callback runs on a half-built node
+        self._lock = threading.RLock()
+        self._lock.acquire()
         self._image_pub = RawPublisher(self.create_publisher(Image, "/sync/image", qos_for("/sync/image")))
         self._markers_pub = self.create_publisher(MarkerArray, "/sync/markers", qos_for("/sync/markers"))
         self.status = StatusReporter(self, ROLE)
         # pulses subscribed before progress: when both are ready the executor takes pulses first
         subs = {
-            "/fluoro/exposure": self.create_subscription(TimeReference, "/fluoro/exposure", self._on_pulse,
+            "/fluoro/exposure": self.create_subscription(TimeReference, "/fluoro/exposure",
+                                                         self._locked(self._on_pulse),
                                                          deep_qos("/fluoro/exposure", 100)),
-            # raw: the image is re-stamped in its CDR bytes (no deserialise + serialise of 3 MB)
-            "/fluoro/image": self.create_subscription(Image, "/fluoro/image", self._on_image,
-                                                      deep_qos("/fluoro/image", 30), raw=True),
+            # raw, on a reader thread of its own (RawReader: the 3 MB copies of the take without the
+            # GIL); the image is re-stamped in its CDR bytes (no deserialise + serialise)
+            "/fluoro/image": RawReader(self, Image, "/fluoro/image", deep_qos("/fluoro/image", 30), self._on_image,
+                                       lock=self._lock, on_error=self._reader_failed),
             # raw: the CDR is parsed directly (markers_from_cdr), ~15x cheaper than deserialising
-            "/mocap/markers": self.create_subscription(MarkerArray, "/mocap/markers", self._on_markers,
+            "/mocap/markers": self.create_subscription(MarkerArray, "/mocap/markers", self._locked(self._on_markers),
                                                        deep_qos("/mocap/markers", 300), raw=True),
         }
         # "ready" once the readers of the inputs in the graph have matched their writers
@@ -141,11 +149,23 @@ class SyncNode(Node):
             ["/fluoro/exposure", "/fluoro/image"] if "fluoro_replay" in self.inputs else [])
         self._wait_match = [subs[t] for t in need]
         self._subs = subs
-        self.progress = ProgressChannel(self, ROLE, callback=self._on_progress)
+        self.progress = ProgressChannel(self, ROLE, callback=self._locked(self._on_progress))
         self._ready = False
-        self.create_timer(0.05, self._tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.create_timer(0.05, self._locked(self._tick), clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._lock.release()
 
     # ------------------------------------------------------------ callbacks
+    def _locked(self, fn):
+        """``fn`` holding the node's lock (the image reader thread calls in too)."""
+        def call(*args):
+            with self._lock:
+                return fn(*args)
+        return call
+
+    def _reader_failed(self, exc: Exception) -> None:
+        self.bad_messages += 1
+        self.status.error(f"/fluoro/image reader: {exc.__class__.__name__}: {exc}")
+
     def _tick(self) -> None:
         if not self._ready and all(sub.get_publisher_count() > 0 for sub in self._wait_match):
             self._ready = True
@@ -185,6 +205,8 @@ class SyncNode(Node):
                               f"({frame_id!r}): not paired")
             return
         self._handle(self.core.add_image(index, stamp_ns, payload=data))
+        if self._watermarks:
+            self._apply_watermarks()
 
     def _on_markers(self, data: bytes) -> None:
         # this frame and those queued behind it (a --fast burst: one executor wake-up, not 100)
@@ -205,7 +227,8 @@ class SyncNode(Node):
     def _on_progress(self, role: str, peer) -> None:
         if role == "fluoro_replay" and peer.t_ns is not None and not self.finished:
             # the fluoroscopy replay has published every pulse up to t_ns (the first n of them)
-            self._watermarks.append((peer.counts.get("/fluoro/exposure"), peer.t_ns))
+            self._watermarks.append((peer.counts.get("/fluoro/exposure"), peer.counts.get("/fluoro/image"),
+                                     peer.t_ns))
             self._apply_watermarks()
         if role in self.inputs and self._inputs_done_wall is None and all(
             (self.progress.peer(r) is not None and self.progress.peer(r).state in ("done", "stopped"))
@@ -215,15 +238,18 @@ class SyncNode(Node):
         self._check_end()
 
     def _apply_watermarks(self) -> None:
-        """Advance the core to the fluoroscopy replay's progress once the pulses it announces are here.
+        """Advance the core to the fluoroscopy replay's progress once the pulses and images it announces
+        are here.
 
         Progress and pulses travel on different topics, which DDS does not order against each other
         (asynchronous publishing, another process): a watermark that overtook its last pulse would
-        make that pulse look late and its image unpaired."""
+        make that pulse look late and its image unpaired. Images count too: the progress the sync
+        reports (which paces the MoCap replay in ``--fast``) never runs ahead of images still queued
+        for its image reader, so no more images are ever in flight than the credit window allows."""
         t = None
-        while self._watermarks and (self._watermarks[0][0] is None
-                                    or self.received["/fluoro/exposure"] >= self._watermarks[0][0]):
-            t = self._watermarks.popleft()[1]
+        while self._watermarks and all(n is None or self.received[topic] >= n for topic, n in zip(
+                ("/fluoro/exposure", "/fluoro/image"), self._watermarks[0][:2], strict=False)):
+            t = self._watermarks.popleft()[2]
         if t is not None and not self.finished:
             self._fluoro_ns = t
             self._handle(self.core.advance(t))
@@ -323,6 +349,10 @@ class SyncNode(Node):
         return lost
 
     def summary(self) -> dict:
+        with self._lock:
+            return self._summary()
+
+    def _summary(self) -> dict:
         st = self.core.stats()
         return {
             "role": ROLE,
@@ -345,6 +375,7 @@ class SyncNode(Node):
         }
 
     def close(self) -> None:
+        self._subs["/fluoro/image"].close()
         if self.summary_path:
             Path(self.summary_path).write_text(json.dumps(self.summary(), indent=2))
 
