@@ -10,7 +10,8 @@ Each participating node publishes a ``diagnostic_msgs/DiagnosticStatus`` on ``/f
   A producer that knows its schedule may promise ahead: the fluoroscopy replay reports the instant
   just before its next scheduled pulse or image. Topics are not ordered against each other (DDS,
   asynchronous publishing, other processes), so a report carries the count of what it covers and a
-  consumer applies ``t_ns`` only once it holds that many messages (the sync does, for pulses).
+  consumer applies ``t_ns`` only once it holds that many messages (the sync does, for pulses and
+  images).
 
 Uses:
 
