@@ -59,15 +59,16 @@ def test_raw_publisher_sends_what_rclpy_would(ctx):
 
 @pytest.mark.parametrize("direct", [True, False])
 def test_raw_reader_delivers_every_message_in_order_under_the_lock(ctx, monkeypatch, direct):
-    """RawReader: its own thread and rcl take (direct) or the ordinary raw subscription (fallback);
-    either way every message, in order, byte for byte, the callback holding the node's lock; a callback
-    that raises is reported and the next message still comes."""
+    """RawReader: its own thread and rcl take (direct) or ordinary subscriptions (fallback); either way
+    every message of each topic in order, byte for byte, each callback holding the node's lock. Direct:
+    whatever is queued on the first topic (pulses) is handled before the next message of the second
+    (images); a callback that raises is reported and the next message still comes."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
-    from sensor_msgs.msg import Image
+    from sensor_msgs.msg import Image, TimeReference
 
     import fluo_common.ros.raw_take as raw_take
-    from fluo_common.ros.messages import image_to_cdr
+    from fluo_common.ros.messages import image_to_cdr, time_reference_to_msg
     from fluo_common.ros.qos import qos_for
     from fluo_common.ros.raw_publish import RawPublisher
 
@@ -75,18 +76,26 @@ def test_raw_reader_delivers_every_message_in_order_under_the_lock(ctx, monkeypa
         monkeypatch.setattr(raw_take, "_API", None)
     node = rclpy.create_node("raw_reader_test", context=ctx)
     lock = threading.RLock()
-    got, held, errors = [], [], []
+    order, images, held, errors = [], [], [], []
 
-    def on_data(data):
+    def on_pulse(msg):
         held.append(lock._is_owned())
-        if len(got) == 2 and not errors:
+        order.append(msg.source)
+
+    def on_image(data):
+        held.append(lock._is_owned())
+        if len(images) == 2 and not errors:
             errors.append("raised once")
             raise ValueError("a bad message")
-        got.append(data)
+        images.append(data)
+        order.append("image")
 
-    reader = raw_take.RawReader(node, Image, "/fluoro/image", qos_for("/fluoro/image"), on_data, lock=lock,
-                                on_error=lambda exc: errors.append(str(exc)))
+    reader = raw_take.RawReader(node, [
+        (TimeReference, "/fluoro/exposure", qos_for("/fluoro/exposure"), on_pulse, False),
+        (Image, "/fluoro/image", qos_for("/fluoro/image"), on_image, True),
+    ], lock=lock, on_error=lambda exc: errors.append(str(exc)))
     assert reader.direct is direct
+    pulses = node.create_publisher(TimeReference, "/fluoro/exposure", qos_for("/fluoro/exposure"))
     pub = RawPublisher(node.create_publisher(Image, "/fluoro/image", qos_for("/fluoro/image")))
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
@@ -94,21 +103,28 @@ def test_raw_reader_delivers_every_message_in_order_under_the_lock(ctx, monkeypa
     datas = [image_to_cdr(rng.integers(0, 4096, size=(48, 40), dtype=np.uint16), 10**9 + k, frame="x", index=k)
              for k in range(8)]
     try:
-        assert spin_until(ex, lambda: reader.get_publisher_count() == 1)
-        for d in datas:
-            pub.publish(d)
-        if direct:  # the executor never takes from the reader's subscription
-            assert spin_until(ex, lambda: len(got) == 7, timeout_s=10.0)
+        assert spin_until(ex, lambda: all(s.get_publisher_count() == 1 for s in reader.subscriptions.values()))
+        with lock:  # the reader waits for the lock: everything below is queued when it goes on
+            for k, d in enumerate(datas):
+                pub.publish(d)
+                pulses.publish(time_reference_to_msg(10**9 + k, source=f"pulse#{k}"))
+        if direct:  # the executor never takes from the reader's subscriptions
+            assert spin_until(ex, lambda: len(images) == 7 and len(order) == 15, timeout_s=10.0)
         else:
             with pytest.raises(ValueError, match="a bad message"):  # the executor reports it
-                spin_until(ex, lambda: len(got) == 7, timeout_s=10.0)
-            assert spin_until(ex, lambda: len(got) == 7, timeout_s=10.0)
+                spin_until(ex, lambda: len(images) == 7, timeout_s=10.0)
+            assert spin_until(ex, lambda: len(images) == 7 and len(order) == 15, timeout_s=10.0)
     finally:
         reader.close()
         reader.close()  # idempotent
         ex.shutdown()
         node.destroy_node()
-    assert got == datas[:2] + datas[3:] and all(held)
+    assert images == datas[:2] + datas[3:] and all(held)
+    assert [o for o in order if o != "image"] == [f"pulse#{k}" for k in range(8)]
     if direct:
         assert errors == ["raised once", "a bad message"]
+        # the reader took at most one message before it waited for the lock; then every queued pulse
+        # came before the next image
+        rest = order[1:] if order[0] == "image" else order
+        assert rest[:8] == [f"pulse#{k}" for k in range(8)] and rest[8:] == ["image"] * len(rest[8:])
         assert not any(t.name.startswith("raw-reader") for t in threading.enumerate())

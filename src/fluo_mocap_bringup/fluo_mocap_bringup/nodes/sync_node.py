@@ -124,22 +124,22 @@ class SyncNode(Node):
         self._inputs_done_wall: float | None = None
         self._markers_ended = False
 
-        # the image reader's thread and the executor's callbacks take turns (RawReader); held until the
-        # end of __init__, so no callback runs on a half-built node
+        # the fluoroscopy reader's thread and the executor's callbacks take turns (RawReader); held until
+        # the end of __init__, so no callback runs on a half-built node
         self._lock = threading.RLock()
         self._lock.acquire()
         self._image_pub = RawPublisher(self.create_publisher(Image, "/sync/image", qos_for("/sync/image")))
         self._markers_pub = self.create_publisher(MarkerArray, "/sync/markers", qos_for("/sync/markers"))
         self.status = StatusReporter(self, ROLE)
-        # pulses subscribed before progress: when both are ready the executor takes pulses first
+        # pulses and images on a reader thread of their own (RawReader), pulses first: an image is
+        # handled only once the pulses queued before it are in. Images raw, taken with their 3 MB copies
+        # made without the GIL, and re-stamped in their CDR bytes (no deserialise + serialise)
+        self._fluoro_reader = RawReader(self, [
+            (TimeReference, "/fluoro/exposure", deep_qos("/fluoro/exposure", 100), self._on_pulse, False),
+            (Image, "/fluoro/image", deep_qos("/fluoro/image", 30), self._on_image, True),
+        ], lock=self._lock, on_error=self._reader_failed)
         subs = {
-            "/fluoro/exposure": self.create_subscription(TimeReference, "/fluoro/exposure",
-                                                         self._locked(self._on_pulse),
-                                                         deep_qos("/fluoro/exposure", 100)),
-            # raw, on a reader thread of its own (RawReader: the 3 MB copies of the take without the
-            # GIL); the image is re-stamped in its CDR bytes (no deserialise + serialise)
-            "/fluoro/image": RawReader(self, Image, "/fluoro/image", deep_qos("/fluoro/image", 30), self._on_image,
-                                       lock=self._lock, on_error=self._reader_failed),
+            **self._fluoro_reader.subscriptions,
             # raw: the CDR is parsed directly (markers_from_cdr), ~15x cheaper than deserialising
             "/mocap/markers": self.create_subscription(MarkerArray, "/mocap/markers", self._locked(self._on_markers),
                                                        deep_qos("/mocap/markers", 300), raw=True),
@@ -164,7 +164,7 @@ class SyncNode(Node):
 
     def _reader_failed(self, exc: Exception) -> None:
         self.bad_messages += 1
-        self.status.error(f"/fluoro/image reader: {exc.__class__.__name__}: {exc}")
+        self.status.error(f"fluoroscopy reader: {exc.__class__.__name__}: {exc}")
 
     def _tick(self) -> None:
         if not self._ready and all(sub.get_publisher_count() > 0 for sub in self._wait_match):
@@ -375,7 +375,7 @@ class SyncNode(Node):
         }
 
     def close(self) -> None:
-        self._subs["/fluoro/image"].close()
+        self._fluoro_reader.close()
         if self.summary_path:
             Path(self.summary_path).write_text(json.dumps(self.summary(), indent=2))
 
