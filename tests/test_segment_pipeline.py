@@ -58,6 +58,40 @@ def test_predictor_loads_once_and_predicts_any_size(tiny_model):
         seg.predict(img[None])
 
 
+def test_single_model_keeps_weights_and_threads_and_matches_nnunets_predictor(tiny_model, monkeypatch):
+    import torch
+    from nnunetv2.inference.predict_from_raw_data import nnUNetPredictor
+
+    from fluo_segment.predict import FemurSegmenter, PredictorConfig
+
+    seg = FemurSegmenter(tiny_model["model"], PredictorConfig(threads=2))
+    stock = nnUNetPredictor(tile_step_size=0.5, use_gaussian=True, use_mirroring=False,
+                            perform_everything_on_device=False, device=torch.device("cpu"), verbose=False,
+                            verbose_preprocessing=False, allow_tqdm=False)
+    stock.initialize_from_trained_model_folder(str(tiny_model["model"]), use_folds=None,
+                                               checkpoint_name="checkpoint_final.pth")
+    net = type(seg._predictor.network)
+    loads, threads = [], []
+    real_load, real_forward = net.load_state_dict, net.forward
+    monkeypatch.setattr(net, "load_state_dict", lambda self, *a, **k: loads.append(1) or real_load(self, *a, **k))
+    monkeypatch.setattr(net, "forward",
+                        lambda self, x: threads.append(torch.get_num_threads()) or real_forward(self, x))
+    for i, sp in enumerate([None, (0.4, 0.4), None]):
+        img = synthetic_frames(1, (70, 90), seed=200 + i)[0].image
+        ours = seg.predict(img, spacing_mm=sp)
+        n_ours = len(loads)
+        assert threads and set(threads) == {2}  # every forward pass of every tile
+        threads.clear()
+        props = {"spacing": [999.0, *(seg.model_spacing_mm if sp is None else sp)]}
+        ref = np.asarray(stock.predict_single_npy_array(img.astype(np.float32)[None, None], props, None, None,
+                                                        False))[0] > 0
+        assert len(loads) == n_ours + 1  # nnU-Net's own predictor copies the weights in for every frame
+        assert threads and set(threads) == {1}  # and caps torch at nnUNet_def_n_proc = 1 meanwhile
+        threads.clear()
+        assert ref.shape == ours.shape and np.mean(ref != ours) < 1e-3
+    assert len(loads) == 3 + 1  # ours: once, at the first frame
+
+
 def test_predict_cli_writes_masks_overlays_and_nifti(tiny_model, tmp_path):
     import cv2
     import SimpleITK as sitk  # noqa: N813

@@ -9,7 +9,6 @@ them, about 1 s of acquisition), which dominates the p99 of ``all`` and is not a
 from __future__ import annotations
 
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -18,6 +17,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from _graph_helpers import BENCH, cached_phantom, run
+from _machine import describe_machine
 
 pytestmark = [pytest.mark.bench, pytest.mark.ros]
 
@@ -49,6 +49,6 @@ def test_bench_latency_image_to_sync(tmp_path):
     BENCH.mkdir(parents=True, exist_ok=True)
     (BENCH / "latency_sync.json").write_text(json.dumps(
         {"session": "walk 4 s, 648x664 mono16, real time",
-         "machine": f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f} at the end", **res}, indent=2))
+         "machine": describe_machine(), **res}, indent=2))
     for r in res.values():
         assert r["all"]["n"] == r["n_pairs"] == 60 and r["dropped"] == 0

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _machine import describe_machine
 
 os.environ.setdefault("ROS_DOMAIN_ID", str(10 + (os.getpid() + 31) % 150))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -152,6 +153,7 @@ def test_bench_recorder_vs_bare_writer(tmp_path):
     mbps = {k: _mbps(nbytes, s) for k, s in best.items()}
     mbps["recorder_dds"] = _mbps(summary_dds["payload_bytes"], secs_dds)
     result = {
+        "machine": describe_machine(),
         "frame_bytes": len(frames[0]),
         "frames": N_FRAMES,
         "repetitions": 3,

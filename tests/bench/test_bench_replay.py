@@ -13,7 +13,6 @@ every node; ``--processes``: the runner only). Writes ``runs/bench/replay_fast.j
 from __future__ import annotations
 
 import json
-import os
 import sys
 from pathlib import Path
 
@@ -22,6 +21,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from _graph_helpers import BENCH, cached_phantom, run
+from _machine import describe_machine
 
 pytestmark = [pytest.mark.bench, pytest.mark.ros]
 REPEATS = 3
@@ -61,7 +61,7 @@ def test_bench_replay_fast_full_resolution(tmp_path):
     (BENCH / "replay_fast.json").write_text(json.dumps(
         {"session": "walk 4 s, 1296x1328 mono16, 60 frames, 480 MoCap frames; replays_sync_16s: walk 16 s, "
                     "240 frames, 1680 MoCap frames", "goal": ">= 10x, 0 drops",
-         "machine": f"{os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f} at the end", **res}, indent=2))
+         "machine": describe_machine(), **res}, indent=2))
     assert res["replays_sync"]["dropped_max"] == 0
     assert res["replays_sync_processes"]["dropped_max"] == 0
     assert all(r["n_pairs"] == 60 for r in res["replays_sync"]["runs"])

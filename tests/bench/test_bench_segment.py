@@ -12,13 +12,13 @@ from __future__ import annotations
 
 import json
 import os
-import platform
 import statistics
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from _machine import describe_machine
 
 from fluo_segment.dataset import Case, export_dataset
 from fluo_segment.predict import FemurSegmenter, PredictorConfig
@@ -58,8 +58,7 @@ def _time(seg: FemurSegmenter, n: int = 20) -> dict:
 def test_bench_inference_ms_per_256_frame(tmp_path, repo_root):
     env_model = os.environ.get("FLUO_SEGMENT_MODEL")
     results: dict = {"frame_px": [SIZE, SIZE], "threads": 2, "device": "cpu", "target_ms": TARGET_MS,
-                     "cpu": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
-                     "load_avg_1min": os.getloadavg()[0]}
+                     "machine": describe_machine()}
     cfg = PredictorConfig(threads=2, use_mirroring=False)
     if env_model:
         results["given_model"] = _time(FemurSegmenter(env_model, cfg))

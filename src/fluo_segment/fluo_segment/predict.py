@@ -5,6 +5,13 @@ once, ``predict_single_npy_array`` per frame), so preprocessing (z-score normali
 model's spacing), sliding-window inference and resampling back are nnU-Net's. Test-time mirroring is
 off by default (four times faster on CPU for a 2-D model; the thesis used no ensembling either).
 
+For a single model (one fold) the predictor skips two per-frame costs of nnU-Net's
+``predict_logits_from_preprocessed_data``, which is written for ensembles: it copies every fold's
+weights into the network before each prediction (about 100 ms a frame on 2 CPU cores), and it caps
+torch at ``nnUNet_def_n_proc`` threads (1 here, to keep training's workers few) while it predicts.
+The single model's weights are loaded once and the network runs on the configured threads; the
+sliding window and everything around it stay nnU-Net's. The masks are the same (tested).
+
 Offline use (``fluo segment predict MODEL_DIR IMAGES... --out DIR``) writes, per image, ``<stem>_mask.png``
 (0/255), ``<stem>_overlay.png`` (mask in green over the frame, as thesis figure 3.8) and, for NIfTI
 inputs, ``<stem>_mask.nii.gz`` on the input's grid.
@@ -105,7 +112,7 @@ class FemurSegmenter:
         self.last_ms = float("nan")
 
     def _load(self, nnUNetPredictor, torch) -> None:
-        self._predictor = nnUNetPredictor(
+        self._predictor = _single_model_predictor_class(nnUNetPredictor, torch)(
             tile_step_size=self.config.tile_step_size, use_gaussian=True,
             use_mirroring=self.config.use_mirroring, perform_everything_on_device=self.config.device == "cuda",
             device=torch.device(self.config.device), verbose=False, verbose_preprocessing=False,
@@ -141,6 +148,25 @@ class FemurSegmenter:
         )
         self.last_ms = (time.perf_counter() - t0) * 1000.0
         return np.asarray(seg)[0] > 0
+
+
+def _single_model_predictor_class(nnUNetPredictor, torch):
+    """nnU-Net's predictor whose single model keeps its weights and threads between frames (module docstring)."""
+
+    class _SingleModelPredictor(nnUNetPredictor):
+        _weights_in_network = None  # the parameter dict last copied into the network
+
+        def predict_logits_from_preprocessed_data(self, data):
+            if len(self.list_of_parameters) != 1:  # an ensemble: nnU-Net's own loop over the folds
+                return super().predict_logits_from_preprocessed_data(data)
+            with torch.inference_mode():
+                params = self.list_of_parameters[0]
+                if self._weights_in_network is not params:
+                    getattr(self.network, "_orig_mod", self.network).load_state_dict(params)
+                    self._weights_in_network = params
+                return self.predict_sliding_window_return_logits(data).to("cpu")
+
+    return _SingleModelPredictor
 
 
 # ---------------------------------------------------------------- display
