@@ -33,6 +33,7 @@ import ctypes
 import threading
 from pathlib import Path
 
+from fluo_common.ros.messages import _NEW_BYTES
 from fluo_common.ros.raw_publish import _SerializedMessage
 
 __all__ = ["RawReader"]
@@ -65,14 +66,9 @@ def _load():
         fini.argtypes = [ctypes.POINTER(_SerializedMessage)]
         fini.restype = ctypes.c_int
         reset = lib.rcutils_reset_error
-        new = ctypes.pythonapi.PyBytes_FromStringAndSize
-        new.argtypes = [ctypes.c_void_p, ctypes.c_ssize_t]
-        new.restype = ctypes.py_object
-        as_string = ctypes.pythonapi.PyBytes_AsString
-        as_string.argtypes = [ctypes.py_object]
-        as_string.restype = ctypes.c_void_p
-        if not hasattr(_rclpy, "WaitSet"):
+        if _NEW_BYTES is None or not hasattr(_rclpy, "WaitSet"):
             return None
+        new, as_string = _NEW_BYTES
         return {"take": take, "default_alloc": default_alloc, "init": init, "fini": fini, "reset": reset,
                 "new": new, "as_string": as_string, "WaitSet": _rclpy.WaitSet}
     except (ImportError, OSError, AttributeError):
