@@ -3,7 +3,7 @@
 The model is trained once per test session (module fixture) with nnU-Net's own planning,
 preprocessing and trainer (``nnUNetTrainerFluoCPU``, subprocess) on frames of three phantom subjects
 (both legs in view, skin-marker beads), then evaluated on a fourth subject. Acceptance (issue 6):
-Dice >= 0.9 on the unseen subject. About 3 minutes on 2 idle cores (plan 30 s, 300 iterations of
+Dice >= 0.9 on the unseen subject. About 4 minutes on 2 idle cores (plan 30 s, 400 iterations of
 0.4 s, evaluation 15 s); 10-15 minutes when the cores are shared, hence ``slow``.
 """
 
@@ -22,7 +22,7 @@ SECONDS = 3.0
 TRAIN_SEEDS = (21, 22, 23)
 TEST_SEED = 29
 FRAMES_PER_SUBJECT = 14
-EPOCHS, ITERATIONS = 12, 25
+EPOCHS, ITERATIONS = 16, 25
 
 
 @pytest.fixture(scope="module")
