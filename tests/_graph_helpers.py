@@ -58,7 +58,7 @@ def run(session: Path, tmp: Path, *extra: str) -> dict:
 
 
 def truth_pairs(session: Path) -> tuple[dict[int, int], list[int]]:
-    from fluo_mocap_bringup.phantom.truth import load_truth
+    from fluo_common.truth import load_truth
 
     t = load_truth(session)
     pairs = {int(i): int(j) for i, j in zip(t.frame_indices, t.pulse_for_frame, strict=True) if j >= 0}

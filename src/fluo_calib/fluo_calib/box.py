@@ -165,8 +165,8 @@ def calibrate_box(session, *, auto_detect: bool = False, robust: bool = True, es
     ValueError
         Missing annotations, too few markers, a degenerate box, a failed PnP (message says which).
     """
-    from fluo_mocap_bringup.io.c3d import read_c3d
-    from fluo_mocap_bringup.io.dicom import read_fluoro
+    from fluo_common.io.c3d import read_c3d
+    from fluo_common.io.dicom import read_fluoro
 
     notes: list[str] = []
     trial = read_c3d(session.c3d_path)

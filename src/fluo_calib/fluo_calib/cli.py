@@ -36,7 +36,7 @@ __all__ = ["main", "truth_errors"]
 
 def truth_errors(session_root: Path, T_cam_from_mocap, *, sid_mm: float | None = None) -> dict:
     """Camera errors against phantom truth (only evaluation tools read ``truth/``)."""
-    from fluo_mocap_bringup.phantom.truth import load_truth
+    from fluo_common.truth import load_truth
 
     truth = load_truth(session_root)
     T_true = truth.T_cam_from_mocap

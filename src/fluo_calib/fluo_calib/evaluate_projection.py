@@ -37,9 +37,9 @@ def run_check(session, *, calibration: str | None = None, offset_ms: float = 0.0
     from fluo_calib.projection import projection_check
     from fluo_calib.session_camera import camera_for_session
     from fluo_calib.temporal import pair_frames_to_pulses
-    from fluo_mocap_bringup.io.c3d import read_c3d
-    from fluo_mocap_bringup.io.dicom import read_fluoro
-    from fluo_mocap_bringup.io.pulses import pulse_times_from_c3d
+    from fluo_common.io.c3d import read_c3d
+    from fluo_common.io.dicom import read_fluoro
+    from fluo_common.io.pulses import pulse_times_from_c3d
 
     trial = read_c3d(session.c3d_path)
     cal = load_calibration(calibration) if calibration else None

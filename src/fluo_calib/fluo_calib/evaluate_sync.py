@@ -68,9 +68,9 @@ def assess_session(session, *, marker: str | None = None, max_lag_ms: float = 50
         timing_statistics,
         track_marker,
     )
-    from fluo_mocap_bringup.io.c3d import read_c3d
-    from fluo_mocap_bringup.io.dicom import read_fluoro
-    from fluo_mocap_bringup.io.pulses import pulse_times_from_c3d
+    from fluo_common.io.c3d import read_c3d
+    from fluo_common.io.dicom import read_fluoro
+    from fluo_common.io.pulses import pulse_times_from_c3d
 
     trial = read_c3d(session.c3d_path)
     label = pendulum_marker(session, trial, marker)
@@ -133,7 +133,7 @@ def assess_session(session, *, marker: str | None = None, max_lag_ms: float = 50
         "notes": notes,
     }
     if session.has_truth:
-        from fluo_mocap_bringup.phantom.truth import load_truth
+        from fluo_common.truth import load_truth
 
         truth = load_truth(session.root)
         ok = paired & (np.arange(series.n_frames) < truth.exposure_times_ns.size)

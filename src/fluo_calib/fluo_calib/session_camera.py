@@ -96,7 +96,7 @@ def camera_for_session(session, *, trial=None, calibration: Calibration | None =
         notes.append("no tube markers configured: camera assumed where it was at calibration")
         return SessionCamera(intr, cal.T_cam_from_mocap, sid, None, cal, notes)
     if trial is None:
-        from fluo_mocap_bringup.io.c3d import read_c3d
+        from fluo_common.io.c3d import read_c3d
 
         trial = read_c3d(session.c3d_path)
     traj = {lab: trial.marker(lab) for lab in labels if lab in trial.labels}

@@ -185,7 +185,7 @@ def _load_truth(session: Session) -> _Truth:
     if not session.has_truth:
         raise ValueError(f"{session.root}: no truth/ folder; `fluo eval init` needs a phantom session "
                          "(fluo phantom OUT --kind walk)")
-    from fluo_mocap_bringup.phantom.truth import load_truth
+    from fluo_common.truth import load_truth
 
     tr = load_truth(session.root)
     idx = np.asarray(tr.frame_indices, dtype=int)
@@ -269,7 +269,7 @@ def evaluate_session(
     bone = load_bone_model(session.bone_path, cfg)
     init = Initializer(bone, cfg)
 
-    from fluo_mocap_bringup.io.c3d import read_c3d
+    from fluo_common.io.c3d import read_c3d
 
     trial = read_c3d(session.c3d_path)
     wanted = tuple(sorted({m for s in SHAFT_METHODS for m in required_markers(s, cfg.prefix)}))

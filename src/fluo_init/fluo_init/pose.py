@@ -126,7 +126,7 @@ class BoneModel:
 
     @classmethod
     def from_volume(cls, volume, config: InitConfig, *, threshold: float = 0.5) -> BoneModel:
-        """Build from a :class:`fluo_mocap_bringup.io.volume.Volume` holding a femur mask, label map or
+        """Build from a :class:`fluo_common.io.volume.Volume` holding a femur mask, label map or
         partial-volume bone fraction: voxels with ``data >= threshold`` are bone."""
         mask = np.asarray(volume.data) >= threshold
         if not mask.any():
@@ -136,8 +136,8 @@ class BoneModel:
 
 def load_bone_model(bone_path, config: InitConfig) -> BoneModel:
     """Read a segmented femur (NIfTI or DICOM series) with
-    :func:`fluo_mocap_bringup.io.volume.read_volume` and build its :class:`BoneModel`."""
-    from fluo_mocap_bringup.io.volume import read_volume
+    :func:`fluo_common.io.volume.read_volume` and build its :class:`BoneModel`."""
+    from fluo_common.io.volume import read_volume
 
     try:
         return BoneModel.from_volume(read_volume(bone_path), config)

@@ -3,7 +3,7 @@
 Not a phantom session (that is :mod:`fluo_mocap_bringup.phantom`): just enough anatomy to exercise
 the cubes with known answers. The femur is a voxelised union of a shaft cylinder and two condyle
 ellipsoids in the bone frame (RAS, origin at the grid centre, as
-:func:`fluo_mocap_bringup.io.volume.read_volume` defines it).
+:func:`fluo_common.io.volume.read_volume` defines it).
 """
 
 from __future__ import annotations

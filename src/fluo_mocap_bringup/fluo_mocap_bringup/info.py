@@ -128,8 +128,8 @@ def _dicom_modality(p: Path) -> str:
 
 
 def c3d_summary(path: Path, *, pulse_channel: str | None = None) -> dict[str, Any]:
-    from .io.c3d import read_c3d
-    from .io.pulses import pulse_times_from_c3d
+    from fluo_common.io.c3d import read_c3d
+    from fluo_common.io.pulses import pulse_times_from_c3d
 
     trial = read_c3d(path)
     markers = [n for n, k in enumerate(trial.kinds) if k == "marker"]
@@ -165,7 +165,7 @@ def _pulses(channel: str, times_ns: np.ndarray) -> dict[str, Any]:
 
 
 def dicom_summary(path: Path) -> dict[str, Any]:
-    from .io.dicom import read_fluoro
+    from fluo_common.io.dicom import read_fluoro
 
     s = read_fluoro(path)
     return {
@@ -188,7 +188,7 @@ def dicom_summary(path: Path) -> dict[str, Any]:
 
 
 def volume_summary(path: Path) -> dict[str, Any]:
-    from .io.volume import read_volume
+    from fluo_common.io.volume import read_volume
 
     v = read_volume(path)
     return {

@@ -38,7 +38,7 @@ class MocapSchedule:
 
     @classmethod
     def from_trial(cls, trial) -> MocapSchedule:
-        """From a :class:`fluo_mocap_bringup.io.c3d.C3DTrial`."""
+        """From a :class:`fluo_common.io.c3d.C3DTrial`."""
         t = np.asarray(trial.frame_times_ns(), dtype=np.int64)
         return cls(t, trial.first_frame + np.arange(t.size, dtype=np.int64))
 

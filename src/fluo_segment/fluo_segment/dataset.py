@@ -230,8 +230,8 @@ def cases_from_session(
         Skip frames whose mask is empty (femur out of view) instead of refusing them; the skipped
         frames are appended to ``skipped``.
     """
+    from fluo_common.io.dicom import read_fluoro
     from fluo_common.session import load_session
-    from fluo_mocap_bringup.io.dicom import read_fluoro
 
     session = load_session(session_dir)
     series = read_fluoro(session.fluoro_path)
@@ -259,7 +259,7 @@ def cases_from_session(
             raise DatasetError(
                 f"{session.root}: no truth/ folder (not a phantom session); give the lab masks with --masks"
             )
-        from fluo_mocap_bringup.phantom.truth import load_truth
+        from fluo_common.truth import load_truth
 
         truth = load_truth(session.root)
         truth_pos = {int(a): p for p, a in enumerate(np.asarray(truth.frame_indices, dtype=int))}

@@ -97,10 +97,10 @@ def evaluate_session(
 
     ``model_dir`` None evaluates the baseline alone.
     """
+    from fluo_common.io.c3d import read_c3d
+    from fluo_common.io.dicom import read_fluoro
     from fluo_common.session import load_session
-    from fluo_mocap_bringup.io.c3d import read_c3d
-    from fluo_mocap_bringup.io.dicom import read_fluoro
-    from fluo_mocap_bringup.phantom.truth import load_truth
+    from fluo_common.truth import load_truth
     from fluo_segment.baseline import classical_baseline_segment
     from fluo_segment.isolate import isolate_target, knee_and_thigh_uv
 

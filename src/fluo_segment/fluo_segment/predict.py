@@ -264,7 +264,7 @@ def read_image_file(path: str | Path) -> list[tuple[str, np.ndarray, tuple[float
             return [(f"{stem}_{i:04d}", a[i], None) for i in range(a.shape[0])]
         return [(stem, a, None)]
     if low.endswith((".dcm", ".dicom")) or path.is_dir():
-        from fluo_mocap_bringup.io.dicom import read_fluoro
+        from fluo_common.io.dicom import read_fluoro
 
         s = read_fluoro(path)
         sp = tuple(s.pixel_spacing_mm) if s.pixel_spacing_mm is not None else None

@@ -6,7 +6,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from fluo_common.topics import QosSpec, topic
 
-__all__ = ["qos_for", "qos_profile"]
+__all__ = ["deep_qos", "qos_for", "qos_profile"]
 
 
 def qos_profile(spec: QosSpec) -> QoSProfile:
@@ -27,3 +27,15 @@ def qos_profile(spec: QosSpec) -> QoSProfile:
 def qos_for(topic_name: str) -> QoSProfile:
     """The contract's QoS profile for ``topic_name``."""
     return qos_profile(topic(topic_name).qos)
+
+
+def deep_qos(topic_name: str, depth: int) -> QoSProfile:
+    """The contract's QoS of ``topic_name`` with a history of at least ``depth`` messages.
+
+    Depth is not part of QoS matching; a consumer that may stall (a loaded machine, the GIL) keeps up
+    to ``depth`` messages instead of losing the oldest after the contract's depth, and a publisher
+    that bursts keeps them for late or slow readers.
+    """
+    q = qos_for(topic_name)
+    q.depth = max(q.depth, int(depth))
+    return q

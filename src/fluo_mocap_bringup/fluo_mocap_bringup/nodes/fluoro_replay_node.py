@@ -20,6 +20,9 @@ from sensor_msgs.msg import CameraInfo, Image, TimeReference
 
 from fluo_common.camera import Intrinsics
 from fluo_common.frames import MOCAP, XRAY_DETECTOR, join_frame_id
+from fluo_common.io.c3d import read_c3d
+from fluo_common.io.dicom import read_fluoro
+from fluo_common.io.pulses import pulse_times_from_c3d
 from fluo_common.ros.messages import (
     ImageCdr,
     image_to_cdr,
@@ -28,15 +31,12 @@ from fluo_common.ros.messages import (
     time_to_ns,
 )
 from fluo_common.ros.node_main import run_node
-from fluo_common.ros.qos import qos_for
+from fluo_common.ros.qos import deep_qos, qos_for
 from fluo_common.ros.raw_publish import RawPublisher
 from fluo_common.ros.status import StatusReporter
 from fluo_common.session import load_session
-from fluo_mocap_bringup.io.c3d import read_c3d
-from fluo_mocap_bringup.io.dicom import read_fluoro
-from fluo_mocap_bringup.io.pulses import pulse_times_from_c3d
 from fluo_mocap_bringup.replay import FluoroSchedule, due_until
-from fluo_mocap_bringup.ros.progress import ProgressChannel, deep_qos
+from fluo_mocap_bringup.ros.progress import ProgressChannel
 
 __all__ = ["FluoroReplayNode", "main"]
 

@@ -16,13 +16,14 @@ from rosgraph_msgs.msg import Clock
 from visualization_msgs.msg import MarkerArray
 
 from fluo_common.frames import MOCAP
+from fluo_common.io.c3d import read_c3d
 from fluo_common.ros.messages import markers_to_cdr, ns_to_time
 from fluo_common.ros.node_main import run_node
+from fluo_common.ros.qos import deep_qos
 from fluo_common.ros.status import StatusReporter
 from fluo_common.session import load_session
-from fluo_mocap_bringup.io.c3d import read_c3d
 from fluo_mocap_bringup.replay import MocapSchedule, Pacer
-from fluo_mocap_bringup.ros.progress import ProgressChannel, deep_qos, parse_roles
+from fluo_mocap_bringup.ros.progress import ProgressChannel, parse_roles
 
 __all__ = ["MocapReplayNode", "main"]
 

@@ -29,11 +29,11 @@ from fluo_common.ros.messages import (
     time_to_ns,
 )
 from fluo_common.ros.node_main import run_node
-from fluo_common.ros.qos import qos_for
+from fluo_common.ros.qos import deep_qos, qos_for
 from fluo_common.ros.raw_publish import RawPublisher
 from fluo_common.ros.raw_take import RawReader
 from fluo_common.ros.status import StatusReporter
-from fluo_mocap_bringup.ros.progress import ProgressChannel, deep_qos, drain, parse_roles
+from fluo_mocap_bringup.ros.progress import ProgressChannel, drain, parse_roles
 from fluo_mocap_bringup.sync import (
     MarkerBuffer,
     Paired,

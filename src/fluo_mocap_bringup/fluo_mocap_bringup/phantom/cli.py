@@ -147,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     calib = None
     T_walk = None
     if args.calibration_box is not None:
-        from fluo_mocap_bringup.phantom.truth import load_truth
+        from fluo_common.truth import load_truth
 
         box_truth = load_truth(args.calibration_box)
         T_walk = moved_camera(box_truth.T_cam_from_mocap, rng=np.random.default_rng([args.seed, 23]))

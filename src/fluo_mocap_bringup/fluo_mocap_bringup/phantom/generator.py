@@ -17,6 +17,7 @@ import numpy as np
 
 from fluo_common.camera import Intrinsics
 from fluo_common.transforms import Pose6, RigidTransform
+from fluo_common.truth import save_truth
 from fluo_mocap_bringup.phantom import lab
 from fluo_mocap_bringup.phantom.anatomy import Primitive, build_leg
 from fluo_mocap_bringup.phantom.bone import build_bone_model, epicondyle_landmarks, write_nifti
@@ -32,7 +33,6 @@ from fluo_mocap_bringup.phantom.markers import (
     occlusion_mask,
     trajectories,
 )
-from fluo_mocap_bringup.phantom.truth import save_truth
 from fluo_mocap_bringup.phantom.writers import write_c3d, write_dicom_frame, write_session_yaml
 from fluo_mocap_bringup.phantom.xray import detector_image, line_integral, render_paths
 

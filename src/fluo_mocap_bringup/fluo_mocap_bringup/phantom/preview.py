@@ -42,7 +42,7 @@ def write_preview(session_dir: Path, i: int, img: np.ndarray, path: Path | None 
     """Write the overlay of written frame ``i`` (``img``) to ``<session>/preview.png``."""
     import cv2
 
-    from fluo_mocap_bringup.phantom.truth import load_truth
+    from fluo_common.truth import load_truth
 
     truth = load_truth(session_dir)
     try:

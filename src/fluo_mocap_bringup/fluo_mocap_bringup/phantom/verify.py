@@ -19,7 +19,7 @@ import numpy as np
 
 from fluo_common.camera import project_points
 from fluo_common.session import load_session
-from fluo_mocap_bringup.phantom.truth import Truth, load_truth
+from fluo_common.truth import Truth, load_truth
 
 __all__ = ["CheckResult", "check_files", "check_marker_discs", "check_mask", "check_pulses", "verify_session"]
 

@@ -33,26 +33,13 @@ from dataclasses import dataclass, field
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-__all__ = ["PROGRESS_TOPIC", "Peer", "ProgressChannel", "deep_qos", "drain", "parse_roles"]
+__all__ = ["PROGRESS_TOPIC", "Peer", "ProgressChannel", "drain", "parse_roles"]
 
 PROGRESS_TOPIC = "/fluo/progress"
 _PUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
 _SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200, reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
-
-
-def deep_qos(topic: str, depth: int) -> QoSProfile:
-    """The contract's QoS of ``topic`` with a deeper subscriber queue.
-
-    Depth is not part of QoS matching; a consumer that may stall (a loaded machine, the GIL) keeps up
-    to ``depth`` messages instead of losing the oldest after 10.
-    """
-    from fluo_common.ros.qos import qos_for
-
-    q = qos_for(topic)
-    q.depth = max(q.depth, int(depth))
-    return q
 
 
 def drain(subscription, limit: int = 64):

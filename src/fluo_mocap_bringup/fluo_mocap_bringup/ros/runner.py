@@ -211,8 +211,9 @@ def _make_monitor(context, roles: list[str], *, skip: frozenset[str] = frozenset
     roles' streams."""
     from rclpy.node import Node
 
+    from fluo_common.ros.qos import deep_qos
     from fluo_common.topics import TOPICS
-    from fluo_mocap_bringup.ros.progress import ProgressChannel, deep_qos, drain
+    from fluo_mocap_bringup.ros.progress import ProgressChannel, drain
     from fluo_mocap_bringup.ros.recorder import import_message_type
 
     class RunMonitor(Node):

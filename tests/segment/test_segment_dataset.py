@@ -124,8 +124,8 @@ def small_session(tmp_path_factory):
 def test_session_export_with_truth_and_with_lab_masks(small_session, tmp_path, capsys):
     import cv2
 
-    from fluo_mocap_bringup.io.dicom import read_fluoro
-    from fluo_mocap_bringup.phantom.truth import load_truth
+    from fluo_common.io.dicom import read_fluoro
+    from fluo_common.truth import load_truth
 
     cases = cases_from_session(small_session, every=2, skip_empty=True)
     series, truth = read_fluoro(small_session / "fluoro"), load_truth(small_session)

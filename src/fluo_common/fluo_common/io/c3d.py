@@ -242,7 +242,7 @@ def read_c3d(path: str | os.PathLike) -> C3DTrial:
     OSError
         The file cannot be opened.
     """
-    import ezc3d  # imported here: keeps `import fluo_mocap_bringup.io` cheap
+    import ezc3d  # imported here: keeps `import fluo_common.io` cheap
 
     path = Path(path)
     if not path.is_file():

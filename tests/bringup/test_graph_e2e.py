@@ -24,10 +24,10 @@ def hard(tmp_path_factory):
 
 
 def _expected_counts(session):
+    from fluo_common.io.c3d import read_c3d
+    from fluo_common.io.dicom import read_fluoro
+    from fluo_common.io.pulses import pulse_times_from_c3d
     from fluo_common.session import load_session
-    from fluo_mocap_bringup.io.c3d import read_c3d
-    from fluo_mocap_bringup.io.dicom import read_fluoro
-    from fluo_mocap_bringup.io.pulses import pulse_times_from_c3d
 
     s = load_session(session)
     trial = read_c3d(s.c3d_path)
@@ -81,7 +81,7 @@ def test_fast_run_with_drops_and_spurious_pulses(hard, tmp_path):
     assert 0 < out["pipeline_real_time_factor"] <= out["real_time_factor"] * 1.5
     assert out["clock_drift_ppm"] == pytest.approx(-40.0, abs=150.0)
     # exposure stamps are the detected pulse times (sub-ms from the true exposure instants)
-    from fluo_mocap_bringup.phantom.truth import load_truth
+    from fluo_common.truth import load_truth
 
     t = load_truth(hard)
     true_ns = dict(zip(t.frame_indices.tolist(), t.exposure_times_ns.tolist(), strict=True))

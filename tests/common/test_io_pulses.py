@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from conftest import REPO_ROOT, shared_file
 
-from fluo_mocap_bringup.io.c3d import read_c3d
-from fluo_mocap_bringup.io.pulses import detect_pulses, pulse_levels, pulse_times_from_c3d
+from fluo_common.io.c3d import read_c3d
+from fluo_common.io.pulses import detect_pulses, pulse_levels, pulse_times_from_c3d
 
 FIXTURE = REPO_ROOT / "bags" / "fixtures" / "tiny_walk.c3d"
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from conftest import REPO_ROOT, shared_file
 
-from fluo_mocap_bringup.io.volume import read_volume
+from fluo_common.io.volume import read_volume
 
 FIXTURE = REPO_ROOT / "bags" / "fixtures" / "tiny_femur.nii.gz"
 

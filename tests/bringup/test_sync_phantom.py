@@ -7,13 +7,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from fluo_common.io.c3d import read_c3d
+from fluo_common.io.dicom import read_fluoro
+from fluo_common.io.pulses import pulse_times_from_c3d
 from fluo_common.session import load_session
-from fluo_mocap_bringup.io.c3d import read_c3d
-from fluo_mocap_bringup.io.dicom import read_fluoro
-from fluo_mocap_bringup.io.pulses import pulse_times_from_c3d
+from fluo_common.truth import load_truth
 from fluo_mocap_bringup.phantom.config import PhantomConfig
 from fluo_mocap_bringup.phantom.generator import generate
-from fluo_mocap_bringup.phantom.truth import load_truth
 from fluo_mocap_bringup.sync import pair_offline
 
 

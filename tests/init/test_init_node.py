@@ -9,7 +9,7 @@ import fluo_common.ros  # noqa: F401  (AMENT_PREFIX_PATH)
 
 rclpy = pytest.importorskip("rclpy")
 nib = pytest.importorskip("nibabel")
-pytest.importorskip("fluo_mocap_bringup.io.volume")
+pytest.importorskip("fluo_common.io.volume")
 
 from _ros import spin_until  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402

@@ -237,7 +237,7 @@ def test_each_node_alone_in_its_own_process(walk, tmp_path):
     from sensor_msgs.msg import Image
 
     import fluo_common.ros  # noqa: F401
-    from fluo_mocap_bringup.ros.progress import deep_qos
+    from fluo_common.ros.qos import deep_qos
     from fluo_mocap_bringup.ros.runner import dds_env
 
     dom = domain_id()
@@ -313,7 +313,7 @@ def test_no_pulse_channel_is_reported_and_images_keep_flowing(walk, tmp_path):
 
 @pytest.mark.ros
 def test_dicom_folder_with_a_missing_frame(walk, tmp_path):
-    from fluo_mocap_bringup.io.dicom import read_fluoro
+    from fluo_common.io.dicom import read_fluoro
 
     bad = tmp_path / "missing"
     shutil.copytree(walk, bad)

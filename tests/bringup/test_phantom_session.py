@@ -10,10 +10,10 @@ import pytest
 
 from fluo_common.session import load_session
 from fluo_common.transforms import Pose6, RigidTransform
+from fluo_common.truth import load_truth
 from fluo_mocap_bringup.phantom.cli import main as phantom_main
 from fluo_mocap_bringup.phantom.config import PhantomConfig
 from fluo_mocap_bringup.phantom.generator import generate
-from fluo_mocap_bringup.phantom.truth import load_truth
 from fluo_mocap_bringup.phantom.verify import check_files, check_marker_discs, check_mask, check_pulses
 
 WALK = dict(kind="walk", seconds=2.0, scale=0.1, seed=5, drop_pulses=2, extra_pulses=1, drop_frames=3,
@@ -139,8 +139,8 @@ def test_deterministic_for_a_seed(tmp_path):
 
 # ------------------------------------------------------------------ the project's readers (issue 2)
 def test_project_c3d_reader_and_pulses(walk):
-    c3d = pytest.importorskip("fluo_mocap_bringup.io.c3d")
-    pulses = pytest.importorskip("fluo_mocap_bringup.io.pulses")
+    c3d = pytest.importorskip("fluo_common.io.c3d")
+    pulses = pytest.importorskip("fluo_common.io.pulses")
     s = load_session(walk)
     t = load_truth(walk)
     trial = c3d.read_c3d(s.c3d_path)
@@ -157,7 +157,7 @@ def test_project_c3d_reader_and_pulses(walk):
 
 
 def test_project_dicom_reader(walk):
-    dicom = pytest.importorskip("fluo_mocap_bringup.io.dicom")
+    dicom = pytest.importorskip("fluo_common.io.dicom")
     t = load_truth(walk)
     series = dicom.read_fluoro(load_session(walk).fluoro_path)
     assert series.n_frames == t.frame_indices.size
@@ -168,7 +168,7 @@ def test_project_dicom_reader(walk):
 
 
 def test_project_volume_reader(walk):
-    volume = pytest.importorskip("fluo_mocap_bringup.io.volume")
+    volume = pytest.importorskip("fluo_common.io.volume")
     from fluo_mocap_bringup.phantom.bone import epicondyle_landmarks
 
     t = load_truth(walk)

@@ -11,7 +11,7 @@ import pydicom
 import pytest
 from conftest import REPO_ROOT, shared_file
 
-from fluo_mocap_bringup.io.dicom import FluoroSeries, read_fluoro
+from fluo_common.io.dicom import FluoroSeries, read_fluoro
 
 FIXTURES = REPO_ROOT / "bags" / "fixtures"
 MULTI = FIXTURES / "tiny_fluoro.dcm"

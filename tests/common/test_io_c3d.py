@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from conftest import REPO_ROOT, shared_file
 
-from fluo_mocap_bringup.io.c3d import C3DTrial, ChannelNotFoundError, read_c3d
+from fluo_common.io.c3d import C3DTrial, ChannelNotFoundError, read_c3d
 
 FIXTURE = REPO_ROOT / "bags" / "fixtures" / "tiny_walk.c3d"
 MOVEMENT = "c3d/pyCGM_Movement_trial.c3d"
