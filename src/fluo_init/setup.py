@@ -9,6 +9,18 @@ CONSOLE_SCRIPTS = [
     "initializer_node = fluo_init.nodes.initializer_node:main",
 ]
 
+# What this package plugs into the application (fluo_common.plugins): graph roles, `fluo` verbs
+# and `fluo eval` stages, each naming a spec in the light module fluo_init/plugin.py.
+PLUGINS: dict[str, list[str]] = {
+    "fluo.roles": [
+        "initializer = fluo_init.plugin:INITIALIZER_ROLE",
+    ],
+    "fluo.verbs": [],
+    "fluo.eval": [
+        "init = fluo_init.plugin:INIT_EVAL",
+    ],
+}
+
 setup(
     name=PACKAGE,
     version="0.1.0",
@@ -22,5 +34,5 @@ setup(
     zip_safe=True,
     python_requires=">=3.11",
     license="Apache-2.0",
-    entry_points={"console_scripts": CONSOLE_SCRIPTS},
+    entry_points={"console_scripts": CONSOLE_SCRIPTS, **PLUGINS},
 )

@@ -13,6 +13,26 @@ CONSOLE_SCRIPTS = [
     "sync_node = fluo_mocap_bringup.nodes.sync_node:main",
 ]
 
+# What this package plugs into the application (fluo_common.plugins): graph roles, `fluo` verbs
+# and `fluo eval` stages, each naming a spec in the light module fluo_mocap_bringup/plugin.py.
+PLUGINS: dict[str, list[str]] = {
+    "fluo.roles": [
+        "mocap_replay = fluo_mocap_bringup.plugin:MOCAP_REPLAY_ROLE",
+        "fluoro_replay = fluo_mocap_bringup.plugin:FLUORO_REPLAY_ROLE",
+        "sync = fluo_mocap_bringup.plugin:SYNC_ROLE",
+        "recorder = fluo_mocap_bringup.plugin:RECORDER_ROLE",
+    ],
+    "fluo.verbs": [
+        "info = fluo_mocap_bringup.plugin:INFO_VERB",
+        "phantom = fluo_mocap_bringup.plugin:PHANTOM_VERB",
+        "run = fluo_mocap_bringup.plugin:RUN_VERB",
+        "bag = fluo_mocap_bringup.plugin:BAG_VERB",
+        "eval = fluo_mocap_bringup.plugin:EVAL_VERB",
+        "demo = fluo_mocap_bringup.plugin:DEMO_VERB",
+    ],
+    "fluo.eval": [],
+}
+
 setup(
     name=PACKAGE,
     version="0.1.0",
@@ -26,5 +46,5 @@ setup(
     zip_safe=True,
     python_requires=">=3.11",
     license="Apache-2.0",
-    entry_points={"console_scripts": CONSOLE_SCRIPTS},
+    entry_points={"console_scripts": CONSOLE_SCRIPTS, **PLUGINS},
 )

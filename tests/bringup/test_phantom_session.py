@@ -11,7 +11,7 @@ import pytest
 from fluo_common.session import load_session
 from fluo_common.transforms import Pose6, RigidTransform
 from fluo_common.truth import load_truth
-from fluo_mocap_bringup.phantom.cli import main as phantom_main
+from fluo_mocap_bringup.cli.phantom import main as phantom_main
 from fluo_mocap_bringup.phantom.config import PhantomConfig
 from fluo_mocap_bringup.phantom.generator import generate
 from fluo_mocap_bringup.phantom.verify import check_files, check_marker_discs, check_mask, check_pulses

@@ -177,15 +177,23 @@ def test_runner_fast_settings_and_dds_profile(tmp_path, monkeypatch):
     monkeypatch.setenv("FASTRTPS_DEFAULT_PROFILES_FILE", "/elsewhere.xml")
     assert runner.dds_env(tmp_path) == {}  # the user's profile wins
     assert runner.malloc_env()["MALLOC_MMAP_THRESHOLD_"] == str(32 << 20)
-    args = runner.build_parser().parse_args(["S", "--fast"])
-    roles = ["mocap_replay", "fluoro_replay", "sync", "segmentation"]
-    p = runner._node_params("mocap_replay", roles, args, processes=False, tmp=None)
+    from fluo_common.plugins import roles as discovered_roles
+    from fluo_mocap_bringup.ros.runner.params import node_params
+
+    config = runner.RunConfig.from_args(runner.build_parser().parse_args(["S", "--fast"]))
+    registry = discovered_roles()
+    roles = {r: registry[r].spec for r in ("mocap_replay", "fluoro_replay", "sync", "segmentation")}
+    p = node_params("mocap_replay", roles, config, processes=False, tmp=None)
     assert p["window_frames"] == runner.FAST_WINDOW_FRAMES and p["clock_every"] == runner.FAST_CLOCK_EVERY
     assert p["use_sim_time"] is False and p["pace_by"] == "fluoro_replay,sync"
-    assert runner._node_params("sync", roles, args, processes=False, tmp=None)["use_sim_time"] is True
-    assert runner._node_params("segmentation", roles, args, processes=False, tmp=None)["queue_size"] >= 25
-    assert runner._not_monitored(args) == {"/fluoro/image", "/sync/image"}
-    assert runner._not_monitored(runner.build_parser().parse_args(["S"])) == frozenset()  # real time: all
+    assert p["min_subscribers"] == 2  # the runner's counter and the sync
+    assert node_params("sync", roles, config, processes=False, tmp=None)["use_sim_time"] is True
+    assert node_params("segmentation", roles, config, processes=False, tmp=None)["queue_size"] >= 25
+    assert config.not_monitored == {"/fluoro/image", "/sync/image"}
+    real_time = runner.RunConfig.from_args(runner.build_parser().parse_args(["S"]))
+    assert real_time.not_monitored == frozenset()  # real time: all
+    with pytest.raises(ValueError, match="--rate"):
+        runner.RunConfig.from_args(runner.build_parser().parse_args(["S", "--rate", "0"]))
 
 
 def test_executor_choice(monkeypatch):

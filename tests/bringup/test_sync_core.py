@@ -261,7 +261,17 @@ def test_markers_never_cross_a_long_occlusion():
     np.testing.assert_allclose(short["B"], [1.0, 1.0, 205.0])
     long_ = buf.at(515_000_000)  # gap 490..550 ms = 60 ms: absent
     assert "B" not in long_ and "A" in long_
-    assert buf.covers(990_000_000) and not buf.covers(991_000_000)
+    # newest frame 990 ms: an instant is covered once max_gap_ns (30 ms) and two frames lie beyond it
+    assert buf.covers(960_000_000) and not buf.covers(961_000_000)
+
+
+def test_marker_buffer_waits_for_the_cubic_frames():
+    buf = MarkerBuffer(max_gap_ns=30_000_000)
+    for t in (0, 10_000_000, 20_000_000):
+        buf.add(t, {"A": np.zeros(3)})
+    assert not buf.covers(5_000_000)  # newest 20 ms < 5 + 30 ms
+    buf.add(40_000_000, {"A": np.zeros(3)})
+    assert buf.covers(5_000_000) and not buf.covers(20_000_000)  # one frame after 20 ms: no i+2 yet
 
 
 def test_marker_buffer_forgets_old_frames_and_ignores_nan():

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fluo_calib.projection import interpolate_markers, projection_check
+from fluo_calib.projection import projection_check
 from fluo_calib.synthetic import camera, render_beads
 from fluo_calib.temporal import (
     cross_correlate,
@@ -16,6 +16,7 @@ from fluo_calib.temporal import (
     track_marker,
 )
 from fluo_common.camera import project_points
+from fluo_common.markers import markers_at
 
 MS = 1_000_000
 OFFSET_TOL_MS = 0.3
@@ -100,7 +101,7 @@ def test_track_marker_and_projection_check_on_rendered_frames():
     mt = np.round(np.arange(0, 0.6, 0.01) * 1e9).astype(np.int64)
     traj = aim + (_pendulum(mt / 1e9) - [0.0, 0.0, 500.0]) * 0.2
     et = np.round(t * 1e9).astype(np.int64)
-    assert np.allclose(interpolate_markers(mt, traj, et), path, atol=0.05)
+    assert np.allclose(markers_at(mt, traj[:, None], et)[:, 0], path, atol=0.05)
     rep = projection_check(lambda i: frames[i], range(8), range(8), et, mt, {"PEND": traj}, intr, T,
                            pixel_spacing_mm=0.3, sid_mm=1300.0)
     s = rep.summary()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from fluo_calib.calibration_file import Calibration, CalibrationFileError, load_calibration, save_calibration
-from fluo_calib.session_camera import CameraTracker, intrinsics_for_trial
+from fluo_calib.session_camera import CameraTracker, TrackerConfig, intrinsics_for_trial
 from fluo_calib.synthetic import camera, tube_cluster
 from fluo_calib.tube import cluster_positions, tube_update, update_camera
 from fluo_common.transforms import RigidTransform, matrix_from_euler_zyx
@@ -112,7 +112,7 @@ def test_intrinsics_for_a_trial_with_another_sid():
 def test_tracker_publishes_on_move_and_keeps_last_good():
     _, T0 = camera()
     cal = _calibration(T0, tube_cluster(T0))
-    tr = CameraTracker(cal, window=1, move_threshold_mm=0.5)
+    tr = CameraTracker(cal, config=TrackerConfig(window=1, move_threshold_mm=0.5))
     ev = tr.update(tube_cluster(T0))
     assert ev.publish and ev.T_cam_from_mocap.distance_to(T0)[0] < 1e-6
     assert not tr.update(tube_cluster(T0)).publish  # did not move: nothing new

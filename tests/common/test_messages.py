@@ -8,7 +8,9 @@ from scipy.spatial.transform import Rotation
 
 from fluo_common.camera import Intrinsics
 from fluo_common.ros.messages import (
+    camera_from_msg,
     camera_info_to_intrinsics,
+    camera_to_msg,
     image_to_msg,
     intrinsics_to_camera_info,
     markers_to_msg,
@@ -85,6 +87,35 @@ def test_pose_and_transform_round_trip():
     T3, stamp3 = transform_msg_to_transform(tm)
     assert stamp3 == 88 and T3.name == "T_mocap_from_cam"
     assert np.allclose(T3.as_matrix(), T.inverse().as_matrix(), atol=1e-9)
+
+
+def test_calibrated_camera_round_trip_carries_the_pose_in_metres():
+    rng = np.random.default_rng(11)
+    R = Rotation.random(random_state=rng).as_matrix()
+    source_mm = np.array([1250.0, -340.5, 980.25])  # X-ray source in the MoCap frame
+    T_mocap_from_cam = RigidTransform(R, source_mm, "mocap", "cam")
+    T_cam_from_mocap = T_mocap_from_cam.inverse()
+    msg = camera_to_msg(T_cam_from_mocap, 5_000_000_007)
+    # on the wire: the camera pose in the MoCap frame (tf's meaning), metres
+    assert (msg.header.frame_id, msg.child_frame_id) == ("mocap", "cam")
+    tr = msg.transform.translation
+    np.testing.assert_allclose([tr.x, tr.y, tr.z], source_mm / 1000.0, atol=1e-12)
+    back, stamp = camera_from_msg(msg)
+    assert stamp == 5_000_000_007 and back.name == "T_cam_from_mocap"
+    np.testing.assert_allclose(back.as_matrix(), T_cam_from_mocap.as_matrix(), atol=1e-9)
+    p_mocap = np.array([100.0, 200.0, 300.0])
+    np.testing.assert_allclose(back.apply(p_mocap), T_cam_from_mocap.apply(p_mocap), atol=1e-9)
+    assert time_to_ns(camera_to_msg(T_cam_from_mocap, -5).header.stamp) == 0  # before the clock: 0
+
+
+def test_calibrated_camera_refuses_other_frames():
+    T = RigidTransform.identity("cam", "mocap")
+    with pytest.raises(ValueError, match="T_cam_from_mocap"):
+        camera_to_msg(T.inverse(), 0)
+    msg = camera_to_msg(T, 0)
+    msg.header.frame_id = "world"
+    with pytest.raises(ValueError, match="frame_id 'world'"):
+        camera_from_msg(msg)
 
 
 def test_time_reference_round_trip():

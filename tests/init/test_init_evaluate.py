@@ -1,4 +1,5 @@
-"""``fluo eval init``: marker interpolation, error conventions, and the whole evaluation on a phantom."""
+"""``fluo eval init``: error conventions and the whole evaluation on a phantom (the marker interpolation
+rule is tested in tests/common/test_markers.py)."""
 
 from __future__ import annotations
 
@@ -7,29 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from fluo_init.evaluate import interpolate_markers, main, pose_errors
-
-
-def test_cubic_interpolation_is_exact_for_cubics_and_falls_back_to_linear():
-    ft = (np.arange(8) * 10_000_000).astype(np.int64)  # 100 Hz
-    s = ft / 1e9
-    traj = np.stack([1 + 2 * s - 30 * s**2 + 500 * s**3, 0 * s, 5 + s], axis=1)
-    pts = np.stack([traj, traj + 1.0], axis=1)  # two markers
-    pts[3, 1] = np.nan  # marker B occluded at frame 3
-    t = np.array([25_000_000, 45_000_000, 65_000_000, -1, 70_000_000, 71_000_000], dtype=np.int64)
-    out = interpolate_markers(ft, pts, ["A", "B"], t)
-    tt = t[0] / 1e9
-    np.testing.assert_allclose(out[0]["A"][0], 1 + 2 * tt - 30 * tt**2 + 500 * tt**3, atol=1e-12)
-    assert "B" not in out[0]  # a neighbour is occluded: absent, never guessed
-    np.testing.assert_allclose(out[1]["B"], 0.5 * (pts[4, 1] + pts[5, 1]))  # cubic impossible: linear
-    assert "A" in out[2] and "B" in out[2]  # near the end: linear (no frame i+2)
-    assert out[3] == {}  # before the recording
-    np.testing.assert_allclose(out[4]["A"], traj[-1])
-    assert out[5] == {}  # after the recording: never extrapolated
-    lin = interpolate_markers(ft, pts, ["A", "B"], t[:1], method="linear")
-    np.testing.assert_allclose(lin[0]["A"], 0.5 * (traj[2] + traj[3]))
-    with pytest.raises(ValueError, match="cubic or linear"):
-        interpolate_markers(ft, pts, ["A", "B"], t, method="spline")
+from fluo_init.evaluate import main, pose_errors
 
 
 def test_pose_errors_axes_and_wrapping():

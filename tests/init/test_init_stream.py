@@ -8,7 +8,7 @@ import pytest
 from fluo_common.frames import BONE, CAM, MOCAP
 from fluo_common.transforms import RigidTransform
 from fluo_init.pose import BoneModel, InitConfig, Initializer
-from fluo_init.stream import InitStream
+from fluo_init.stream import InitStream, StreamConfig
 from fluo_init.synthetic import place_markers, synthetic_femur
 
 T_CAM_FROM_MOCAP = RigidTransform.from_rotvec([0.0, 0.0, 1.5], [-100.0, 1100.0, 0.0], to_frame=CAM,
@@ -29,14 +29,14 @@ def setup():
 
 def test_frames_wait_for_the_camera_then_flow(setup):
     init, truth, markers = setup
-    s = InitStream(init, pending_max=2)
+    s = InitStream(init, StreamConfig(pending_max=2))
     assert s.add_markers(0, 10, markers[0]) is None
     assert s.add_markers(1, 20, markers[1]) is None
     assert s.add_markers(2, 30, markers[2]) is None  # pushes frame 0 out
     assert s.counts["dropped_no_camera"] == 1
-    with pytest.raises(ValueError, match="T_mocap_from_cam"):
-        s.set_camera(T_CAM_FROM_MOCAP)
-    outs = s.set_camera(T_CAM_FROM_MOCAP.inverse())
+    with pytest.raises(ValueError, match="T_cam_from_mocap"):
+        s.set_camera(T_CAM_FROM_MOCAP.inverse())
+    outs = s.set_camera(T_CAM_FROM_MOCAP)
     assert [o.index for o in outs] == [1, 2] and all(o.ok for o in outs)
     assert outs[0].T_cam_from_bone.distance_to(truth[1])[0] < 1e-6
     out = s.add_markers(3, 40, markers[3])
@@ -46,7 +46,7 @@ def test_frames_wait_for_the_camera_then_flow(setup):
 def test_missing_markers_refuse_the_frame_and_are_counted(setup):
     init, _, markers = setup
     s = InitStream(init)
-    s.set_camera(T_CAM_FROM_MOCAP.inverse())
+    s.set_camera(T_CAM_FROM_MOCAP)
     m = dict(markers[0])
     del m["RKNM"]
     out = s.add_markers(7, 70, m)
@@ -57,8 +57,8 @@ def test_missing_markers_refuse_the_frame_and_are_counted(setup):
 
 def test_registered_poses_correct_the_following_frames(setup):
     init, truth, markers = setup
-    s = InitStream(init, bias_mode="camera")
-    s.set_camera(T_CAM_FROM_MOCAP.inverse())
+    s = InitStream(init, StreamConfig(bias_mode="camera"))
+    s.set_camera(T_CAM_FROM_MOCAP)
     offset = np.array([0.0, -35.0, 5.0])
     out0 = s.add_markers(0, 0, markers[0])
     # the "registration" says the bone is 35 mm nearer the source and 5 mm higher than the init
@@ -69,4 +69,4 @@ def test_registered_poses_correct_the_following_frames(setup):
     np.testing.assert_allclose(out1.T_cam_from_bone.t_mm - truth[1].t_mm, offset, atol=1e-6)
     assert s.summary()["bias_pairs"] == 1
     with pytest.raises(ValueError, match="bias_mode"):
-        InitStream(init, bias_mode="depth")
+        StreamConfig(bias_mode="depth")

@@ -8,16 +8,14 @@ import numpy as np
 import pytest
 from _segment_helpers import make_phantoms
 
+from fluo_segment.cli import cases_from_session, dataset_main, masks_in_folder, read_mask_file
 from fluo_segment.dataset import (
     Case,
     DatasetError,
-    cases_from_session,
+    cases_from_series,
     dataset_folder_name,
     export_dataset,
     image_level_splits,
-    main,
-    masks_in_folder,
-    read_mask_file,
     subject_level_splits,
 )
 from fluo_segment.synthetic import synthetic_frames
@@ -142,15 +140,16 @@ def test_session_export_with_truth_and_with_lab_masks(small_session, tmp_path, c
     lab = cases_from_session(small_session, masks=masks)
     assert [c.frame_index for c in lab] == [2, 5]
 
-    assert main([str(small_session), "--masks", str(masks), "--out", str(tmp_path / "raw"), "--id", "11"]) == 0
+    assert dataset_main([str(small_session), "--masks", str(masks), "--out", str(tmp_path / "raw"), "--id", "11"]) == 0
     assert "2 cases" in capsys.readouterr().out
     assert sorted(p.name for p in (tmp_path / "raw" / "Dataset011_Femur" / "labelsTr").iterdir()) == [
         "femur_" + c.case_id.split("_", 1)[1] + ".nii.gz" for c in lab]
     with pytest.raises(DatasetError, match="appears twice"):  # the same session given twice
-        main([str(small_session), str(small_session), "--out", str(tmp_path / "raw2"), "--id", "12",
+        dataset_main([str(small_session), str(small_session), "--out", str(tmp_path / "raw2"), "--id", "12",
               "--skip-empty"])
     with pytest.raises(DatasetError, match="once per session"):
-        main([str(small_session), str(small_session), "--masks", str(masks), "--out", str(tmp_path), "--id", "13"])
+        dataset_main([str(small_session), str(small_session), "--masks", str(masks), "--out", str(tmp_path),
+                      "--id", "13"])
 
 
 def test_session_export_refuses_mask_of_wrong_size(small_session, tmp_path):
@@ -166,3 +165,20 @@ def test_session_export_refuses_mask_of_wrong_size(small_session, tmp_path):
     cv2.imwrite(str(masks / "0999.png"), np.zeros((10, 10), np.uint8))
     with pytest.raises(DatasetError, match="does not have"):
         cases_from_session(small_session, masks=masks)
+
+
+def test_cases_from_series_takes_arrays_not_files():
+    from types import SimpleNamespace
+
+    fr = synthetic_frames(4, 32, seed=5)
+    series = SimpleNamespace(acquisition_indices=[0, 1, 3, 4], n_frames=4, frame=lambda p: fr[p].image)
+    session = SimpleNamespace(subject="S9", trial="t1", pixel_spacing_mm=(0.4, 0.5), root="mem", fluoro_path="mem/f",
+                              truth_dir="mem/truth")
+    cases = cases_from_series(session, series, masks={3: fr[2].mask, 0: fr[0].mask}, mask_sources={3: "m3.png"})
+    assert [c.frame_index for c in cases] == [0, 3] and np.array_equal(cases[1].image, fr[2].image)
+    with pytest.raises(DatasetError, match=r"m2\.png: masks for frames \[2\]"):
+        cases_from_series(session, series, masks={2: fr[0].mask}, mask_sources={2: "m2.png"})
+    with pytest.raises(DatasetError, match="no truth"):
+        cases_from_series(session, series)
+    with pytest.raises(DatasetError, match=r"m3\.png"):  # an empty mask names its file
+        cases_from_series(session, series, masks={3: np.zeros((32, 32), bool)}, mask_sources={3: "m3.png"})

@@ -27,7 +27,8 @@ EPOCHS, ITERATIONS = 16, 25
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    from fluo_segment.dataset import cases_from_session, export_dataset
+    from fluo_segment.cli import cases_from_session
+    from fluo_segment.dataset import export_dataset
     from fluo_segment.train import TrainConfig, train
 
     root = tmp_path_factory.mktemp("segment_train")

@@ -1,21 +1,20 @@
-"""Calibration from a box trial (thesis 2.1.3): box markers from the C3D, their image positions from
-an annotation file or found automatically, PnP, effective focal length, tube cluster.
+"""Calibration from a box trial (thesis 2.1.3): box markers from the C3D trial, their image positions
+from the annotations or found automatically, PnP, effective focal length, tube cluster.
 
 The box is static during its trial, so every 3D marker is the per-axis median of its trajectory and
 the image is the mean of the first frames (less quantum noise for the detector). The markers used
-are those of the annotation file (auto-detection: ``box_markers`` of session.yaml, else every visible
-marker that is not a tube marker).
+are those annotated (auto-detection: ``box_markers`` of session.yaml, else every visible marker that
+is not a tube marker).
+
+This core takes data: the caller (``fluo calibrate``, :mod:`fluo_calib.cli`) reads the C3D, the
+fluoroscopy series and the annotation file.
 """
 
 from __future__ import annotations
 
-import csv
-import json
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
-import yaml
 
 from fluo_calib.calibration_file import Calibration
 from fluo_calib.detect import Discs, detect_discs, match_to_markers
@@ -23,74 +22,12 @@ from fluo_calib.intrinsics import FocalEstimate, estimate_focal_length
 from fluo_calib.pnp import PnPResult, solve_pnp
 from fluo_calib.tube import cluster_positions
 from fluo_common.camera import Intrinsics
+from fluo_common.constants import BEAD_DIAMETER_MM
 
-__all__ = ["BoxCalibration", "calibrate_box", "find_annotations", "read_annotations"]
+__all__ = ["FRAMES_AVERAGED", "BoxCalibration", "box_image", "calibrate_box"]
 
-_ANNOTATION_NAMES = ("annotations.yaml", "annotations.json", "annotations.csv", "box_annotations.yaml",
-                     "box_annotations.json", "box_annotations.csv", "annotations_2d.csv", "annotations_2d.yaml",
-                     "annotations_2d.json")
-
-
-def read_annotations(path: str | Path) -> dict[str, np.ndarray]:
-    """2D marker annotations ``{label: (u, v)}`` in px (column, row).
-
-    Accepted: CSV with a header containing ``label``, ``u_px``, ``v_px`` (or ``u``/``x``/``col``,
-    ``v``/``y``/``row``);
-    YAML/JSON either ``{label: [u, v]}``, ``{markers: {label: [u, v]}}`` or a list of
-    ``{label, u, v}``. Errors name the file and the entry.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such annotation file")
-    out: dict[str, np.ndarray] = {}
-    if path.suffix.lower() == ".csv":
-        rows = list(csv.DictReader(path.read_text().splitlines()))
-        for i, row in enumerate(rows):
-            row = {k.strip().lower(): v for k, v in row.items() if k}
-            lab = row.get("label") or row.get("marker") or row.get("name")
-            u = next((row[k] for k in ("u_px", "u", "x", "col", "column") if row.get(k) not in (None, "")), None)
-            v = next((row[k] for k in ("v_px", "v", "y", "row") if row.get(k) not in (None, "")), None)
-            if lab is None or u is None or v is None:
-                raise ValueError(f"{path}: row {i + 2}: needs columns label, u, v; got {sorted(row)}")
-            out[lab.strip()] = np.array([float(u), float(v)])
-        return out
-    raw = json.loads(path.read_text()) if path.suffix.lower() == ".json" else yaml.safe_load(path.read_text())
-    if isinstance(raw, dict):
-        for key in ("markers", "annotations", "points", "points_px"):
-            if isinstance(raw.get(key), (dict, list)):
-                raw = raw[key]
-                break
-    items = raw.items() if isinstance(raw, dict) else None
-    if items is None and isinstance(raw, list):
-        items = []
-        for i, e in enumerate(raw):
-            if not isinstance(e, dict) or "label" not in e:
-                raise ValueError(f"{path}: entry {i}: needs label, u, v")
-            items.append((e["label"], [e.get("u", e.get("x")), e.get("v", e.get("y"))]))
-    if items is None:
-        raise ValueError(f"{path}: annotations must be a mapping label -> [u, v] or a list of {{label, u, v}}")
-    for lab, uv in items:
-        try:
-            a = np.asarray(uv, float).reshape(2)
-        except (TypeError, ValueError):
-            raise ValueError(f"{path}: marker {lab!r}: expected [u, v], got {uv!r}") from None
-        out[str(lab)] = a
-    return out
-
-
-def find_annotations(session) -> Path | None:
-    """The annotation file of a box session: ``files.annotations`` in session.yaml, else a file with
-    a conventional name in the session folder or ``annotations/``."""
-    files = session.raw.get("files") or {}
-    for key in ("annotations", "annotations_2d", "box_annotations"):
-        if files.get(key):
-            return (session.root / files[key]).resolve()
-    for d in (session.root, session.root / "annotations"):
-        for name in _ANNOTATION_NAMES:
-            if (d / name).is_file():
-                return d / name
-    return None
-
+#: Frames of the box trial averaged into the calibration image.
+FRAMES_AVERAGED = 8
 
 @dataclass(frozen=True)
 class BoxCalibration:
@@ -130,7 +67,15 @@ def _snap_to_discs(image, clicks: dict[str, np.ndarray], intr: Intrinsics, sid_m
     return out, n
 
 
-def _box_image(series, n: int = 8) -> np.ndarray:
+def box_image(series, n: int = FRAMES_AVERAGED) -> np.ndarray:
+    """Mean of the first ``n`` frames of a static box trial, shape (rows, columns).
+
+    Parameters
+    ----------
+    series : FluoroSeries
+        Anything with ``n_frames``, ``rows``, ``columns`` and ``frame(i)``.
+    n : int
+    """
     k = min(n, int(series.n_frames))
     acc = np.zeros((series.rows, series.columns))
     for i in range(k):
@@ -138,39 +83,49 @@ def _box_image(series, n: int = 8) -> np.ndarray:
     return acc / max(k, 1)
 
 
-def calibrate_box(session, *, auto_detect: bool = False, robust: bool = True, estimate_focal: bool = True,
-                  annotations: str | Path | None = None, max_focal_std: float = 0.003,
-                  bead_diameter_mm: float = 7.0, refine_annotations: bool = True) -> BoxCalibration:
-    """Calibrate the X-ray camera from a box session.
+def calibrate_box(session, trial, series, *, annotations_px: dict[str, np.ndarray] | None = None,
+                  auto_detect: bool = False, robust: bool = True, estimate_focal: bool = True,
+                  max_focal_std: float = 0.003, bead_diameter_mm: float = BEAD_DIAMETER_MM,
+                  refine_annotations: bool = True) -> BoxCalibration:
+    """Calibrate the X-ray camera from a box trial (thesis 2.1.3).
 
     Parameters
     ----------
     session : fluo_common.session.Session
-        A ``kind: box`` session.
+        A ``kind: box`` session (SID, pixel spacing, tube and box marker labels; its paths name the
+        files in messages).
+    trial : fluo_common.io.c3d.C3DTrial
+        The box trial's markers (mm).
+    series : fluo_common.io.dicom.FluoroSeries
+        The box trial's fluoroscopy; the mean of its first :data:`FRAMES_AVERAGED` frames is used.
+    annotations_px : dict label -> ndarray (2,), optional
+        Clicked 2D marker positions (column, row) in px (``fluo calibrate`` reads them from the
+        session's annotation file). Needed unless ``auto_detect``.
     auto_detect : bool
-        Find the marker discs in the image and match them to the 3D markers instead of reading the
-        annotation file.
+        Find the marker discs in the image and match them to the 3D markers instead of using
+        ``annotations_px``.
     robust : bool
         RANSAC PnP (survives a wrong correspondence).
     estimate_focal : bool
         Estimate the effective focal length (true SID) when the box depth allows.
-    annotations : path, optional
-        Annotation file (default: :func:`find_annotations`).
+    max_focal_std : float
+        Refuse the focal estimate above this relative standard error.
+    bead_diameter_mm : float
+        Diameter of the radio-opaque bead seen in the image (sets the disc radii searched).
     refine_annotations : bool
         Snap every click to the sub-pixel centre of the disc detected next to it (the click keeps
         the correspondence; ``method`` becomes ``annotations+refined``).
 
+    Returns
+    -------
+    BoxCalibration
+
     Raises
     ------
     ValueError
-        Missing annotations, too few markers, a degenerate box, a failed PnP (message says which).
+        No annotations, too few markers, a degenerate box, a failed PnP (message says which).
     """
-    from fluo_common.io.c3d import read_c3d
-    from fluo_common.io.dicom import read_fluoro
-
     notes: list[str] = []
-    trial = read_c3d(session.c3d_path)
-    series = read_fluoro(session.fluoro_path)
     nominal = Intrinsics.from_sid(sid_mm=session.sid_mm, pixel_spacing_mm=session.pixel_spacing_mm,
                                   width_px=int(series.columns), height_px=int(series.rows))
     if series.sid_mm is not None and abs(float(series.sid_mm) - session.sid_mm) > 0.5:
@@ -185,7 +140,7 @@ def calibrate_box(session, *, auto_detect: bool = False, robust: bool = True, es
     else:
         labels = [lab for lab in trial.marker_labels if lab not in tube]
     pts3 = cluster_positions({lab: trial.marker(lab) for lab in labels}, labels)
-    image = _box_image(series)
+    image = box_image(series)
     discs = None
     if auto_detect:
         method = "auto-detect"
@@ -205,11 +160,10 @@ def calibrate_box(session, *, auto_detect: bool = False, robust: bool = True, es
         pts2 = m.pairs
     else:
         method = "annotations"
-        ann = Path(annotations) if annotations is not None else find_annotations(session)
-        if ann is None:
-            raise ValueError(f"{session.root}: no annotation file (files.annotations in session.yaml, or "
+        if annotations_px is None:
+            raise ValueError(f"{session.root}: no annotations given (files.annotations in session.yaml, or "
                              f"annotations.csv/yaml/json); use --auto-detect to find the markers instead")
-        pts2 = read_annotations(ann)
+        pts2 = {str(k): np.asarray(v, float).reshape(2) for k, v in annotations_px.items()}
         unknown = [lab for lab in pts2 if lab not in pts3]
         if unknown:
             notes.append(f"annotated markers not visible in the C3D, ignored: {', '.join(unknown)}")
@@ -255,7 +209,8 @@ def calibrate_box(session, *, auto_detect: bool = False, robust: bool = True, es
         sid_estimated_mm=sid_est, pixel_spacing_mm=tuple(session.pixel_spacing_mm), tube_labels=tuple(tube_labels),
         tube_positions_mm={k: v for k, v in tube_pos.items()}, reprojection=reproj, focal=focal_d,
         provenance={"box_session": str(session.root), "trial": session.trial, "method": method,
-                    "tool": "fluo calibrate", "frames_averaged": min(8, int(series.n_frames)), "notes": notes},
+                    "tool": "fluo calibrate", "frames_averaged": min(FRAMES_AVERAGED, int(series.n_frames)),
+                    "notes": notes},
     )
     return BoxCalibration(cal, res, focal, nominal, {k: pts3[k] for k in common}, {k: pts2[k] for k in common},
                           method, image, discs, notes)

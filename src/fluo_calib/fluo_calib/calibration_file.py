@@ -32,7 +32,8 @@ import yaml
 from fluo_common.camera import Intrinsics
 from fluo_common.transforms import RigidTransform
 
-__all__ = ["FORMAT", "Calibration", "CalibrationFileError", "load_calibration", "save_calibration"]
+__all__ = ["FORMAT", "Calibration", "CalibrationFileError", "find_calibration_file", "load_calibration",
+           "save_calibration"]
 
 FORMAT = "fluo-calibration/1"
 
@@ -203,3 +204,29 @@ def load_calibration(path: str | Path) -> Calibration:
         raise CalibrationFileError(path, "tube_cluster.positions_mm", f"lacks {', '.join(missing)}")
     return Calibration(intr, T, nominal, None if est is None else float(est), (float(sp[0]), float(sp[1])),
                        labels, pos, raw.get("reprojection") or {}, raw.get("focal") or {}, raw.get("provenance") or {})
+
+
+def find_calibration_file(session) -> tuple[Path, list[str]]:
+    """The calibration file of a session and a note on how it was found.
+
+    ``calibration.file`` of session.yaml; when that field is not set, the conventional places: the box
+    session's ``calibration.yaml`` (``calibration.box_session``), then the session's own.
+
+    Returns
+    -------
+    (Path, list of str)
+        The file (it may not exist: :func:`load_calibration` says so, naming it) and the notes.
+
+    Raises
+    ------
+    ValueError
+        Field ``calibration.file`` missing and no conventional file found (names session.yaml).
+    """
+    if session.calibration_file is not None:
+        return Path(session.calibration_file), []
+    for cand in ([session.box_session / "calibration.yaml"] if session.box_session else []) + [
+            session.root / "calibration.yaml"]:
+        if cand.is_file():
+            return cand, [f"calibration.file not set in session.yaml; using {cand}"]
+    raise ValueError(f"{session.root / 'session.yaml'}: field 'calibration.file' is missing: "
+                     "run `fluo calibrate BOX_SESSION` and reference its output (or pass --calibration)")

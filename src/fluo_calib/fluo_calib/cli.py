@@ -25,13 +25,82 @@ refused); with phantom truth also ``camera_position_error_mm`` (X-ray source pos
 from __future__ import annotations
 
 import argparse
+import csv
 import json
 import sys
 from pathlib import Path
 
 import numpy as np
+import yaml
 
-__all__ = ["main", "truth_errors"]
+from fluo_common.constants import BEAD_DIAMETER_MM
+
+__all__ = ["find_annotations", "main", "read_annotations", "truth_errors"]
+
+_ANNOTATION_NAMES = ("annotations.yaml", "annotations.json", "annotations.csv", "box_annotations.yaml",
+                     "box_annotations.json", "box_annotations.csv", "annotations_2d.csv", "annotations_2d.yaml",
+                     "annotations_2d.json")
+
+
+def read_annotations(path: str | Path) -> dict[str, np.ndarray]:
+    """2D marker annotations ``{label: (u, v)}`` in px (column, row).
+
+    Accepted: CSV with a header containing ``label``, ``u_px``, ``v_px`` (or ``u``/``x``/``col``,
+    ``v``/``y``/``row``);
+    YAML/JSON either ``{label: [u, v]}``, ``{markers: {label: [u, v]}}`` or a list of
+    ``{label, u, v}``. Errors name the file and the entry.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such annotation file")
+    out: dict[str, np.ndarray] = {}
+    if path.suffix.lower() == ".csv":
+        rows = list(csv.DictReader(path.read_text().splitlines()))
+        for i, row in enumerate(rows):
+            row = {k.strip().lower(): v for k, v in row.items() if k}
+            lab = row.get("label") or row.get("marker") or row.get("name")
+            u = next((row[k] for k in ("u_px", "u", "x", "col", "column") if row.get(k) not in (None, "")), None)
+            v = next((row[k] for k in ("v_px", "v", "y", "row") if row.get(k) not in (None, "")), None)
+            if lab is None or u is None or v is None:
+                raise ValueError(f"{path}: row {i + 2}: needs columns label, u, v; got {sorted(row)}")
+            out[lab.strip()] = np.array([float(u), float(v)])
+        return out
+    raw = json.loads(path.read_text()) if path.suffix.lower() == ".json" else yaml.safe_load(path.read_text())
+    if isinstance(raw, dict):
+        for key in ("markers", "annotations", "points", "points_px"):
+            if isinstance(raw.get(key), (dict, list)):
+                raw = raw[key]
+                break
+    items = raw.items() if isinstance(raw, dict) else None
+    if items is None and isinstance(raw, list):
+        items = []
+        for i, e in enumerate(raw):
+            if not isinstance(e, dict) or "label" not in e:
+                raise ValueError(f"{path}: entry {i}: needs label, u, v")
+            items.append((e["label"], [e.get("u", e.get("x")), e.get("v", e.get("y"))]))
+    if items is None:
+        raise ValueError(f"{path}: annotations must be a mapping label -> [u, v] or a list of {{label, u, v}}")
+    for lab, uv in items:
+        try:
+            a = np.asarray(uv, float).reshape(2)
+        except (TypeError, ValueError):
+            raise ValueError(f"{path}: marker {lab!r}: expected [u, v], got {uv!r}") from None
+        out[str(lab)] = a
+    return out
+
+
+def find_annotations(session) -> Path | None:
+    """The annotation file of a box session: ``files.annotations`` in session.yaml, else a file with
+    a conventional name in the session folder or ``annotations/``."""
+    files = session.raw.get("files") or {}
+    for key in ("annotations", "annotations_2d", "box_annotations"):
+        if files.get(key):
+            return (session.root / files[key]).resolve()
+    for d in (session.root, session.root / "annotations"):
+        for name in _ANNOTATION_NAMES:
+            if (d / name).is_file():
+                return d / name
+    return None
 
 
 def truth_errors(session_root: Path, T_cam_from_mocap, *, sid_mm: float | None = None) -> dict:
@@ -66,8 +135,8 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--no-focal", action="store_true", help="do not estimate the focal length; keep the nominal SID")
     p.add_argument("--max-focal-std", type=float, default=0.003,
                    help="refuse the focal estimate above this relative standard error (default 0.003 = 0.3 %%)")
-    p.add_argument("--bead-diameter-mm", type=float, default=7.0,
-                   help="diameter of the radio-opaque marker bead seen in the image (default 7 mm)")
+    p.add_argument("--bead-diameter-mm", type=float, default=BEAD_DIAMETER_MM,
+                   help=f"diameter of the radio-opaque marker bead seen in the image (default {BEAD_DIAMETER_MM:g} mm)")
     p.add_argument("--plots", help="folder for a reprojection overlay PNG")
     p.add_argument("--mayacam", help="instead of a box: read an Autoscoper MayaCam 2.0 file and report it")
     return p
@@ -101,15 +170,24 @@ def main(argv: list[str] | None = None) -> int:
         raise ValueError("give a box session folder (or --mayacam FILE)")
     from fluo_calib.box import calibrate_box
     from fluo_calib.calibration_file import save_calibration
+    from fluo_common.io.c3d import read_c3d
+    from fluo_common.io.dicom import read_fluoro
     from fluo_common.session import load_session
 
     session = load_session(args.session)
     if session.kind != "box":
         print(f"fluo calibrate: warning: session kind is {session.kind!r}, not 'box'", file=sys.stderr)
-    bc = calibrate_box(session, auto_detect=args.auto_detect, robust=not args.no_robust,
-                       estimate_focal=not args.no_focal, annotations=args.annotations,
-                       max_focal_std=args.max_focal_std, bead_diameter_mm=args.bead_diameter_mm,
-                       refine_annotations=not args.no_refine)
+    annotations_px = None
+    if not args.auto_detect:
+        ann = Path(args.annotations) if args.annotations is not None else find_annotations(session)
+        if ann is None:
+            raise ValueError(f"{session.root}: no annotation file (files.annotations in session.yaml, or "
+                             f"annotations.csv/yaml/json); use --auto-detect to find the markers instead")
+        annotations_px = read_annotations(ann)
+    bc = calibrate_box(session, read_c3d(session.c3d_path), read_fluoro(session.fluoro_path),
+                       annotations_px=annotations_px, auto_detect=args.auto_detect, robust=not args.no_robust,
+                       estimate_focal=not args.no_focal, max_focal_std=args.max_focal_std,
+                       bead_diameter_mm=args.bead_diameter_mm, refine_annotations=not args.no_refine)
     out = Path(args.out) if args.out else session.root / "calibration.yaml"
     save_calibration(bc.calibration, out)
     cal = bc.calibration

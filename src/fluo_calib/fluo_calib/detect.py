@@ -26,6 +26,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from fluo_common.camera import Intrinsics, T_cam_from_cam_cv, project_points
+from fluo_common.constants import MAD_TO_SIGMA
 from fluo_common.transforms import RigidTransform
 
 __all__ = [
@@ -192,7 +193,7 @@ def edge_circle(image: np.ndarray, centre_px, radius_px: float, *, n_rays: int =
         cc = sol[:2]
         rr = float(np.sqrt(max(sol[2] + cc @ cc, 1e-9)))
         res = np.abs(np.linalg.norm(pts - cc, axis=1) - rr)
-        new = res <= max(max_residual_px, 2.5 * 1.4826 * np.median(res[keep]))
+        new = res <= max(max_residual_px, 2.5 * MAD_TO_SIGMA * np.median(res[keep]))
         new &= res <= 3 * max_residual_px
         if np.array_equal(new, keep):
             break
@@ -238,7 +239,7 @@ def _candidates(af: np.ndarray, u8: np.ndarray, r_lo: float, r_hi: float, polari
     out = [] if circles is None else [c * k + shift for c in circles.reshape(-1, 3)]
     # the circle-completeness Hough misses discs of a few pixels and some discs next to strong
     # edges: scale-space blobs (Laplacian of Gaussian) fill in; all are checked the same way
-    noise = 1.4826 * np.median(np.abs(np.diff(af, axis=1))) / np.sqrt(2) + 1e-9
+    noise = MAD_TO_SIGMA * np.median(np.abs(np.diff(af, axis=1))) / np.sqrt(2) + 1e-9
     out += [q * [k, k, k] + shift for q in _log_candidates(af, r_lo / k, r_hi / k, polarity, noise)]
     return out
 
@@ -303,7 +304,7 @@ def detect_discs(
         off = np.array([u0, v0], float)
     af = a.astype(float)
     # robust noise level from the Laplacian-free difference of neighbours
-    noise = 1.4826 * np.median(np.abs(np.diff(af, axis=1))) / np.sqrt(2) + 1e-9
+    noise = MAD_TO_SIGMA * np.median(np.abs(np.diff(af, axis=1))) / np.sqrt(2) + 1e-9
     u8 = _to_u8(af)
     cands: list[np.ndarray] = []
     lo = float(min_radius_px)

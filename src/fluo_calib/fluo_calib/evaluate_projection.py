@@ -26,14 +26,16 @@ from pathlib import Path
 
 import numpy as np
 
+from fluo_common.constants import BEAD_DIAMETER_MM, NS_PER_MS
+
 __all__ = ["main", "run_check"]
 
 
 def run_check(session, *, calibration: str | None = None, offset_ms: float = 0.0, labels: list[str] | None = None,
-              bead_diameter_mm: float = 7.0, search_px: float = 60.0, max_frames: int | None = None,
+              bead_diameter_mm: float = BEAD_DIAMETER_MM, search_px: float = 60.0, max_frames: int | None = None,
               sid_model: str = "ratio"):
     """Returns (report dict, ProjectionReport, series)."""
-    from fluo_calib.calibration_file import load_calibration
+    from fluo_calib.calibration_file import find_calibration_file, load_calibration
     from fluo_calib.projection import projection_check
     from fluo_calib.session_camera import camera_for_session
     from fluo_calib.temporal import pair_frames_to_pulses
@@ -42,8 +44,9 @@ def run_check(session, *, calibration: str | None = None, offset_ms: float = 0.0
     from fluo_common.io.pulses import pulse_times_from_c3d
 
     trial = read_c3d(session.c3d_path)
-    cal = load_calibration(calibration) if calibration else None
-    cam = camera_for_session(session, trial=trial, calibration=cal, sid_model=sid_model)
+    cal_path, notes = (Path(calibration), []) if calibration else find_calibration_file(session)
+    cam = camera_for_session(session, trial, calibration=load_calibration(cal_path), sid_model=sid_model,
+                             notes=notes)
     series = read_fluoro(session.fluoro_path)
     pulses = pulse_times_from_c3d(trial, session.pulse_channel)
     pf = pair_frames_to_pulses(np.asarray(series.frame_times_ns, np.int64), pulses)
@@ -53,7 +56,7 @@ def run_check(session, *, calibration: str | None = None, offset_ms: float = 0.0
     tube = set(session.tube_markers) | set(cam.calibration.tube_labels)
     use = labels or [lab for lab in trial.marker_labels if lab not in tube]
     markers = {lab: trial.marker(lab) for lab in use}
-    t = np.array([pulses[pf[i]] for i in pos], np.int64) + round(offset_ms * 1e6)
+    t = np.array([pulses[pf[i]] for i in pos], np.int64) + round(offset_ms * NS_PER_MS)
     intr = cam.intrinsics
     if (intr.width_px, intr.height_px) != (series.columns, series.rows):
         intr = intr.scaled(series.columns / intr.width_px)
@@ -87,7 +90,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--offset-ms", type=float, default=0.0,
                    help="exposure instant = pulse + this (ms), e.g. the offset `fluo eval sync` found (default 0)")
     p.add_argument("--marker", action="append", help="marker label to check (repeatable; default all but the tube)")
-    p.add_argument("--bead-diameter-mm", type=float, default=7.0, help="radio-opaque bead diameter (default 7 mm)")
+    p.add_argument("--bead-diameter-mm", type=float, default=BEAD_DIAMETER_MM,
+                   help=f"radio-opaque bead diameter (default {BEAD_DIAMETER_MM:g} mm)")
     p.add_argument("--search-px", type=float, default=60.0, help="search half-window around each projection (px)")
     p.add_argument("--max-frames", type=int, help="check only the first N paired frames")
     p.add_argument("--sid-model", choices=("offset", "ratio"), default="ratio",

@@ -36,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fluo_common.constants import BEAD_DIAMETER_MM, NS_PER_MS
+
 __all__ = ["assess_session", "main", "pendulum_marker"]
 
 
@@ -57,7 +59,7 @@ def pendulum_marker(session, trial, explicit: str | None = None) -> str:
 
 
 def assess_session(session, *, marker: str | None = None, max_lag_ms: float = 50.0, use_calibration: bool = True,
-                   bead_diameter_mm: float = 7.0, min_fit_r2: float = 0.98):
+                   bead_diameter_mm: float = BEAD_DIAMETER_MM, min_fit_r2: float = 0.98):
     """Run the whole assessment; returns (report dict, SyncAssessment, extras for plots)."""
     from fluo_calib.temporal import (
         SyncAssessment,
@@ -94,10 +96,11 @@ def assess_session(session, *, marker: str | None = None, max_lag_ms: float = 50
     notes = []
     if use_calibration and session.calibration_file is not None:
         try:
+            from fluo_calib.calibration_file import load_calibration
             from fluo_calib.session_camera import camera_for_session
             from fluo_common.camera import project_points
 
-            cam = camera_for_session(session, trial=trial)
+            cam = camera_for_session(session, trial, calibration=load_calibration(session.calibration_file))
             traj = trial.marker(label)
             uv = np.full((traj.shape[0], 2), np.nan)
             ok = np.all(np.isfinite(traj), axis=1)
@@ -117,7 +120,7 @@ def assess_session(session, *, marker: str | None = None, max_lag_ms: float = 50
         notes.append(f"exposure offset {tau_ms:.2f} ms not applied: the image height follows the MoCap "
                      f"signal ({sig_name}) poorly (R^2 {r2:.3f} < {min_fit_r2}); exposure = pulse. Reference "
                      "a calibration (calibration.file) so the projected trajectory can be used")
-    exposure = np.where(paired, ts + (round(tau_ms * 1e6) if applied else 0), -1).astype(np.int64)
+    exposure = np.where(paired, ts + (round(tau_ms * NS_PER_MS) if applied else 0), -1).astype(np.int64)
     rep = {
         "timing_mean_ms": timing["timing_mean_ms"], "timing_sd_ms": timing["timing_sd_ms"],
         "timing_max_ms": timing["timing_max_ms"], "timing_signed_mean_ms": timing["timing_signed_mean_ms"],
@@ -138,8 +141,8 @@ def assess_session(session, *, marker: str | None = None, max_lag_ms: float = 50
         truth = load_truth(session.root)
         ok = paired & (np.arange(series.n_frames) < truth.exposure_times_ns.size)
         te = truth.exposure_times_ns[np.flatnonzero(ok)]
-        err = (exposure[ok] - te) / 1e6
-        err0 = (ts[ok] - te) / 1e6
+        err = (exposure[ok] - te) / NS_PER_MS
+        err0 = (ts[ok] - te) / NS_PER_MS
         rep.update({
             "exposure_time_error_ms_mean": float(np.mean(np.abs(err))),
             "exposure_time_error_ms_max": float(np.max(np.abs(err))),
@@ -161,8 +164,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--plots", help="folder for fig3_1_sync.png and fig3_2_xcorr.png")
     p.add_argument("--marker", help="pendulum marker label (default: the only non-tube marker)")
     p.add_argument("--max-lag-ms", type=float, default=50.0, help="cross-correlation lag range, +- ms (default 50)")
-    p.add_argument("--bead-diameter-mm", type=float, default=7.0,
-                   help="diameter of the radio-opaque bead seen in the image (default 7 mm)")
+    p.add_argument("--bead-diameter-mm", type=float, default=BEAD_DIAMETER_MM,
+                   help=f"diameter of the radio-opaque bead seen in the image (default {BEAD_DIAMETER_MM:g} mm)")
     p.add_argument("--no-calibration", action="store_true",
                    help="fit the exposure offset against MoCap Z even when the session has a calibration")
     args = p.parse_args(argv)

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fluo_common.constants import NS_PER_S
+
 __all__ = ["plot_box_reprojection", "plot_overlay", "plot_sync_series", "plot_trajectories", "plot_xcorr"]
 
 
@@ -35,12 +37,12 @@ def plot_sync_series(xc, sample_times_ns, fluoro_heights, pulse_times_ns, path) 
     ok = np.isfinite(h)
     lo, hi = np.nanmin(h), np.nanmax(h)
     fig, ax = plt.subplots(figsize=(10, 3.8))
-    tm = (xc.t_ns - t0) / 1e9
+    tm = (xc.t_ns - t0) / NS_PER_S
     ax.plot(tm, xc.mocap_norm, "-", color="tab:green", lw=1.5, label="MoCap (Z)")
     ax.plot(tm, xc.fluoro_norm, "--", color="tab:blue", lw=1.2, label="fluoroscopy (spline)")
-    ts = (np.asarray(sample_times_ns, np.int64)[ok] - t0) / 1e9
+    ts = (np.asarray(sample_times_ns, np.int64)[ok] - t0) / NS_PER_S
     ax.plot(ts, (h[ok] - lo) / (hi - lo if hi > lo else 1), "o", color="tab:blue", ms=3, label="fluoroscopy frames")
-    pt = (np.asarray(pulse_times_ns, np.int64) - t0) / 1e9
+    pt = (np.asarray(pulse_times_ns, np.int64) - t0) / NS_PER_S
     sel = (pt >= tm[0]) & (pt <= tm[-1])
     ax.plot(pt[sel], np.interp(pt[sel], tm, xc.mocap_norm), "o", color="tab:green", ms=3, label="MoCap pulses")
     ax.set_xlabel("time (s, MoCap clock)")

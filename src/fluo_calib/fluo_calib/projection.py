@@ -15,32 +15,11 @@ import numpy as np
 
 from fluo_calib.detect import detect_discs, expected_radius_px
 from fluo_common.camera import Intrinsics, project_points
+from fluo_common.constants import BEAD_DIAMETER_MM
+from fluo_common.markers import DEFAULT_MAX_GAP_NS, markers_at
 from fluo_common.transforms import RigidTransform
 
-__all__ = ["FrameProjection", "ProjectionReport", "interpolate_markers", "projection_check"]
-
-
-def interpolate_markers(times_ns: np.ndarray, traj_mm: np.ndarray, at_ns: np.ndarray) -> np.ndarray:
-    """Linear interpolation of a trajectory (F, 3) sampled at ``times_ns`` to ``at_ns`` (K,).
-
-    NaN when either neighbouring sample is occluded or ``at_ns`` lies outside the recording (at 100 Hz
-    the error of linear interpolation of a 1 m/s pendulum is about 0.01 mm).
-    """
-    t = np.asarray(times_ns, np.int64)
-    x = np.asarray(traj_mm, float).reshape(-1, 3)
-    q = np.atleast_1d(np.asarray(at_ns, np.int64))
-    out = np.full((q.size, 3), np.nan)
-    j = np.searchsorted(t, q, side="right")
-    ok = (j > 0) & (j < t.size)
-    exact = np.isin(q, t)
-    for k in np.flatnonzero(ok | exact):
-        if exact[k]:
-            out[k] = x[int(np.searchsorted(t, q[k]))]
-            continue
-        a, b = j[k] - 1, j[k]
-        w = (q[k] - t[a]) / (t[b] - t[a])
-        out[k] = (1 - w) * x[a] + w * x[b]
-    return out
+__all__ = ["FrameProjection", "ProjectionReport", "projection_check"]
 
 
 @dataclass(frozen=True)
@@ -128,11 +107,12 @@ def projection_check(
     intrinsics: Intrinsics,
     T_cam_from_mocap: RigidTransform,
     *,
-    marker_diameter_mm: float = 7.0,
+    marker_diameter_mm: float = BEAD_DIAMETER_MM,
     search_px: float = 60.0,
     polarity: str = "auto",
     pixel_spacing_mm: float = 1.0,
     sid_mm: float | None = None,
+    max_gap_ns: int = DEFAULT_MAX_GAP_NS,
 ) -> ProjectionReport:
     """Project markers into frames and measure the distance to the detected discs.
 
@@ -149,7 +129,8 @@ def projection_check(
         by the caller).
     mocap_times_ns : ndarray, shape (M,)
     markers_mm : dict label -> ndarray (M, 3)
-        Trajectories in the MoCap frame, NaN where occluded.
+        Trajectories in the MoCap frame, NaN where occluded; taken to each exposure instant by
+        :func:`fluo_common.markers.markers_at` (a marker absent there is not checked).
     intrinsics, T_cam_from_mocap
         The (updated) camera.
     marker_diameter_mm : float
@@ -158,11 +139,16 @@ def projection_check(
         is found too).
     search_px : float
         Half-size of the window searched around each projection.
+    max_gap_ns : int
+        Longest occlusion interpolated across (:func:`fluo_common.markers.markers_at`).
     """
     sid = float(sid_mm if sid_mm is not None else intrinsics.fx_px * pixel_spacing_mm)
     frames: list[FrameProjection] = []
-    interp = {lab: interpolate_markers(mocap_times_ns, tr, np.asarray(sample_times_ns, np.int64))
-              for lab, tr in markers_mm.items()}
+    labels = list(markers_mm)
+    traj = np.stack([np.asarray(markers_mm[lab], float).reshape(-1, 3) for lab in labels], axis=1) if labels \
+        else np.zeros((len(mocap_times_ns), 0, 3))
+    at = markers_at(mocap_times_ns, traj, np.asarray(sample_times_ns, np.int64), max_gap_ns=max_gap_ns)
+    interp = {lab: at[:, c] for c, lab in enumerate(labels)}
     for k, (pos, idx) in enumerate(zip(frame_positions, frame_indices, strict=True)):
         img = None
         proj_d, depth_d = {}, {}

@@ -1,6 +1,10 @@
 """The camera of a trial: its session's calibration, moved with the tube cluster, focal length for
 the trial's SID (thesis 2.1.4), and :class:`CameraTracker`, the same logic fed marker frame by
 marker frame (what the calibration node runs).
+
+The functions take data: the caller reads the C3D trial (:func:`fluo_common.io.c3d.read_c3d`) and the
+calibration (:func:`fluo_calib.calibration_file.load_calibration`, the file found with
+:func:`fluo_calib.calibration_file.find_calibration_file`).
 """
 
 from __future__ import annotations
@@ -10,13 +14,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from fluo_calib.calibration_file import Calibration, load_calibration
+from fluo_calib.calibration_file import Calibration
 from fluo_calib.intrinsics import updated_sid_mm
 from fluo_calib.tube import TubeUpdate, cluster_positions, tube_update, update_camera
 from fluo_common.camera import Intrinsics
 from fluo_common.transforms import RigidTransform
 
-__all__ = ["CameraTracker", "SessionCamera", "TrackerEvent", "camera_for_session", "intrinsics_for_trial"]
+__all__ = ["DEFAULT_MAX_RMS_MM", "CameraTracker", "SessionCamera", "TrackerConfig", "TrackerEvent",
+           "camera_for_session", "intrinsics_for_trial"]
 
 
 def intrinsics_for_trial(cal: Calibration, *, sid_mm: float, pixel_spacing_mm,
@@ -55,39 +60,41 @@ class SessionCamera:
     notes: list[str] = field(default_factory=list)
 
 
-def camera_for_session(session, *, trial=None, calibration: Calibration | None = None, sid_model: str = "ratio",
-                       max_rms_mm: float = 1.0) -> SessionCamera:
-    """Camera of ``session`` from its calibration file, tube cluster and SID.
+#: Tube-cluster fit residual (mm) above which a camera update is refused (thesis 2.1.4).
+DEFAULT_MAX_RMS_MM = 1.0
+
+
+def camera_for_session(session, trial, *, calibration: Calibration, sid_model: str = "ratio",
+                       max_rms_mm: float = DEFAULT_MAX_RMS_MM, notes: list[str] | None = None) -> SessionCamera:
+    """Camera of ``session``: its calibration moved with the tube cluster, focal length for its SID.
 
     Parameters
     ----------
     session : fluo_common.session.Session
-    trial : C3DTrial, optional
-        The session's C3D (read when not given).
-    calibration : Calibration, optional
-        Default: ``session.calibration_file``.
+        SID, pixel spacing, tube labels; its C3D path names the file in messages.
+    trial : fluo_common.io.c3d.C3DTrial
+        The session's markers (tube cluster positions, mm). Needed when tube markers are configured
+        (None is refused then, naming the session).
+    calibration : Calibration
+        The lab's calibration (:func:`fluo_calib.calibration_file.load_calibration`).
+    sid_model : {"ratio", "offset"}
+        How the calibration's SID error carries over (:func:`fluo_calib.intrinsics.updated_sid_mm`).
+    max_rms_mm : float
+        Tube-cluster fit residual above which the update is refused.
+    notes : list of str, optional
+        Notes to start from (e.g. how the calibration file was found).
+
+    Returns
+    -------
+    SessionCamera
 
     Raises
     ------
     ValueError
-        No calibration referenced; tube markers missing or the cluster fit poor (the message says
-        which and by how much).
+        Tube markers missing or the cluster fit poor (the message names the C3D file and says which
+        markers and by how much).
     """
-    notes: list[str] = []
-    if calibration is None:
-        path = session.calibration_file
-        if path is None:
-            # conventional places: the box session's calibration.yaml, or the session's own (a box)
-            for cand in ([session.box_session / "calibration.yaml"] if session.box_session else []) + [
-                    session.root / "calibration.yaml"]:
-                if cand.is_file():
-                    path = cand
-                    notes.append(f"calibration.file not set in session.yaml; using {cand}")
-                    break
-        if path is None:
-            raise ValueError(f"{session.root / 'session.yaml'}: field 'calibration.file' is missing: "
-                             "run `fluo calibrate BOX_SESSION` and reference its output (or pass --calibration)")
-        calibration = load_calibration(path)
+    notes = list(notes or [])
     cal = calibration
     intr, sid = intrinsics_for_trial(cal, sid_mm=session.sid_mm, pixel_spacing_mm=session.pixel_spacing_mm,
                                      sid_model=sid_model)
@@ -96,9 +103,8 @@ def camera_for_session(session, *, trial=None, calibration: Calibration | None =
         notes.append("no tube markers configured: camera assumed where it was at calibration")
         return SessionCamera(intr, cal.T_cam_from_mocap, sid, None, cal, notes)
     if trial is None:
-        from fluo_common.io.c3d import read_c3d
-
-        trial = read_c3d(session.c3d_path)
+        raise ValueError(f"{session.root / 'session.yaml'}: tube markers {', '.join(labels)} configured but "
+                         "no marker trial given to move the camera with")
     traj = {lab: trial.marker(lab) for lab in labels if lab in trial.labels}
     upd = tube_update(cal.tube_positions_mm, cluster_positions(traj, labels), labels=labels, max_rms_mm=max_rms_mm)
     if not upd.ok:
@@ -121,34 +127,58 @@ class TrackerEvent:
     refused: str = ""
 
 
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Settings of :class:`CameraTracker` (the calibration node declares them as its ROS parameters).
+
+    Attributes
+    ----------
+    window : int
+        Marker frames whose per-axis median forms the cluster estimate (noise averaging).
+    move_threshold_mm, move_threshold_deg : float
+        A new camera is published when the source moved more than this (mm, deg) from the published one.
+    max_rms_mm : float
+        Cluster fit residual (mm) above which an update is refused.
+    min_frames : int
+        Once a camera is published, no decision on fewer frames than this (a one-frame median is
+        noisy enough to look like a move); at most ``window``.
+    """
+
+    window: int = 100
+    move_threshold_mm: float = 1.0
+    move_threshold_deg: float = 0.1
+    max_rms_mm: float = DEFAULT_MAX_RMS_MM
+    min_frames: int = 25
+
+    def __post_init__(self):
+        if self.window < 1 or self.min_frames < 1:
+            raise ValueError(f"window and min_frames must be >= 1, got {self.window}, {self.min_frames}")
+        if not (self.move_threshold_mm >= 0 and self.move_threshold_deg >= 0 and self.max_rms_mm > 0):
+            raise ValueError("move_threshold_mm and move_threshold_deg must be >= 0 and max_rms_mm > 0, got "
+                             f"{self.move_threshold_mm}, {self.move_threshold_deg}, {self.max_rms_mm}")
+
+
 class CameraTracker:
-    """Follows the tube cluster in a marker stream and says when to publish a new camera.
+    """Follows the tube cluster in a marker stream and says when to publish a new camera (thesis 2.1.4).
 
     Parameters
     ----------
     calibration : Calibration
     labels : sequence of str
         Tube cluster labels (default: the calibration's).
-    window : int
-        Marker frames whose per-axis median forms the cluster estimate (noise averaging).
-    move_threshold_mm, move_threshold_deg : float
-        A new camera is published when the source moved more than this from the published one.
-    max_rms_mm : float
-        Cluster fit residual above which an update is refused.
-    min_frames : int
-        Once a camera is published, no decision on fewer frames than this (a one-frame median is
-        noisy enough to look like a move).
+    config : TrackerConfig
     """
 
-    def __init__(self, calibration: Calibration, *, labels=None, window: int = 100, move_threshold_mm: float = 1.0,
-                 move_threshold_deg: float = 0.1, max_rms_mm: float = 1.0, min_frames: int = 25):
+    def __init__(self, calibration: Calibration, *, labels=None, config: TrackerConfig | None = None):
+        config = TrackerConfig() if config is None else config
+        self.config = config
         self.calibration = calibration
         self.labels = list(labels if labels is not None else calibration.tube_labels)
-        self.window: deque[dict[str, np.ndarray]] = deque(maxlen=max(int(window), 1))
-        self.move_threshold_mm = float(move_threshold_mm)
-        self.move_threshold_deg = float(move_threshold_deg)
-        self.max_rms_mm = float(max_rms_mm)
-        self.min_frames = min(self.window.maxlen, max(int(min_frames), 1))
+        self.window: deque[dict[str, np.ndarray]] = deque(maxlen=int(config.window))
+        self.move_threshold_mm = float(config.move_threshold_mm)
+        self.move_threshold_deg = float(config.move_threshold_deg)
+        self.max_rms_mm = float(config.max_rms_mm)
+        self.min_frames = min(self.window.maxlen, int(config.min_frames))
         self.current = calibration.T_cam_from_mocap
         self.last_update: TubeUpdate | None = None
         self.refusals = 0

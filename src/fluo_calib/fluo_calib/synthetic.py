@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from fluo_common.camera import Intrinsics, project_points
+from fluo_common.constants import BEAD_DIAMETER_MM
 from fluo_common.transforms import RigidTransform, matrix_from_euler_zyx
 
 __all__ = ["box_markers", "camera", "render_beads", "tube_cluster"]
@@ -51,7 +52,7 @@ def tube_cluster(T_cam_from_mocap: RigidTransform) -> dict[str, np.ndarray]:
 
 
 def render_beads(points_mm: np.ndarray, intrinsics: Intrinsics, T_cam_from_mocap: RigidTransform, *,
-                 bead_diameter_mm: float = 7.0, seed: int = 0, background: float = 3000.0,
+                 bead_diameter_mm: float = BEAD_DIAMETER_MM, seed: int = 0, background: float = 3000.0,
                  contrast: float = -1500.0, noise: float = 20.0) -> np.ndarray:
     """uint16 image of spherical beads (dark, path-length profile) on a smooth background with noise."""
     rng = np.random.default_rng(seed)

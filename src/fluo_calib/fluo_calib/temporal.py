@@ -31,6 +31,7 @@ from scipy.interpolate import CubicSpline
 from scipy.optimize import minimize_scalar
 
 from fluo_calib.detect import detect_discs
+from fluo_common.constants import NS_PER_S
 
 __all__ = [
     "PendulumTrack",
@@ -146,7 +147,8 @@ def pair_frames_to_pulses(frame_times_ns: np.ndarray, pulse_times_ns: np.ndarray
     out = -np.ones(f.size, int)
     if f.size == 0 or p.size == 0:
         return out
-    period = float(np.median(np.diff(f))) if f.size > 1 else (float(np.median(np.diff(p))) if p.size > 1 else 1e9)
+    period = (float(np.median(np.diff(f))) if f.size > 1
+              else float(np.median(np.diff(p))) if p.size > 1 else float(NS_PER_S))
     tol = tolerance * period
 
     def pair(pred):
@@ -269,12 +271,12 @@ def cross_correlate(sample_times_ns: np.ndarray, fluoro_heights: np.ndarray, moc
     z = np.asarray(mocap_z, float)
     okz = np.isfinite(z)
     t0 = int(ts[ok][0])
-    spl = CubicSpline((ts[ok] - t0) / 1e9, h[ok])
+    spl = CubicSpline((ts[ok] - t0) / NS_PER_S, h[ok])
     sel = okz & (tm >= ts[ok][0]) & (tm <= ts[ok][-1])
     t = tm[sel]
     if t.size < 8:
         raise ValueError("the fluoroscopy and MoCap recordings overlap in fewer than 8 MoCap samples")
-    fl = normalise(spl((t - t0) / 1e9))
+    fl = normalise(spl((t - t0) / NS_PER_S))
     mc = normalise(z[sel])
     dt_ms = float(np.median(np.diff(tm))) / NS_PER_MS
     K = int(np.floor(max_lag_ms / dt_ms + 1e-9))
@@ -320,9 +322,9 @@ def fit_exposure_offset(sample_times_ns: np.ndarray, fluoro_heights: np.ndarray,
     s = np.asarray(mocap_signal, float)
     okz = np.isfinite(s)
     t0 = int(tm[okz][0])
-    spl = CubicSpline((tm[okz] - t0) / 1e9, s[okz])
-    lo, hi = (tm[okz][0] - t0) / 1e9, (tm[okz][-1] - t0) / 1e9
-    tt = (ts - t0) / 1e9
+    spl = CubicSpline((tm[okz] - t0) / NS_PER_S, s[okz])
+    lo, hi = (tm[okz][0] - t0) / NS_PER_S, (tm[okz][-1] - t0) / NS_PER_S
+    tt = (ts - t0) / NS_PER_S
     ok = np.isfinite(h) & (tt - max_offset_ms / 1e3 >= lo) & (tt + max_offset_ms / 1e3 <= hi)
     if ok.sum() < 4:
         raise ValueError(f"need at least 4 frames inside the MoCap recording, got {int(ok.sum())}")

@@ -1,8 +1,8 @@
 """``fluo eval init SESSION``: MoCap-based initial femur poses against phantom truth (thesis 3.2).
 
 For every fluoroscopy frame of a phantom walk session the markers of the C3D are interpolated to the
-true exposure instant, the initial pose is estimated with both shaft definitions (AD_AP, THI) and
-compared with the true ``T_cam_from_bone``:
+true exposure instant (:func:`fluo_common.markers.markers_at`, the rule the sync node uses), the
+initial pose is estimated with both shaft definitions (AD_AP, THI) and compared with the true ``T_cam_from_bone``:
 
 * per method, signed and mean-absolute errors per DoF (the analogue of the thesis' Table 3.2):
   translations along the camera axes (x in-plane horizontal, y out-of-plane, z in-plane vertical) of
@@ -35,18 +35,18 @@ from pathlib import Path
 import numpy as np
 
 from fluo_common.frames import CAM, MOCAP
+from fluo_common.markers import marker_dicts, markers_at
 from fluo_common.session import Session, load_session
 from fluo_common.transforms import Pose6, RigidTransform
 from fluo_init.bias import BIAS_MODES, DepthBiasCorrector
 from fluo_init.cubes import CONSTRUCTIONS, SHAFT_METHODS, required_markers
-from fluo_init.pose import BONE_AXES, InitConfig, Initializer, load_bone_model
+from fluo_init.pose import BONE_AXES, BoneModel, InitConfig, Initializer
 from fluo_init.smoothing import smooth_poses
 
 __all__ = [
     "THESIS_TABLE_3_1",
     "THESIS_TABLE_3_2",
     "evaluate_session",
-    "interpolate_markers",
     "main",
     "pose_errors",
 ]
@@ -58,75 +58,6 @@ THESIS_TABLE_3_2 = {"translation_mm": {"x": -1.93, "y": -36.4, "z": 7.5},
 THESIS_TABLE_3_1 = {"translation_mm": 0.39, "rotation_deg": {"x": 0.32, "y": 0.61, "z": 2.16}}
 
 _AXES = ("x", "y", "z")
-
-
-def interpolate_markers(
-    frame_times_ns: np.ndarray, points_mm: np.ndarray, labels: list[str], times_ns: np.ndarray,
-    *, wanted: tuple[str, ...] | None = None, method: str = "cubic",
-) -> list[dict[str, np.ndarray]]:
-    """Markers at arbitrary instants, interpolated between the MoCap frames around each.
-
-    Parameters
-    ----------
-    frame_times_ns : ndarray, shape (F,)
-        MoCap frame instants (``C3DTrial.frame_times_ns()``), equally spaced.
-    points_mm : ndarray, shape (F, N, 3)
-        NaN where occluded.
-    labels : list of str, length N
-    times_ns : ndarray, shape (T,)
-        Instants wanted (exposures on the MoCap clock).
-    wanted : tuple of str, optional
-        Only these labels (default all).
-    method : {"cubic", "linear"}
-        ``cubic``: the cubic through frames i-1 .. i+2 (Lagrange weights) where all four are visible,
-        else linear. At 100 Hz a swinging knee (accelerations of tens of m/s^2) is off by up to
-        0.1 mm with linear interpolation, by well under 0.001 mm with the cubic.
-
-    Returns
-    -------
-    list of dict label -> ndarray (3,), one per instant
-        A marker occluded in either neighbouring frame, or an instant outside the recording, is
-        left out (never extrapolated).
-
-    Notes
-    -----
-    With ``s = (t - t_i) / (t_{i+1} - t_i)``: weights of frames i-1, i, i+1, i+2 are
-    ``-s(s-1)(s-2)/6, (s+1)(s-1)(s-2)/2, -(s+1)s(s-2)/2, (s+1)s(s-1)/6``.
-    """
-    if method not in ("cubic", "linear"):
-        raise ValueError(f"method must be cubic or linear; got {method!r}")
-    ft = np.asarray(frame_times_ns, dtype=np.int64)
-    pts = np.asarray(points_mm, float)
-    cols = [j for j, lab in enumerate(labels) if wanted is None or lab in wanted]
-    F = len(ft)
-    out: list[dict[str, np.ndarray]] = []
-    for t in np.asarray(times_ns, dtype=np.int64):
-        i = int(np.searchsorted(ft, t, side="right")) - 1
-        d: dict[str, np.ndarray] = {}
-        if i == F - 1 and F and t == ft[-1]:
-            i, s_ = F - 2, 1.0
-        elif 0 <= i < F - 1:
-            s_ = float(t - ft[i]) / float(ft[i + 1] - ft[i])
-        else:
-            out.append(d)
-            continue
-        if i < 0:  # a single-frame recording
-            out.append(d)
-            continue
-        lin_w = np.array([1.0 - s_, s_])
-        cub_w = np.array([-s_ * (s_ - 1) * (s_ - 2) / 6, (s_ + 1) * (s_ - 1) * (s_ - 2) / 2,
-                          -(s_ + 1) * s_ * (s_ - 2) / 2, (s_ + 1) * s_ * (s_ - 1) / 6])
-        for c in cols:
-            if method == "cubic" and i >= 1 and i + 2 < F:
-                q = pts[i - 1:i + 3, c]
-                if np.all(np.isfinite(q)):
-                    d[labels[c]] = cub_w @ q
-                    continue
-            q = pts[i:i + 2, c]
-            if np.all(np.isfinite(q)):
-                d[labels[c]] = lin_w @ q
-        out.append(d)
-    return out
 
 
 def _wrap_deg(a: np.ndarray) -> np.ndarray:
@@ -201,7 +132,7 @@ def _load_truth(session: Session) -> _Truth:
     return _Truth(idx, exp, T_list, pose6, T_cm)
 
 
-def _camera(session: Session, truth: _Truth, choice: str) -> tuple[RigidTransform, dict]:
+def _camera(session: Session, trial, truth: _Truth, choice: str) -> tuple[RigidTransform, dict]:
     if choice not in ("auto", "calibration", "truth"):
         raise ValueError(f"--camera must be auto, calibration or truth; got {choice!r}")
     if choice == "truth":
@@ -215,9 +146,10 @@ def _camera(session: Session, truth: _Truth, choice: str) -> tuple[RigidTransfor
             "source": "truth",
             "note": "session has no calibration file"
             + (f" ({session.calibration_file} missing)" if session.calibration_file else "")}
+    from fluo_calib.calibration_file import load_calibration
     from fluo_calib.session_camera import camera_for_session
 
-    cam = camera_for_session(session)
+    cam = camera_for_session(session, trial, calibration=load_calibration(session.calibration_file))
     T = cam.T_cam_from_mocap
     dt, dr = T.distance_to(truth.T_cam_from_mocap)
     return T, {"source": "calibration", "file": str(session.calibration_file),
@@ -263,18 +195,22 @@ def evaluate_session(
         raise ValueError(f"--bias-reference must be running or first; got {bias_reference!r}")
     if bias_frames < 1:
         raise ValueError(f"--bias-frames must be at least 1, got {bias_frames}")
+    from fluo_common.io.c3d import read_c3d
+    from fluo_common.io.volume import read_volume
+
     truth = _load_truth(session)
-    T_cam_from_mocap, cam_info = _camera(session, truth, camera)
+    trial = read_c3d(session.c3d_path)
+    T_cam_from_mocap, cam_info = _camera(session, trial, truth, camera)
     cfg = InitConfig(leg=session.leg, construction=construction, bone_axis=bone_axis)
-    bone = load_bone_model(session.bone_path, cfg)
+    if session.bone_path is None:
+        raise ValueError(f"{session.root / 'session.yaml'}: field 'files.bone' is missing: "
+                         "`fluo eval init` needs the segmented femur")
+    bone = BoneModel.from_volume(read_volume(session.bone_path), cfg, source=session.bone_path)
     init = Initializer(bone, cfg)
 
-    from fluo_common.io.c3d import read_c3d
-
-    trial = read_c3d(session.c3d_path)
     wanted = tuple(sorted({m for s in SHAFT_METHODS for m in required_markers(s, cfg.prefix)}))
-    markers = interpolate_markers(trial.frame_times_ns(), trial.points_mm, list(trial.labels),
-                                  truth.exposure_ns, wanted=wanted)
+    markers = marker_dicts(markers_at(trial.frame_times_ns(), trial.points_mm, truth.exposure_ns),
+                           list(trial.labels), wanted=wanted)
 
     per_method: dict[str, dict] = {}
     results: dict[str, list] = {}

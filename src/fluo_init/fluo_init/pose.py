@@ -41,7 +41,6 @@ __all__ = [
     "Initializer",
     "align_cubes",
     "chain_camera",
-    "load_bone_model",
 ]
 
 #: Bone-cube shaft axis choices: ``auto`` = principal axis of the shaft part with the documented
@@ -125,24 +124,33 @@ class BoneModel:
         return cls(cube, shaft)
 
     @classmethod
-    def from_volume(cls, volume, config: InitConfig, *, threshold: float = 0.5) -> BoneModel:
+    def from_volume(cls, volume, config: InitConfig, *, threshold: float = 0.5, source=None) -> BoneModel:
         """Build from a :class:`fluo_common.io.volume.Volume` holding a femur mask, label map or
-        partial-volume bone fraction: voxels with ``data >= threshold`` are bone."""
-        mask = np.asarray(volume.data) >= threshold
-        if not mask.any():
-            raise ValueError(f"bone volume has no voxel >= {threshold}: not a segmented femur")
-        return cls.from_points(volume.bone_points(mask), config)
+        partial-volume bone fraction: voxels with ``data >= threshold`` are bone.
 
+        Parameters
+        ----------
+        volume : fluo_common.io.volume.Volume
+            Read by the caller (:func:`fluo_common.io.volume.read_volume`).
+        config : InitConfig
+        threshold : float
+        source : path or str, optional
+            Where the volume came from; errors start with it.
 
-def load_bone_model(bone_path, config: InitConfig) -> BoneModel:
-    """Read a segmented femur (NIfTI or DICOM series) with
-    :func:`fluo_common.io.volume.read_volume` and build its :class:`BoneModel`."""
-    from fluo_common.io.volume import read_volume
-
-    try:
-        return BoneModel.from_volume(read_volume(bone_path), config)
-    except ValueError as exc:
-        raise ValueError(f"{bone_path}: {exc}") from None
+        Raises
+        ------
+        ValueError
+            No bone voxel, or a bone cube that cannot be built (prefixed with ``source``).
+        """
+        try:
+            mask = np.asarray(volume.data) >= threshold
+            if not mask.any():
+                raise ValueError(f"bone volume has no voxel >= {threshold}: not a segmented femur")
+            return cls.from_points(volume.bone_points(mask), config)
+        except ValueError as exc:
+            if source is None:
+                raise
+            raise ValueError(f"{source}: {exc}") from None
 
 
 @dataclass(frozen=True)

@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from fluo_common.constants import NS_PER_S
 from fluo_common.transforms import RigidTransform
 
 __all__ = ["ExponentialPoseSmoother", "smooth_poses"]
@@ -52,7 +53,7 @@ def smooth_poses(
         return []
     if np.any(np.diff(t) <= 0):
         raise ValueError("times_ns must be strictly increasing")
-    ts = (t - t[0]) / 1e9
+    ts = (t - t[0]) / NS_PER_S
     seg = np.concatenate([[0], np.cumsum(np.diff(ts) > max_gap_s)])
     tr = np.array([p.t_mm for p in poses])
     rot = Rotation.from_matrix(np.stack([p.R for p in poses]))
@@ -95,7 +96,7 @@ class ExponentialPoseSmoother:
             self._last = (int(stamp_ns), pose)
             return pose
         t0, prev = self._last
-        dt = (int(stamp_ns) - t0) / 1e9
+        dt = (int(stamp_ns) - t0) / NS_PER_S
         if dt <= 0 or dt > self.max_gap_s:
             self._last = (int(stamp_ns), pose)
             return pose

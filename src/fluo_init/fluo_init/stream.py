@@ -26,7 +26,7 @@ from fluo_init.bias import BIAS_MODES, DepthBiasCorrector
 from fluo_init.pose import Initializer
 from fluo_init.smoothing import ExponentialPoseSmoother
 
-__all__ = ["FrameOutput", "InitStream"]
+__all__ = ["FrameOutput", "InitStream", "StreamConfig"]
 
 
 @dataclass(frozen=True)
@@ -55,52 +55,75 @@ class FrameOutput:
     missing: tuple[str, ...] = ()
 
 
+@dataclass(frozen=True)
+class StreamConfig:
+    """Settings of :class:`InitStream` (the initializer node declares them as its ROS parameters).
+
+    Attributes
+    ----------
+    bias_mode : {"off", "camera", "rigid"}
+        Depth-bias correction from registered poses (:mod:`fluo_init.bias`, thesis 3.2.2). The
+        default ``camera`` does nothing until ``/register/pose`` pairs arrive.
+    bias_max_pairs : int, optional
+        Pairs the bias estimate keeps (None = all); with ``bias_keep="first"`` the first ones.
+    bias_keep : {"first", "last"}
+    smoothing_time_constant_s : float
+        Causal pose smoothing time constant in s; 0 = off.
+    pending_max : int
+        Frames kept while waiting for the camera (oldest dropped and counted beyond).
+    keep_raw : int
+        Raw initial poses kept for pairing with registrations.
+    """
+
+    bias_mode: str = "camera"
+    bias_max_pairs: int | None = None
+    bias_keep: str = "last"
+    smoothing_time_constant_s: float = 0.0
+    pending_max: int = 30
+    keep_raw: int = 300
+
+    def __post_init__(self):
+        if self.bias_mode not in ("off", *BIAS_MODES):
+            raise ValueError(f"bias_mode must be one of off, {', '.join(BIAS_MODES)}; got {self.bias_mode!r}")
+        if self.pending_max < 0 or self.keep_raw < 1:
+            raise ValueError(f"pending_max must be >= 0 and keep_raw >= 1, got {self.pending_max}, {self.keep_raw}")
+        if self.bias_max_pairs is not None and self.bias_max_pairs < 1:
+            raise ValueError(f"bias_max_pairs must be >= 1 (or unset for all), got {self.bias_max_pairs}")
+        if self.smoothing_time_constant_s < 0:
+            raise ValueError(f"smoothing_time_constant_s must be >= 0, got {self.smoothing_time_constant_s}")
+
+
 class InitStream:
     """Per-frame state of the initializer (module docstring).
 
     Parameters
     ----------
     initializer : Initializer
-    bias_mode : {"off", "camera", "rigid"}
-    bias_max_pairs : int, optional
-        Pairs the bias estimate keeps (None = all); with ``bias_keep="first"`` the first ones.
-    bias_keep : {"first", "last"}
-    smoothing_time_constant_s : float
-        0 = off.
-    pending_max : int
-        Frames kept while waiting for the camera.
-    keep_raw : int
-        Raw initial poses kept for pairing with registrations.
+    config : StreamConfig
     """
 
-    def __init__(
-        self, initializer: Initializer, *, bias_mode: str = "off", bias_max_pairs: int | None = None,
-        bias_keep: str = "last", smoothing_time_constant_s: float = 0.0, pending_max: int = 30,
-        keep_raw: int = 300,
-    ):
-        if bias_mode not in ("off", *BIAS_MODES):
-            raise ValueError(f"bias_mode must be one of off, {', '.join(BIAS_MODES)}; got {bias_mode!r}")
-        if pending_max < 0 or keep_raw < 1:
-            raise ValueError(f"pending_max must be >= 0 and keep_raw >= 1, got {pending_max}, {keep_raw}")
+    def __init__(self, initializer: Initializer, config: StreamConfig | None = None):
+        config = StreamConfig() if config is None else config
+        self.config = config
         self.initializer = initializer
-        self.bias = None if bias_mode == "off" else DepthBiasCorrector(
-            mode=bias_mode, max_pairs=bias_max_pairs, keep=bias_keep)
-        self.smoother = ExponentialPoseSmoother(time_constant_s=smoothing_time_constant_s)
+        self.bias = None if config.bias_mode == "off" else DepthBiasCorrector(
+            mode=config.bias_mode, max_pairs=config.bias_max_pairs, keep=config.bias_keep)
+        self.smoother = ExponentialPoseSmoother(time_constant_s=config.smoothing_time_constant_s)
         self.T_cam_from_mocap: RigidTransform | None = None
         self._pending: deque[tuple[int | None, int | None, dict]] = deque()
-        self.pending_max = int(pending_max)
+        self.pending_max = int(config.pending_max)
         self._raw: OrderedDict[int, RigidTransform] = OrderedDict()
-        self.keep_raw = int(keep_raw)
+        self.keep_raw = int(config.keep_raw)
         self.counts: Counter[str] = Counter()
         self.missing_counts: Counter[str] = Counter()
 
     # ---------------------------------------------------------------- inputs
-    def set_camera(self, T_mocap_from_cam: RigidTransform) -> list[FrameOutput]:
-        """New camera pose (``/calib/camera``: ``T_mocap_from_cam``); returns the frames that were
-        waiting for it, processed."""
-        if (T_mocap_from_cam.to_frame, T_mocap_from_cam.from_frame) != (MOCAP, CAM):
-            raise ValueError(f"/calib/camera must carry T_mocap_from_cam, got {T_mocap_from_cam.name}")
-        self.T_cam_from_mocap = T_mocap_from_cam.inverse()
+    def set_camera(self, T_cam_from_mocap: RigidTransform) -> list[FrameOutput]:
+        """New camera pose (from ``/calib/camera`` via :func:`fluo_common.ros.messages.camera_from_msg`);
+        returns the frames that were waiting for it, processed."""
+        if (T_cam_from_mocap.to_frame, T_cam_from_mocap.from_frame) != (CAM, MOCAP):
+            raise ValueError(f"the camera pose must be T_cam_from_mocap, got {T_cam_from_mocap.name}")
+        self.T_cam_from_mocap = T_cam_from_mocap
         self.counts["camera_updates"] += 1
         waiting = list(self._pending)
         self._pending.clear()

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fluo_common.constants import NS_PER_S
+
 __all__ = ["FluoroSchedule", "MocapSchedule", "Pacer", "due_until", "image_schedule_ns"]
 
 
@@ -124,10 +126,10 @@ class Pacer:
         if self._wall0 is None:
             raise RuntimeError("Pacer.start() first")
         w = time.monotonic() if wall_s is None else wall_s
-        return self.start_ns + int((w - self._wall0) * self.rate * 1e9)
+        return self.start_ns + int((w - self._wall0) * self.rate * NS_PER_S)
 
     def wall_at(self, sim_ns: int) -> float:
         """Monotonic wall time at which the simulated clock reaches ``sim_ns``."""
         if self._wall0 is None:
             raise RuntimeError("Pacer.start() first")
-        return self._wall0 + (int(sim_ns) - self.start_ns) / (self.rate * 1e9)
+        return self._wall0 + (int(sim_ns) - self.start_ns) / (self.rate * NS_PER_S)

@@ -42,11 +42,11 @@ resolves it through the residual.
 
 Markers (:class:`MarkerBuffer`)
 -------------------------------
-Markers are interpolated linearly to the exposure instant between the last visible sample at or before
-it and the first visible sample at or after it, but only when those two samples are at most
-``max_gap_ns`` apart: a marker is never interpolated across a longer occlusion (it is left out, as an
-occluded marker is on ``/mocap/markers``). Linear, not spline: at 100 Hz the chord error of gait
-trajectories is below 0.1 mm and a spline would reach across gaps.
+Markers at the exposure instant follow the project's one rule, :mod:`fluo_common.markers` (cubic through
+the four frames around the instant when all see the marker, else linear between the bracketing visible
+samples when at most ``max_gap_ns`` apart, else absent; never extrapolated): the buffer keeps the recent
+frames and applies :func:`fluo_common.markers.markers_at` to the few around the instant, so streaming
+and the offline evaluations agree.
 """
 
 from __future__ import annotations
@@ -57,6 +57,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+from fluo_common.constants import MAD_TO_SIGMA, NS_PER_MS, NS_PER_S
+from fluo_common.markers import DEFAULT_MAX_GAP_NS, markers_at, window_bounds
 
 __all__ = [
     "ClockModel",
@@ -70,8 +73,6 @@ __all__ = [
     "estimate_frame_period_ns",
     "pair_offline",
 ]
-
-NS_PER_S = 1_000_000_000
 
 
 # ---------------------------------------------------------------- configuration and results
@@ -151,7 +152,7 @@ class ClockModel:
 
     @property
     def offset_ms(self) -> float:
-        return self.offset_ns / 1e6
+        return self.offset_ns / NS_PER_MS
 
     @property
     def drift_ppm(self) -> float:
@@ -469,7 +470,7 @@ class PulseImageSynchronizer:
         # second pass with the tight tolerance the winner's residual spread allows; ranked by what a
         # hypothesis explains (images + pulses of dropped frames) minus the on-grid pulses it leaves
         # before acquisition index 0 (no exposure happened before the first one)
-        sigma = max(1.4826 * hyps[0][2], 10_000.0) if np.isfinite(hyps[0][2]) else None
+        sigma = max(MAD_TO_SIGMA * hyps[0][2], 10_000.0) if np.isfinite(hyps[0][2]) else None
         if sigma is not None:
             tight = min(tol, max(self.config.min_tolerance_ns, int(self.config.sigma_factor * sigma)))
             first_idx, first_t = imgs[0].index, int(t_f[0])
@@ -586,7 +587,7 @@ class PulseImageSynchronizer:
         if best is None:
             self.n_unpaired_images += 1
             return UnpairedImage(img.index, img.t_f, predicted,
-                                 f"no pulse within {tol / 1e6:.1f} ms of the predicted exposure",
+                                 f"no pulse within {tol / NS_PER_MS:.1f} ms of the predicted exposure",
                                  img.payload)
         best.claimed = True
         residual = best.t_m - predicted
@@ -647,10 +648,10 @@ class PulseImageSynchronizer:
             "unpaired_pulses": self.n_unpaired_pulses,
             "late_pulses": self.n_late_pulses,
             "pending_images": len(self._images),
-            "frame_period_ms": None if self.period_ns is None else self.period_ns / 1e6,
+            "frame_period_ms": None if self.period_ns is None else self.period_ns / NS_PER_MS,
             "clock_offset_ms": None if c is None else c.offset_ms,
             "clock_drift_ppm": None if c is None else c.drift_ppm,
-            "max_abs_residual_ms": self.max_abs_residual_ns / 1e6,
+            "max_abs_residual_ms": self.max_abs_residual_ns / NS_PER_MS,
         }
 
 
@@ -692,19 +693,30 @@ def result_from_events(events: list, sync: PulseImageSynchronizer) -> PairingRes
 
 
 # ---------------------------------------------------------------- markers at an instant
+_ABSENT = np.full(3, np.nan)  # an occluded marker in the packed window (read-only)
+_ABSENT.setflags(write=False)
+
+
 class MarkerBuffer:
-    """Recent MoCap frames, for marker positions at an arbitrary instant.
+    """Recent MoCap frames, for marker positions at an arbitrary instant (:mod:`fluo_common.markers`).
 
     Parameters
     ----------
     max_gap_ns : int
-        Longest span between the two visible samples that bracket an instant across which a marker is
-        interpolated; beyond it the marker is absent (occluded) at that instant.
+        Longest span between two samples a marker is interpolated across (see
+        :func:`fluo_common.markers.markers_at`); beyond it the marker is absent (occluded) at that instant.
     keep_ns : int
         Frames older than the newest minus this are forgotten.
+
+    Notes
+    -----
+    :meth:`add` (100 Hz) only stores the frame; :meth:`at` (once per exposure, 15 Hz) packs the few
+    frames around the instant (:func:`fluo_common.markers.window_bounds`) into an array and applies the
+    batch rule to them, so its answer equals :func:`~fluo_common.markers.markers_at` over the recording
+    once :meth:`covers` is true.
     """
 
-    def __init__(self, *, max_gap_ns: int = 30_000_000, keep_ns: int = 10 * NS_PER_S):
+    def __init__(self, *, max_gap_ns: int = DEFAULT_MAX_GAP_NS, keep_ns: int = 10 * NS_PER_S):
         if max_gap_ns <= 0:
             raise ValueError(f"max_gap_ns must be positive, got {max_gap_ns}")
         self.max_gap_ns = int(max_gap_ns)
@@ -743,44 +755,26 @@ class MarkerBuffer:
             del self._frames[:cut]
 
     def covers(self, t_ns: int) -> bool:
-        """True once a frame at or after ``t_ns`` is in the buffer."""
-        return bool(self._t) and self._t[-1] >= t_ns
+        """True once every frame the value at ``t_ns`` can depend on is in (frames arriving in time
+        order): the newest frame is at least ``max_gap_ns`` after ``t_ns`` and two frames follow it
+        (the cubic's ``i+1`` and ``i+2``)."""
+        t_ns = int(t_ns)
+        if not self._t or self._t[-1] < t_ns + self.max_gap_ns:
+            return False
+        return len(self._t) - bisect.bisect_right(self._t, t_ns) >= 2
 
     def at(self, t_ns: int) -> dict[str, np.ndarray]:
-        """Markers at ``t_ns`` (mm), interpolated; a marker whose bracketing visible samples are more
-        than ``max_gap_ns`` apart (or missing on one side) is left out."""
+        """Markers at ``t_ns`` (mm), by :func:`fluo_common.markers.markers_at`; absent markers (too
+        long an occlusion, an instant outside the buffer) are left out. Labels in sorted order."""
         t_ns = int(t_ns)
-        if not self._t:
+        if not self._t or t_ns < self._t[0] or t_ns > self._t[-1]:
             return {}
-        k = bisect.bisect_left(self._t, t_ns)  # first frame >= t
-        labels: set[str] = set()
-        for f in self._frames[max(0, k - 1): k + 1]:
-            labels.update(f)
-        # labels occluded right at the bracket may still be visible a little further out
-        lo_k = bisect.bisect_left(self._t, t_ns - self.max_gap_ns)
-        hi_k = bisect.bisect_right(self._t, t_ns + self.max_gap_ns)
-        for f in self._frames[lo_k:hi_k]:
-            labels.update(f)
-        out: dict[str, np.ndarray] = {}
-        for label in sorted(labels):
-            before = after = None
-            for q in range(min(k, len(self._t) - 1), lo_k - 1, -1):
-                if self._t[q] <= t_ns and label in self._frames[q]:
-                    before = q
-                    break
-            for q in range(k, hi_k):
-                if self._t[q] >= t_ns and label in self._frames[q]:
-                    after = q
-                    break
-            if before is None or after is None:
-                continue
-            t0, t1 = self._t[before], self._t[after]
-            p0, p1 = self._frames[before][label], self._frames[after][label]
-            if t1 == t0:
-                out[label] = p0.copy()
-                continue
-            if t1 - t0 > self.max_gap_ns:
-                continue
-            w = (t_ns - t0) / (t1 - t0)
-            out[label] = (1.0 - w) * p0 + w * p1
-        return out
+        lo, hi = window_bounds(self._t, t_ns, max_gap_ns=self.max_gap_ns)
+        frames = self._frames[lo:hi]
+        labels = sorted(set().union(*frames))
+        if not labels:
+            return {}
+        pts = np.array([[f.get(lab, _ABSENT) for lab in labels] for f in frames], dtype=float)
+        v = markers_at(self._t[lo:hi], pts, t_ns, max_gap_ns=self.max_gap_ns)[0]
+        ok = np.isfinite(v).all(axis=1)
+        return {lab: v[c] for c, lab in enumerate(labels) if ok[c]}

@@ -17,15 +17,16 @@ Labels come from phantom truth (``truth.mask(i)``, evaluation data only) or from
 (NIfTI or PNG files whose name ends in the acquisition frame number, e.g. ``0017.png`` or
 ``frame_17.nii.gz``; non-zero = femur; only frames with a mask are exported, as a lab annotates a few).
 Mismatched image/mask sizes and empty masks are refused with an error naming the file.
+
+:func:`cases_from_series` takes the frames and masks as data; ``fluo segment dataset``
+(:mod:`fluo_segment.cli`) reads the session, its DICOM, its truth or the lab's mask files.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import re
-import sys
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,12 +35,12 @@ import numpy as np
 __all__ = [
     "Case",
     "DatasetError",
-    "cases_from_session",
+    "cases_from_series",
+    "check_pair",
     "dataset_folder_name",
     "export_dataset",
     "image_level_splits",
-    "main",
-    "read_mask_file",
+    "make_case_id",
     "subject_level_splits",
 ]
 
@@ -138,59 +139,7 @@ def subject_level_splits(subject_of: dict[str, str], *, n_folds: int = 5) -> lis
     ]
 
 
-# ---------------------------------------------------------------- masks
-def read_mask_file(path: str | Path) -> np.ndarray:
-    """A lab mask (NIfTI via SimpleITK, or PNG/TIFF) -> bool (rows, cols); non-zero = femur."""
-    path = Path(path)
-    name = path.name.lower()
-    if name.endswith((".nii", ".nii.gz", ".nrrd", ".mha")):
-        import SimpleITK as sitk  # noqa: N813 (the library's usual alias)
-
-        arr = sitk.GetArrayFromImage(sitk.ReadImage(str(path)))
-    elif name.endswith(".png"):
-        import cv2
-
-        arr = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if arr is None:
-            raise DatasetError(f"{path}: cannot read this PNG file")
-    elif name.endswith((".tif", ".tiff")):
-        import tifffile
-
-        arr = tifffile.imread(path)
-    else:
-        raise DatasetError(f"{path}: mask files must be .nii, .nii.gz, .png or .tif")
-    arr = np.asarray(arr)
-    if arr.ndim == 3 and arr.shape[0] == 1:
-        arr = arr[0]
-    if arr.ndim == 3 and arr.shape[-1] in (3, 4):  # colour PNG: any non-zero colour channel
-        arr = arr[..., :3].max(axis=-1)
-    if arr.ndim != 2:
-        raise DatasetError(f"{path}: a mask must be a 2-D image, got shape {arr.shape}")
-    return arr != 0
-
-
-_INDEX_RE = re.compile(r"(\d+)(?:\.nii\.gz|\.nii|\.png|\.tiff?)$", re.IGNORECASE)
-
-
-def masks_in_folder(folder: str | Path) -> dict[int, Path]:
-    """``{acquisition index: mask file}`` for the files of ``folder`` whose name ends in a number."""
-    folder = Path(folder)
-    if not folder.is_dir():
-        raise DatasetError(f"{folder}: --masks must be a folder of NIfTI/PNG masks")
-    out: dict[int, Path] = {}
-    for p in sorted(folder.iterdir()):
-        m = _INDEX_RE.search(p.name)
-        if not m:
-            continue
-        idx = int(m.group(1))
-        if idx in out:
-            raise DatasetError(f"{folder}: two masks for frame {idx}: {out[idx].name} and {p.name}")
-        out[idx] = p
-    if not out:
-        raise DatasetError(f"{folder}: no mask files named like 0017.png or frame_17.nii.gz")
-    return out
-
-
+# ---------------------------------------------------------------- checks
 def check_pair(image: np.ndarray, mask: np.ndarray, *, where: str) -> None:
     """Refuse mismatched sizes and empty masks."""
     if image.ndim != 2:
@@ -205,23 +154,34 @@ def check_pair(image: np.ndarray, mask: np.ndarray, *, where: str) -> None:
 
 
 # ---------------------------------------------------------------- sessions
-def cases_from_session(
-    session_dir: str | Path,
+def cases_from_series(
+    session,
+    series,
     *,
-    masks: str | Path | None = None,
+    truth=None,
+    masks: Mapping[int, np.ndarray] | None = None,
+    mask_sources: Mapping[int, str] | None = None,
     every: int = 1,
     max_frames: int | None = None,
     skip_empty: bool = False,
     skipped: list[str] | None = None,
 ) -> list[Case]:
-    """Cases of one session: its DICOM frames with phantom-truth or lab masks.
+    """Cases of one session: its fluoroscopy frames with phantom-truth or lab masks.
+
+    The caller reads the files (``fluo segment dataset``: :func:`fluo_segment.cli.cases_from_session`).
 
     Parameters
     ----------
-    session_dir : path
-        A session folder (``session.yaml``).
-    masks : path, optional
-        Folder of lab masks (see the module docstring). Without it the phantom truth is used.
+    session : fluo_common.session.Session
+        Subject, trial, pixel spacing; its paths name the files in messages.
+    series : fluo_common.io.dicom.FluoroSeries
+        The session's frames (``acquisition_indices``, ``frame(p)``).
+    truth : fluo_common.truth.Truth, optional
+        Phantom truth (``frame_indices``, ``mask(i)``): used when ``masks`` is None.
+    masks : dict acquisition index -> ndarray (rows, cols), optional
+        Lab masks (non-zero = femur); only these frames are exported, as a lab annotates a few.
+    mask_sources : dict acquisition index -> str, optional
+        Where each lab mask came from (its file), for messages.
     every : int
         Keep every ``every``-th frame (by position in acquisition order).
     max_frames : int, optional
@@ -229,12 +189,13 @@ def cases_from_session(
     skip_empty : bool
         Skip frames whose mask is empty (femur out of view) instead of refusing them; the skipped
         frames are appended to ``skipped``.
-    """
-    from fluo_common.io.dicom import read_fluoro
-    from fluo_common.session import load_session
 
-    session = load_session(session_dir)
-    series = read_fluoro(session.fluoro_path)
+    Raises
+    ------
+    DatasetError
+        Neither masks nor truth, masks of frames the series lacks, a mismatched or empty mask (the
+        message names the file and the frame).
+    """
     acq = np.asarray(series.acquisition_indices, dtype=int)
     if every < 1:
         raise DatasetError(f"--every must be >= 1, got {every}")
@@ -244,24 +205,22 @@ def cases_from_session(
         positions = [positions[i] for i in sorted(set(pick.tolist()))]
 
     if masks is not None:
-        mask_files = masks_in_folder(masks)
-        unknown = sorted(set(mask_files) - set(acq.tolist()))
+        sources = dict(mask_sources or {})
+        unknown = sorted(set(masks) - set(acq.tolist()))
         if unknown:
+            where = sources.get(unknown[0], "lab masks")
             raise DatasetError(
-                f"{masks}: masks for frames {unknown} that {session.fluoro_path} does not have"
+                f"{where}: masks for frames {unknown} that {session.fluoro_path} does not have"
             )
         pos_of = {int(a): p for p, a in enumerate(acq)}
-        positions = [pos_of[i] for i in sorted(mask_files)]
-        get_mask = lambda p: read_mask_file(mask_files[int(acq[p])])  # noqa: E731
-        where_mask = lambda p: str(mask_files[int(acq[p])])  # noqa: E731
+        positions = [pos_of[i] for i in sorted(masks)]
+        get_mask = lambda p: np.asarray(masks[int(acq[p])]) != 0  # noqa: E731
+        where_mask = lambda p: sources.get(int(acq[p]), f"lab mask of frame {int(acq[p])}")  # noqa: E731
     else:
-        if not session.has_truth:
+        if truth is None:
             raise DatasetError(
                 f"{session.root}: no truth/ folder (not a phantom session); give the lab masks with --masks"
             )
-        from fluo_common.truth import load_truth
-
-        truth = load_truth(session.root)
         truth_pos = {int(a): p for p, a in enumerate(np.asarray(truth.frame_indices, dtype=int))}
 
         def get_mask(p: int) -> np.ndarray:
@@ -362,64 +321,3 @@ def export_dataset(
                         "spacing_mm": list(c.spacing_mm)} for c in cases}
     (dest / "cases.json").write_text(json.dumps({"split": split, "cases": meta}, indent=2))
     return dest
-
-
-# ---------------------------------------------------------------- CLI
-def build_parser(prog: str = "fluo segment dataset") -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog=prog,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Export session frames and femur masks as an nnU-Net v2 raw dataset.",
-        epilog=(
-            "Labels come from phantom truth (truth/ of a `fluo phantom` session) unless --masks is given.\n"
-            "Lab masks: a folder of NIfTI or PNG files named by acquisition frame number (0017.png,\n"
-            "frame_17.nii.gz); non-zero = femur; give --masks once per session, in the same order.\n\n"
-            "examples:\n"
-            "  fluo segment dataset runs/ph/walk_s1 runs/ph/walk_s2 --out runs/nnunet/nnUNet_raw --id 501\n"
-            "  fluo segment dataset lab/P001 lab/P002 --masks lab/P001/masks --masks lab/P002/masks \\\n"
-            "      --out runs/nnunet/nnUNet_raw --id 527 --split subject\n"
-            "then: fluo segment train runs/nnunet/nnUNet_raw/Dataset501_Femur --fold 0"
-        ),
-    )
-    p.add_argument("sessions", nargs="+", help="session folders (session.yaml)")
-    p.add_argument("--out", required=True, help="nnU-Net raw folder to write DatasetNNN_<name>/ into")
-    p.add_argument("--id", type=int, required=True, dest="dataset_id", help="nnU-Net dataset id, 1..999")
-    p.add_argument("--name", default="Femur", help="dataset name (default Femur)")
-    p.add_argument("--masks", action="append", default=None,
-                   help="folder of lab masks for a session (once per session, in order)")
-    p.add_argument("--split", choices=("image", "subject"), default="image",
-                   help="five folds over images (thesis, default) or over subjects")
-    p.add_argument("--folds", type=int, default=5, help="number of folds (default 5)")
-    p.add_argument("--every", type=int, default=1, help="keep every N-th frame (default 1: all)")
-    p.add_argument("--max-frames", type=int, default=None, help="at most N frames per session")
-    p.add_argument("--skip-empty", action="store_true",
-                   help="skip frames whose mask is empty (femur out of view) instead of refusing them")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing dataset folder")
-    return p
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    if args.masks is not None and len(args.masks) != len(args.sessions):
-        raise DatasetError(
-            f"--masks was given {len(args.masks)} times for {len(args.sessions)} sessions; give it once per session"
-        )
-    cases: list[Case] = []
-    skipped: list[str] = []
-    for i, s in enumerate(args.sessions):
-        cases += cases_from_session(
-            s, masks=None if args.masks is None else args.masks[i], every=args.every,
-            max_frames=args.max_frames, skip_empty=args.skip_empty, skipped=skipped,
-        )
-    dest = export_dataset(cases, args.out, dataset_id=args.dataset_id, name=args.name, split=args.split,
-                          n_folds=args.folds, overwrite=args.overwrite)
-    subjects = sorted({c.subject for c in cases})
-    print(f"wrote {dest}: {len(cases)} cases from {len(subjects)} subject(s) ({', '.join(subjects)}), "
-          f"{args.split}-level folds")
-    for s in skipped:
-        print(f"skipped (empty mask): {s}", file=sys.stderr)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

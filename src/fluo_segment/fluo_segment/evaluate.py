@@ -5,7 +5,8 @@ leg kept by the projected knee (:mod:`fluo_segment.isolate`), and the CLASSICAL 
 (:mod:`fluo_segment.baseline`) for comparison, each scored against ``truth.mask(i)``.
 
 Knee position: the session's C3D markers (with their soft-tissue artefact, as the node sees them)
-interpolated linearly to the true exposure instant, projected with the true camera
+taken to the true exposure instant by the sync node's rule (:func:`fluo_common.markers.markers_at`),
+projected with the true camera
 (``truth.intrinsics``, ``truth.T_cam_from_mocap``): the segmentation stage is measured on its own,
 not through the calibration error.
 
@@ -27,7 +28,9 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
-__all__ = ["dice", "evaluate_session", "hd95_px", "interpolate_markers", "main"]
+from fluo_common.markers import marker_dicts, markers_at
+
+__all__ = ["dice", "evaluate_session", "hd95_px", "main"]
 
 
 def dice(pred: np.ndarray, truth: np.ndarray) -> float:
@@ -62,26 +65,6 @@ def hd95_px(pred: np.ndarray, truth: np.ndarray) -> float:
     return float(np.percentile(d, 95))
 
 
-def interpolate_markers(trial, t_ns: int, labels: list[str] | None = None) -> dict[str, np.ndarray]:
-    """Marker positions (mm) at ``t_ns`` on the MoCap clock, linear between the two nearest frames.
-
-    A marker occluded at either neighbouring frame is absent (never extrapolated or zero-filled).
-    """
-    times = np.asarray(trial.frame_times_ns(), dtype=np.int64)
-    if len(times) < 2 or t_ns < times[0] or t_ns > times[-1]:
-        return {}
-    k = int(np.clip(np.searchsorted(times, t_ns) - 1, 0, len(times) - 2))
-    w = (t_ns - times[k]) / float(times[k + 1] - times[k])
-    out: dict[str, np.ndarray] = {}
-    for j, lab in enumerate(trial.labels):
-        if labels is not None and lab not in labels:
-            continue
-        p0, p1 = trial.points_mm[k, j], trial.points_mm[k + 1, j]
-        if np.all(np.isfinite(p0)) and np.all(np.isfinite(p1)):
-            out[lab] = (1 - w) * p0 + w * p1
-    return out
-
-
 def evaluate_session(
     session_dir: str | Path,
     model_dir: str | Path | None,
@@ -113,6 +96,7 @@ def evaluate_session(
     acq = np.asarray(series.acquisition_indices, dtype=int)
     truth_pos = {int(a): p for p, a in enumerate(np.asarray(truth.frame_indices, dtype=int))}
     exposure = np.asarray(truth.exposure_times_ns, dtype=np.int64)
+    frame_times = trial.frame_times_ns()
     seg = None
     if model_dir is not None:
         from fluo_segment.predict import FemurSegmenter, PredictorConfig
@@ -135,7 +119,7 @@ def evaluate_session(
         image = np.asarray(series.frame(p))
         gt = masks[p]
         t_ns = int(exposure[truth_pos[a]])  # truth arrays are per written frame (position)
-        markers = interpolate_markers(trial, t_ns)
+        markers = marker_dicts(markers_at(frame_times, trial.points_mm, t_ns), list(trial.labels))[0]
         knee, thigh = knee_and_thigh_uv(markers, session.leg_prefix, truth.intrinsics, truth.T_cam_from_mocap)
         row: dict = {"frame_index": a, "knee_uv": None if knee is None else [float(knee[0]), float(knee[1])]}
         pred = None

@@ -12,14 +12,14 @@ torch at ``nnUNet_def_n_proc`` threads (1 here, to keep training's workers few) 
 The single model's weights are loaded once and the network runs on the configured threads; the
 sliding window and everything around it stay nnU-Net's. The masks are the same (tested).
 
-Offline use (``fluo segment predict MODEL_DIR IMAGES... --out DIR``) writes, per image, ``<stem>_mask.png``
-(0/255), ``<stem>_overlay.png`` (mask in green over the frame, as thesis figure 3.8) and, for NIfTI
-inputs, ``<stem>_mask.nii.gz`` on the input's grid.
+Offline use (``fluo segment predict MODEL_DIR IMAGES... --out DIR``, in :mod:`fluo_segment.cli`, which
+reads and writes the files) writes, per image, ``<stem>_mask.png`` (0/255), ``<stem>_overlay.png`` (mask in
+green over the frame, as thesis figure 3.8) and, for NIfTI inputs, ``<stem>_mask.nii.gz`` on the input's
+grid.
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import sys
 import time
@@ -30,7 +30,7 @@ import numpy as np
 
 from fluo_segment.env import DEFAULT_THREADS, configure_inprocess
 
-__all__ = ["FemurSegmenter", "PredictorConfig", "find_model_folder", "main", "overlay", "read_image_file"]
+__all__ = ["FemurSegmenter", "PredictorConfig", "find_model_folder", "overlay", "to_display"]
 
 
 def find_model_folder(path: str | Path) -> Path:
@@ -213,163 +213,3 @@ def overlay(
                 cv2.drawMarker(out, (round(u), round(v)), (255, 255, 0), cv2.MARKER_CROSS,
                                max(6, 6 * thick), thick)
     return out
-
-
-def write_png(path: str | Path, rgb_or_grey: np.ndarray) -> None:
-    import cv2
-
-    a = np.asarray(rgb_or_grey)
-    if a.ndim == 3:
-        a = a[..., ::-1]  # OpenCV writes BGR
-    if not cv2.imwrite(str(path), np.ascontiguousarray(a)):
-        raise OSError(f"{path}: could not write PNG")
-
-
-# ---------------------------------------------------------------- files
-def read_image_file(path: str | Path) -> list[tuple[str, np.ndarray, tuple[float, float] | None]]:
-    """Frames of an image file: ``[(name, array (rows, cols), spacing (row, col) or None)]``.
-
-    NIfTI/MHA (SimpleITK), PNG/JPEG (OpenCV, grey), TIFF (tifffile), DICOM (every frame, project reader).
-    """
-    path = Path(path)
-    low = path.name.lower()
-    stem = path.name[:-7] if low.endswith(".nii.gz") else path.stem  # keep inner dots (frame numbers)
-    if low.endswith((".nii", ".nii.gz", ".mha", ".nrrd")):
-        import SimpleITK as sitk  # noqa: N813 (the library's usual alias)
-
-        img = sitk.ReadImage(str(path))
-        a = sitk.GetArrayFromImage(img)
-        if a.ndim == 3 and a.shape[0] == 1:
-            a = a[0]
-        if a.ndim != 2:
-            raise ValueError(f"{path}: expected a 2-D image, got shape {a.shape}")
-        sx, sy = img.GetSpacing()[:2]
-        return [(stem, a, (float(sy), float(sx)))]
-    if low.endswith((".png", ".jpg", ".jpeg")):
-        import cv2
-
-        a = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-        if a is None:
-            raise ValueError(f"{path}: cannot read this image")
-        if a.ndim == 3:
-            a = cv2.cvtColor(a[..., :3], cv2.COLOR_BGR2GRAY)
-        return [(stem, a, None)]
-    if low.endswith((".tif", ".tiff")):
-        import tifffile
-
-        a = np.asarray(tifffile.imread(path))
-        if a.ndim == 3 and a.shape[-1] in (3, 4):
-            a = a[..., :3].mean(axis=-1)
-        if a.ndim == 3:
-            return [(f"{stem}_{i:04d}", a[i], None) for i in range(a.shape[0])]
-        return [(stem, a, None)]
-    if low.endswith((".dcm", ".dicom")) or path.is_dir():
-        from fluo_common.io.dicom import read_fluoro
-
-        s = read_fluoro(path)
-        sp = tuple(s.pixel_spacing_mm) if s.pixel_spacing_mm is not None else None
-        return [(f"{stem}_{int(a):04d}", s.frame(i), sp) for i, a in enumerate(s.acquisition_indices)]
-    raise ValueError(f"{path}: unsupported image type (NIfTI, PNG, JPEG, TIFF or DICOM)")
-
-
-def build_parser(prog: str = "fluo segment predict") -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog=prog,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-        description="Segment the femur in images with a trained nnU-Net v2 model; write masks and overlays.",
-        epilog=(
-            "Outputs per image: <stem>_mask.png (0/255), <stem>_overlay.png (green mask), and for NIfTI\n"
-            "inputs <stem>_mask.nii.gz. Pixel size: taken from NIfTI/DICOM; PNG/TIFF are assumed to have the\n"
-            "model's pixel size unless --spacing-mm is given (nnU-Net resamples to the model's spacing).\n\n"
-            "examples:\n"
-            "  fluo segment predict \\\n"
-            "      runs/nnunet/nnUNet_results/Dataset501_Femur/nnUNetTrainerFluoCPU__nnUNetPlans__2d \\\n"
-            "      frames/*.nii.gz --out runs/pred\n"
-            "  fluo segment predict MODEL knee.tif --spacing-mm 0.1 0.1 --rotate 1 --out runs/pred_knee"
-        ),
-    )
-    p.add_argument("model_dir", help="nnU-Net model folder (<Trainer>__<Plans>__2d)")
-    p.add_argument("images", nargs="+", help="NIfTI, PNG, TIFF or DICOM files")
-    p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--spacing-mm", type=float, nargs=2, metavar=("ROW", "COL"), default=None,
-                   help="pixel size of the inputs in mm (overrides the files' own)")
-    p.add_argument("--rotate", type=int, default=0, choices=(0, 1, 2, 3),
-                   help="quarter turns (counter-clockwise) applied before prediction and undone on the mask, "
-                        "for images whose femur does not point up as in the training frames (default 0)")
-    p.add_argument("--folds", default=None, help="comma-separated folds (default: all available)")
-    p.add_argument("--checkpoint", default="checkpoint_final.pth")
-    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
-    p.add_argument("--threads", type=int, default=DEFAULT_THREADS)
-    p.add_argument("--mirroring", action="store_true", help="nnU-Net test-time mirroring (slower)")
-    p.add_argument("--figure", default=None, metavar="FILE",
-                   help="also write every overlay side by side into one figure (PNG or JPEG)")
-    return p
-
-
-def write_figure(path: str | Path, panels: list[tuple[str, np.ndarray]], *, title: str = "",
-                 panel_px: int = 600) -> None:
-    """The overlays ``[(name, rgb (H, W, 3) uint8)]`` side by side, each shrunk to ``panel_px``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    n = len(panels)
-    fig, axes = plt.subplots(1, n, figsize=(4.0 * n, 4.4), squeeze=False)
-    for ax, (name, rgb) in zip(axes[0], panels, strict=True):
-        step = max(1, int(np.ceil(max(rgb.shape[:2]) / panel_px)))
-        ax.imshow(rgb[::step, ::step], interpolation="antialiased")
-        ax.set_title(name, fontsize=9)
-        ax.set_axis_off()
-    if title:
-        fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    fig.savefig(str(path), dpi=110)
-    plt.close(fig)
-
-
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    folds = None if args.folds is None else tuple(
-        f if f == "all" else int(f) for f in args.folds.split(",") if f
-    )
-    seg = FemurSegmenter(args.model_dir, PredictorConfig(
-        folds=folds, checkpoint=args.checkpoint, device=args.device, threads=args.threads,
-        use_mirroring=args.mirroring,
-    ))
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    times = []
-    panels: list[tuple[str, np.ndarray]] = []
-    for f in args.images:
-        for name, image, sp in read_image_file(f):
-            spacing = tuple(args.spacing_mm) if args.spacing_mm else sp
-            if args.rotate:
-                turned_sp = spacing if spacing is None or args.rotate % 2 == 0 else (spacing[1], spacing[0])
-                mask = np.rot90(seg.predict(np.rot90(image, args.rotate), spacing_mm=turned_sp), -args.rotate)
-            else:
-                mask = seg.predict(image, spacing_mm=spacing)
-            times.append(seg.last_ms)
-            write_png(out / f"{name}_mask.png", mask.astype(np.uint8) * 255)
-            ov = overlay(image, mask)
-            write_png(out / f"{name}_overlay.png", ov)
-            if args.figure:
-                panels.append((name, ov))
-            if str(f).lower().endswith((".nii", ".nii.gz")):
-                import SimpleITK as sitk  # noqa: N813 (the library's usual alias)
-
-                ref = sitk.ReadImage(str(f))
-                m = sitk.GetImageFromArray(mask.astype(np.uint8).reshape(sitk.GetArrayFromImage(ref).shape))
-                m.CopyInformation(ref)
-                sitk.WriteImage(m, str(out / f"{name}_mask.nii.gz"), useCompression=True)
-            print(f"{name}: {int(mask.sum())} femur pixels, {seg.last_ms:.0f} ms")
-    if times:
-        print(f"{len(times)} image(s), {np.mean(times):.0f} ms per image; outputs in {out}")
-    if args.figure and panels:
-        write_figure(args.figure, panels, title=f"femur masks (green) by {Path(args.model_dir).name}")
-        print(f"figure: {args.figure}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

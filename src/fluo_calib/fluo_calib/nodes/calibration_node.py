@@ -15,11 +15,13 @@ from sensor_msgs.msg import CameraInfo
 from visualization_msgs.msg import MarkerArray
 
 from fluo_calib.calibration_file import load_calibration
-from fluo_calib.session_camera import CameraTracker, camera_for_session, intrinsics_for_trial
+from fluo_calib.session_camera import CameraTracker, TrackerConfig, camera_for_session, intrinsics_for_trial
 from fluo_common.frames import XRAY_DETECTOR
-from fluo_common.ros.messages import intrinsics_to_camera_info, msg_to_markers, transform_to_transform_msg
+from fluo_common.io.c3d import read_c3d
+from fluo_common.ros.messages import camera_to_msg, intrinsics_to_camera_info, msg_to_markers
 from fluo_common.ros.node_main import run_node
-from fluo_common.ros.qos import qos_for
+from fluo_common.ros.params import declare_config
+from fluo_common.ros.qos import deep_qos, qos_for
 from fluo_common.ros.status import StatusReporter
 from fluo_common.session import load_session
 
@@ -47,14 +49,12 @@ class CalibrationNode(Node):
         Calibration file overriding the session's.
     initial_from_c3d : bool, True
         Compute the starting camera from the session's C3D tube cluster (else the calibration's).
-    move_threshold_mm : double, 1.0
-    move_threshold_deg : double, 0.1
-        Publish a new camera only beyond these (0.3 mm marker noise on a ~30 cm cluster jitters the
-        camera by ~0.05 deg frame to frame; the median over ``window`` frames removes most of it).
-    max_rms_mm : double, 1.0
-        Cluster fit residual above which an update is refused.
-    window : int, 100
-        Marker frames (1 s at 100 Hz) whose per-axis median forms the cluster estimate.
+    window, move_threshold_mm, move_threshold_deg, max_rms_mm, min_frames
+        The fields of :class:`fluo_calib.session_camera.TrackerConfig` (same names, types and defaults,
+        declared from the dataclass): the median window of marker frames, the move beyond which a new
+        camera is published (0.3 mm marker noise on a ~30 cm cluster jitters the camera by ~0.05 deg
+        frame to frame; the median removes most of it), the fit residual above which an update is
+        refused.
     sid_model : string, "ratio"
         How the calibration's SID error carries over to this session's SID (``offset`` | ``ratio``).
     summary_json : string, ""
@@ -66,13 +66,10 @@ class CalibrationNode(Node):
         self.declare_parameter("session", "")
         self.declare_parameter("calibration", "")
         self.declare_parameter("initial_from_c3d", True)
-        self.declare_parameter("move_threshold_mm", 1.0)
-        self.declare_parameter("move_threshold_deg", 0.1)
-        self.declare_parameter("max_rms_mm", 1.0)
-        self.declare_parameter("window", 100)
         self.declare_parameter("sid_model", "ratio")
         self.declare_parameter("summary_json", "")
         p = self.get_parameter
+        tracker_config = declare_config(self, TrackerConfig)
         self.session_path = p("session").value
         if not self.session_path:
             raise ValueError("calibration: parameter 'session' (the session folder) is required")
@@ -104,15 +101,12 @@ class CalibrationNode(Node):
                                                             pixel_spacing_mm=session.pixel_spacing_mm,
                                                             sid_model=sid_model)
         self.tracker = CameraTracker(cal, labels=list(cal.tube_labels or session.tube_markers),
-                                     window=int(p("window").value),
-                                     move_threshold_mm=float(p("move_threshold_mm").value),
-                                     move_threshold_deg=float(p("move_threshold_deg").value),
-                                     max_rms_mm=float(p("max_rms_mm").value))
+                                     config=tracker_config)
         start = cal.T_cam_from_mocap
         if bool(p("initial_from_c3d").value):
             try:
-                sc = camera_for_session(session, calibration=cal, sid_model=sid_model,
-                                        max_rms_mm=float(p("max_rms_mm").value))
+                sc = camera_for_session(session, read_c3d(session.c3d_path), calibration=cal, sid_model=sid_model,
+                                        max_rms_mm=tracker_config.max_rms_mm)
                 start = sc.T_cam_from_mocap
                 if sc.tube is not None:
                     self.status.set("tube_rms_mm", round(sc.tube.rms_mm, 4))
@@ -128,16 +122,14 @@ class CalibrationNode(Node):
         self.status.set("calibration_file", cal_path)
         # flow control (issue 4, replay graph): --fast sends up to 1.5 s of 100 Hz frames in a burst; a
         # depth-10 reader queue loses the oldest silently. Depth is not part of QoS matching.
-        deep = qos_for("/mocap/markers")
-        deep.depth = max(deep.depth, 300)
-        self.create_subscription(MarkerArray, "/mocap/markers", self._on_markers, deep)
+        self.create_subscription(MarkerArray, "/mocap/markers", self._on_markers, deep_qos("/mocap/markers", 300))
 
     def _problem(self, level: str, message: str) -> None:
         self.problems.append(message)
         (self.status.error if level == "error" else self.status.warn)(message)
 
     def _publish_camera(self, T_cam_from_mocap, stamp_ns: int) -> None:
-        self._cam_pub.publish(transform_to_transform_msg(T_cam_from_mocap.inverse(), max(int(stamp_ns), 0)))
+        self._cam_pub.publish(camera_to_msg(T_cam_from_mocap, stamp_ns))
         self.published["/calib/camera"] += 1
         self.status.set("camera_updates", self.published["/calib/camera"])
 

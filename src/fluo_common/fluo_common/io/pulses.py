@@ -11,7 +11,7 @@ Detection, for a signal ``x`` sampled at ``rate_hz``:
 1. Levels. Unless thresholds are given, the signal's own two levels are estimated robustly: a two-cluster
    split (1-D k-medians, started from the median and the maximum) gives the baseline ``L`` and the pulse
    plateau ``H``. Ramp samples and noise hardly move medians. A channel whose plateau is not clearly
-   above the baseline noise (``H - L < 10 sigma``, ``sigma`` = 1.4826 MAD of the baseline) is refused as
+   above the baseline noise (``H - L < 10 sigma``, ``sigma`` = ``MAD_TO_SIGMA`` x MAD of the baseline) is refused as
    flat rather than producing noise "pulses".
 2. Hysteresis. The detector arms when ``x <= low`` and fires when ``x >= high`` (defaults ``low = L +
    0.3 (H - L)``, ``high = L + 0.7 (H - L)``), so noise around one threshold cannot double-count. A
@@ -24,12 +24,14 @@ Detection, for a signal ``x`` sampled at ``rate_hz``:
 4. Minimum spacing. An edge closer than ``min_spacing_s`` to the previous accepted one is a bounce or a
    glitch and is dropped (15 Hz exposures are 66.7 ms apart; the default is 20 ms).
 
-Times are ``t0_ns + round(t / rate_hz * 1e9)`` in int64 ns, ``t0_ns`` being the time of sample 0.
+Times are ``t0_ns + round(t / rate_hz * NS_PER_S)`` in int64 ns, ``t0_ns`` being the time of sample 0.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from fluo_common.constants import MAD_TO_SIGMA, NS_PER_S
 
 from .c3d import C3DTrial
 
@@ -51,7 +53,7 @@ def pulse_levels(signal: np.ndarray, *, polarity: str = "positive") -> tuple[flo
     -------
     low_level, high_level, noise : float
         Baseline, plateau (in the units of ``signal``, of ``-signal`` for negative polarity) and the
-        baseline noise standard deviation (1.4826 x MAD).
+        baseline noise standard deviation (``MAD_TO_SIGMA`` x MAD).
 
     Raises
     ------
@@ -71,7 +73,7 @@ def pulse_levels(signal: np.ndarray, *, polarity: str = "positive") -> tuple[flo
             break
         lo, hi = new_lo, new_hi
     base = x[x <= 0.5 * (lo + hi)]
-    noise = 1.4826 * float(np.median(np.abs(base - np.median(base)))) if base.size else 0.0
+    noise = MAD_TO_SIGMA * float(np.median(np.abs(base - np.median(base)))) if base.size else 0.0
     if not hi - lo > max(10.0 * noise, 1e-12 * max(abs(lo), abs(hi), 1.0)):
         hint = ""
         if float(np.median(x)) - float(np.min(x)) > 10.0 * max(noise, 1e-12):
@@ -167,7 +169,7 @@ def detect_pulses(
     for t in t_samples:
         if not keep or t - keep[-1] >= min_gap:
             keep.append(float(t))
-    offsets = np.round(np.asarray(keep, dtype=np.float64) * (1e9 / rate_hz)).astype(np.int64)
+    offsets = np.round(np.asarray(keep, dtype=np.float64) * (NS_PER_S / rate_hz)).astype(np.int64)
     return np.int64(t0_ns) + offsets
 
 

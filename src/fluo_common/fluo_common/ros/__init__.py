@@ -1,4 +1,6 @@
-"""The ROS side of the shared contract: QoS profiles, message conversions, environment set-up.
+"""The ROS side of the shared contract: QoS profiles (``qos``), message conversions (``messages``),
+ROS parameters from config dataclasses (``params``), the bounded worker queue (``work_queue``),
+environment set-up (``env``).
 
 Only modules under ``*/ros/`` and ``*/nodes/`` may import rclpy or message packages (a test checks it).
 """

@@ -18,13 +18,15 @@ from sensor_msgs.msg import CameraInfo, Image, TimeReference
 from visualization_msgs.msg import Marker, MarkerArray
 
 from fluo_common.camera import Intrinsics
-from fluo_common.frames import MOCAP, join_frame_id, split_frame_id
+from fluo_common.frames import CAM, MOCAP, join_frame_id, split_frame_id
 from fluo_common.transforms import RigidTransform
 
 __all__ = [
     "MARKER_DIAMETER_M",
     "ImageCdr",
+    "camera_from_msg",
     "camera_info_to_intrinsics",
+    "camera_to_msg",
     "image_cdr_header",
     "image_cdr_restamp",
     "image_to_cdr",
@@ -115,7 +117,7 @@ def msg_to_markers(msg: MarkerArray) -> tuple[dict[str, np.ndarray], int | None,
 # ~2-3 ms a frame, and every subscriber pays ~3 ms more to deserialise ~40 nested Marker objects. These
 # two functions write and read the CDR bytes of the same MarkerArray directly (publish the bytes with
 # ``publisher.publish(data)``; subscribe with ``raw=True``). Byte-for-byte what rclpy writes for
-# :func:`markers_to_msg` (tests/test_replay_nodes.py checks it); they parse any MarkerArray.
+# :func:`markers_to_msg` (tests/bringup/test_replay_nodes.py checks it); they parse any MarkerArray.
 # Layout: XCDR1 little endian (encapsulation 00 01 00 00), each primitive aligned to its size counted
 # from the end of the 4-byte encapsulation header, strings as uint32 length (with the NUL) + bytes + NUL.
 
@@ -600,12 +602,57 @@ def transform_to_transform_msg(T: RigidTransform, stamp_ns: int) -> TransformSta
 
 
 def transform_msg_to_transform(msg: TransformStamped) -> tuple[RigidTransform, int]:
+    """TransformStamped -> (``T_{frame_id}_from_{child_frame_id}`` in mm, stamp_ns)."""
     tr, r = msg.transform.translation, msg.transform.rotation
     T = RigidTransform.from_quaternion(
         [r.x, r.y, r.z, r.w], np.array([tr.x, tr.y, tr.z]) * MM_PER_M,
         to_frame=msg.header.frame_id, from_frame=msg.child_frame_id,
     )
     return T, time_to_ns(msg.header.stamp)
+
+
+# ---------------------------------------------------------------- the calibrated camera (/calib/camera)
+def camera_to_msg(T_cam_from_mocap: RigidTransform, stamp_ns: int) -> TransformStamped:
+    """The calibrated camera ``T_cam_from_mocap`` (mm, as the cores hold it) -> ``/calib/camera``.
+
+    Parameters
+    ----------
+    T_cam_from_mocap : RigidTransform
+        MoCap -> camera frame (``to_frame`` ``cam``, ``from_frame`` ``mocap``), translation in mm.
+    stamp_ns : int
+        Stamp in integer nanoseconds (negative stamps, e.g. before a replay's clock, become 0).
+
+    Returns
+    -------
+    TransformStamped
+        The camera pose in the MoCap frame, ``T_mocap_from_cam``: ``frame_id`` ``mocap``,
+        ``child_frame_id`` ``cam``, translation in metres (tf's meaning: it maps camera-frame
+        points into the MoCap frame, and its translation is the X-ray source position).
+
+    Notes
+    -----
+    The one place where the calibration's direction is flipped for the wire; :func:`camera_from_msg`
+    flips it back (round trip tested in tests/common/test_messages.py).
+    """
+    if (T_cam_from_mocap.to_frame, T_cam_from_mocap.from_frame) != (CAM, MOCAP):
+        raise ValueError(f"the calibrated camera must be T_{CAM}_from_{MOCAP}, got {T_cam_from_mocap.name}")
+    return transform_to_transform_msg(T_cam_from_mocap.inverse(), max(int(stamp_ns), 0))
+
+
+def camera_from_msg(msg: TransformStamped) -> tuple[RigidTransform, int]:
+    """``/calib/camera`` -> (``T_cam_from_mocap`` in mm, stamp_ns): the inverse of :func:`camera_to_msg`.
+
+    Raises
+    ------
+    ValueError
+        When the message is not ``T_mocap_from_cam`` (``frame_id`` ``mocap``, ``child_frame_id``
+        ``cam``), or its rotation is not a quaternion.
+    """
+    if (msg.header.frame_id, msg.child_frame_id) != (MOCAP, CAM):
+        raise ValueError(f"/calib/camera must carry T_{MOCAP}_from_{CAM} (frame_id {MOCAP!r}, child_frame_id "
+                         f"{CAM!r}), got frame_id {msg.header.frame_id!r}, child_frame_id {msg.child_frame_id!r}")
+    T_mocap_from_cam, stamp_ns = transform_msg_to_transform(msg)
+    return T_mocap_from_cam.inverse(), stamp_ns
 
 
 # ---------------------------------------------------------------- time references

@@ -16,18 +16,20 @@ from rclpy.node import Node
 from visualization_msgs.msg import MarkerArray
 
 from fluo_common.frames import CAM
+from fluo_common.io.volume import read_volume
 from fluo_common.ros.messages import (
+    camera_from_msg,
     msg_to_markers,
     pose_msg_to_transform,
-    transform_msg_to_transform,
     transform_to_pose_msg,
 )
 from fluo_common.ros.node_main import run_node
-from fluo_common.ros.qos import qos_for
+from fluo_common.ros.params import declare_config
+from fluo_common.ros.qos import deep_qos, qos_for
 from fluo_common.ros.status import StatusReporter
 from fluo_common.session import load_session
-from fluo_init.pose import InitConfig, Initializer, load_bone_model
-from fluo_init.stream import FrameOutput, InitStream
+from fluo_init.pose import BoneModel, InitConfig, Initializer
+from fluo_init.stream import FrameOutput, InitStream, StreamConfig
 
 __all__ = ["InitializerNode", "main"]
 
@@ -44,22 +46,17 @@ class InitializerNode(Node):
     ----------
     session : string
         Session folder (``session.yaml``; its ``leg`` and ``files.bone`` are used).
-    shaft_method : string, "AD_AP"
-        MoCap shaft definition: AD_AP (THAD -> THAP) or THI.
-    construction : string, "midpoint"
-        Cube anchors: midpoint (both cubes at the epicondyle midpoint) or thesis.
-    bone_axis : string, "auto"
-        Bone-cube shaft axis: auto (principal axis of the shaft part, with fallback) or ras_superior.
-    bias_mode : string, "camera"
-        Depth-bias correction from registered frames: off, camera (camera-frame translation) or rigid.
-    bias_max_pairs : int, 0
-        Registered frames the bias keeps (0 = all).
-    bias_keep : string, "last"
-        With bias_max_pairs: "first" (reference frames, then frozen) or "last" (running window).
-    smoothing_time_constant_s : double, 0.0
-        Causal pose smoothing time constant (0 = off).
-    pending_max : int, 30
-        Frames kept while no camera pose has arrived yet (oldest dropped and counted beyond).
+    shaft_method, construction, bone_axis, band_halfwidth_mm, band_centre_y_mm, fraction
+        The fields of :class:`fluo_init.pose.InitConfig` but ``leg`` (the session's), same name, type
+        and default (declared from the dataclass by :func:`fluo_common.ros.params.declare_config`):
+        shaft_method AD_AP (THAD -> THAP) or THI; construction midpoint (both cubes at the
+        epicondyle midpoint) or thesis; bone_axis auto (principal axis of the shaft part, with
+        fallback) or ras_superior.
+    bias_mode, bias_max_pairs, bias_keep, smoothing_time_constant_s, pending_max, keep_raw
+        The fields of :class:`fluo_init.stream.StreamConfig` (same names, types and defaults, declared
+        from the dataclass): depth-bias correction from registered frames (off, camera or rigid; the
+        pairs kept, unset = all; first or last), causal smoothing time constant (0 = off), frames kept
+        while no camera has arrived, raw poses kept for pairing with registrations.
     summary_json : string, ""
         Write :meth:`summary` there at exit.
     """
@@ -67,14 +64,6 @@ class InitializerNode(Node):
     def __init__(self, **kwargs):
         super().__init__(ROLE, **kwargs)
         self.declare_parameter("session", "")
-        self.declare_parameter("shaft_method", "AD_AP")
-        self.declare_parameter("construction", "midpoint")
-        self.declare_parameter("bone_axis", "auto")
-        self.declare_parameter("bias_mode", "camera")
-        self.declare_parameter("bias_max_pairs", 0)
-        self.declare_parameter("bias_keep", "last")
-        self.declare_parameter("smoothing_time_constant_s", 0.0)
-        self.declare_parameter("pending_max", 30)
         self.declare_parameter("summary_json", "")
         p = self.get_parameter
         session_path = p("session").value
@@ -84,16 +73,10 @@ class InitializerNode(Node):
         if session.bone_path is None:
             raise ValueError(f"{session.root / 'session.yaml'}: field 'files.bone' is missing: the "
                              "initializer needs the segmented femur")
-        config = InitConfig(leg=session.leg, shaft_method=p("shaft_method").value,
-                            construction=p("construction").value, bone_axis=p("bone_axis").value)
-        bone = load_bone_model(session.bone_path, config)  # heavy: once
-        max_pairs = int(p("bias_max_pairs").value)
-        self.stream = InitStream(
-            Initializer(bone, config), bias_mode=p("bias_mode").value,
-            bias_max_pairs=max_pairs if max_pairs > 0 else None, bias_keep=p("bias_keep").value,
-            smoothing_time_constant_s=float(p("smoothing_time_constant_s").value),
-            pending_max=int(p("pending_max").value),
-        )
+        config = declare_config(self, InitConfig, values={"leg": session.leg})
+        stream_config = declare_config(self, StreamConfig)
+        bone = BoneModel.from_volume(read_volume(session.bone_path), config, source=session.bone_path)  # once
+        self.stream = InitStream(Initializer(bone, config), stream_config)
         self.config = config
         self.summary_path = p("summary_json").value
         self._lock = threading.Lock()
@@ -105,9 +88,7 @@ class InitializerNode(Node):
             self.get_logger().info(f"bone shaft axis: RAS superior ({bone.shaft.reason})")
         # flow control (issue 4, replay graph): the sync releases up to ~25 sets at once after its clock
         # lock, and --fast bursts; a depth-10 reader queue loses the oldest silently. Depth is not matched.
-        deep = qos_for("/sync/markers")
-        deep.depth = max(deep.depth, 64)
-        self.create_subscription(MarkerArray, "/sync/markers", self._on_markers, deep)
+        self.create_subscription(MarkerArray, "/sync/markers", self._on_markers, deep_qos("/sync/markers", 64))
         self.create_subscription(TransformStamped, "/calib/camera", self._on_camera, qos_for("/calib/camera"))
         self.create_subscription(PoseStamped, "/register/pose", self._on_registered, qos_for("/register/pose"))
 
@@ -126,10 +107,10 @@ class InitializerNode(Node):
             self._emit(out)
 
     def _on_camera(self, msg: TransformStamped) -> None:
-        T_mocap_from_cam, _ = transform_msg_to_transform(msg)
         try:
+            T_cam_from_mocap, _ = camera_from_msg(msg)
             with self._lock:
-                outs = self.stream.set_camera(T_mocap_from_cam)
+                outs = self.stream.set_camera(T_cam_from_mocap)
         except ValueError as exc:
             self.status.error(f"/calib/camera ignored: {exc}")
             return

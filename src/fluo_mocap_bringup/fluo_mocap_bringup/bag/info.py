@@ -6,6 +6,7 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from fluo_common.constants import NS_PER_S
 from fluo_mocap_bringup.bag.reader import BagReader
 
 __all__ = ["BagInfo", "TopicSummary", "bag_info", "format_info"]
@@ -68,7 +69,7 @@ def bag_info(paths: str | Path | Sequence[str | Path]) -> BagInfo:
         complete=all(reader.complete.values()),
         start_ns=t0,
         end_ns=t1,
-        duration_s=0.0 if t0 is None or t1 is None else (t1 - t0) / 1e9,
+        duration_s=0.0 if t0 is None or t1 is None else (t1 - t0) / NS_PER_S,
         message_count=int(sum(t.count for t in topics.values())),
         topics=[
             TopicSummary(
@@ -100,8 +101,8 @@ def format_info(info: BagInfo) -> str:
         f"Duration:          {info.duration_s:.3f}s",
     ]
     if info.start_ns is not None:
-        lines.append(f"Start:             {info.start_ns / 1e9:.9f} s")
-        lines.append(f"End:               {info.end_ns / 1e9:.9f} s")
+        lines.append(f"Start:             {info.start_ns / NS_PER_S:.9f} s")
+        lines.append(f"End:               {info.end_ns / NS_PER_S:.9f} s")
     lines.append(f"Messages:          {info.message_count}")
     width = max((len(t.topic) for t in info.topics), default=0)
     twidth = max((len(t.type_name) for t in info.topics), default=0)

@@ -28,6 +28,8 @@ from pathlib import Path
 
 from mcap.writer import CompressionType, Writer
 
+from fluo_common.constants import NS_PER_S
+
 __all__ = [
     "BagWriter",
     "TopicInfo",
@@ -94,7 +96,7 @@ class TopicInfo:
 
 def _duration_dict(ns: int | None) -> dict[str, int]:
     ns = _INFINITE_NS if ns is None or ns < 0 or ns >= _INFINITE_NS else int(ns)
-    return {"sec": ns // 1_000_000_000, "nsec": ns % 1_000_000_000}
+    return {"sec": ns // NS_PER_S, "nsec": ns % NS_PER_S}
 
 
 def qos_profile_dict(
@@ -289,7 +291,7 @@ class BagWriter:
         c = self.config
         if c.split_size_mb > 0 and f.bytes_added + size > c.split_size_mb * 1e6:
             return True
-        return c.split_duration_s > 0 and log_time_ns - f.first_log_ns >= c.split_duration_s * 1e9
+        return c.split_duration_s > 0 and log_time_ns - f.first_log_ns >= c.split_duration_s * NS_PER_S
 
     def write(
         self,

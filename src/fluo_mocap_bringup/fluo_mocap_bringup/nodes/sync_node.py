@@ -19,7 +19,9 @@ from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import Image, TimeReference
 from visualization_msgs.msg import Marker, MarkerArray
 
+from fluo_common.constants import NS_PER_MS
 from fluo_common.frames import MOCAP, XRAY_DETECTOR, join_frame_id, split_frame_id
+from fluo_common.markers import DEFAULT_MAX_GAP_NS
 from fluo_common.ros.messages import (
     image_cdr_header,
     image_cdr_restamp,
@@ -29,6 +31,7 @@ from fluo_common.ros.messages import (
     time_to_ns,
 )
 from fluo_common.ros.node_main import run_node
+from fluo_common.ros.params import declare_config
 from fluo_common.ros.qos import deep_qos, qos_for
 from fluo_common.ros.raw_publish import RawPublisher
 from fluo_common.ros.raw_take import RawReader
@@ -63,16 +66,16 @@ class SyncNode(Node):
 
     Parameters
     ----------
+    tolerance_fraction, lock_images, lock_extra_pulses, max_pending_images, max_drift_ppm,
+    drift_prior_ppm, sigma_factor, min_tolerance_ns
+        Every field of :class:`fluo_mocap_bringup.sync.SyncConfig` but ``frame_period_ns``, same
+        name, type and default (declared from the dataclass by
+        :func:`fluo_common.ros.params.declare_config`).
     session : string
         Accepted (the runner passes it to every node); unused.
-    tolerance_fraction : double, 0.3
-        Pairing tolerance as a fraction of the frame period.
     frame_period_ms : double, 0.0
-        Nominal frame period; 0 = estimated from the image stamps.
-    lock_images : int, 8
-    max_pending_images : int, 32
-        Bounded look-ahead (images waiting for a decision).
-    max_gap_ms : double, 30.0
+        Nominal frame period (``SyncConfig.frame_period_ns`` in ms); 0 = estimated from the image stamps.
+    max_gap_ms : double, 30.0 (:data:`fluo_common.markers.DEFAULT_MAX_GAP_NS`)
         Markers are never interpolated across an occlusion longer than this.
     inputs : string, "mocap_replay,fluoro_replay"
         Roles whose end ends the input streams.
@@ -85,30 +88,25 @@ class SyncNode(Node):
     def __init__(self, **kwargs):
         super().__init__(ROLE, **kwargs)
         self.declare_parameter("session", "")
-        self.declare_parameter("tolerance_fraction", 0.3)
         self.declare_parameter("frame_period_ms", 0.0)
-        self.declare_parameter("lock_images", 8)
-        self.declare_parameter("max_pending_images", 32)
-        self.declare_parameter("max_gap_ms", 30.0)
+        self.declare_parameter("max_gap_ms", DEFAULT_MAX_GAP_NS / NS_PER_MS)
         self.declare_parameter("inputs", "mocap_replay,fluoro_replay")
         self.declare_parameter("end_grace_s", 2.0)
         self.declare_parameter("progress_step_ms", 0.0)
         self.declare_parameter("summary_json", "")
         p = self.get_parameter
         period_ms = float(p("frame_period_ms").value)
-        self.config = SyncConfig(
-            frame_period_ns=int(period_ms * 1e6) if period_ms > 0 else None,
-            tolerance_fraction=float(p("tolerance_fraction").value),
-            lock_images=int(p("lock_images").value),
-            max_pending_images=int(p("max_pending_images").value),
-        )
+        # every pairing default lives in SyncConfig (the node once declared lock_images 8 /
+        # max_pending_images 32 beside the dataclass's 16 / 64)
+        self.config = declare_config(self, SyncConfig, values={
+            "frame_period_ns": round(period_ms * NS_PER_MS) if period_ms > 0 else None})
         self.inputs = parse_roles(p("inputs").value)
         self.end_grace_s = float(p("end_grace_s").value)
-        self.progress_step_ns = int(float(p("progress_step_ms").value) * 1e6)
+        self.progress_step_ns = round(float(p("progress_step_ms").value) * NS_PER_MS)
         self._reported_ns: int | None = None
         self.summary_path = p("summary_json").value
         self.core = PulseImageSynchronizer(self.config)
-        self.markers = MarkerBuffer(max_gap_ns=int(float(p("max_gap_ms").value) * 1e6))
+        self.markers = MarkerBuffer(max_gap_ns=round(float(p("max_gap_ms").value) * NS_PER_MS))
 
         self._pending: deque[Paired] = deque()  # paired, waiting for markers after the exposure
         self._watermarks: deque[tuple[int | None, int | None, int]] = deque()  # (pulses, images announced, t_ns)

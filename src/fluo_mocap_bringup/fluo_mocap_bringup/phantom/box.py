@@ -26,6 +26,7 @@ from fluo_common.transforms import RigidTransform
 from fluo_mocap_bringup.phantom import lab
 from fluo_mocap_bringup.phantom.anatomy import Primitive
 from fluo_mocap_bringup.phantom.markers import MARKER_RADIUS_MM, MarkerSpec
+from fluo_mocap_bringup.phantom.scene import Scene
 
 __all__ = ["BOX_FACE_XZ_MM", "box_scene", "write_annotations"]
 
@@ -38,8 +39,6 @@ BOX_FACE_XZ_MM = [
 
 
 def box_scene(cfg, rng: np.random.Generator, aim: np.ndarray, T_cam_from_mocap: RigidTransform | None):
-    from fluo_mocap_bringup.phantom.generator import Scene
-
     if T_cam_from_mocap is None:
         src = cfg.source_distance_mm or lab.DEFAULT_SOURCE_DISTANCE_MM[cfg.view]
         T_cam_from_mocap = lab.camera_pose(cfg.view, leg_side=cfg.side, aim_mocap_mm=aim, source_distance_mm=src,

@@ -8,7 +8,6 @@ the C3D / DICOM / NIfTI writing and the truth, identically for every kind.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -16,11 +15,13 @@ from typing import Any
 import numpy as np
 
 from fluo_common.camera import Intrinsics
+from fluo_common.constants import NS_PER_S
 from fluo_common.transforms import Pose6, RigidTransform
 from fluo_common.truth import save_truth
 from fluo_mocap_bringup.phantom import lab
 from fluo_mocap_bringup.phantom.anatomy import Primitive, build_leg
 from fluo_mocap_bringup.phantom.bone import build_bone_model, epicondyle_landmarks, write_nifti
+from fluo_mocap_bringup.phantom.box import box_scene, write_annotations
 from fluo_mocap_bringup.phantom.config import PhantomConfig, count_of
 from fluo_mocap_bringup.phantom.gait import make_gait
 from fluo_mocap_bringup.phantom.markers import (
@@ -33,33 +34,16 @@ from fluo_mocap_bringup.phantom.markers import (
     occlusion_mask,
     trajectories,
 )
+from fluo_mocap_bringup.phantom.pendulum import pendulum_scene
+from fluo_mocap_bringup.phantom.scene import Scene
 from fluo_mocap_bringup.phantom.writers import write_c3d, write_dicom_frame, write_session_yaml
 from fluo_mocap_bringup.phantom.xray import detector_image, line_integral, render_paths
 
-__all__ = ["GenerationReport", "Scene", "generate", "subject_pseudonym", "walk_aim", "walk_scene"]
+__all__ = ["GenerationReport", "generate", "subject_pseudonym", "walk_aim", "walk_scene"]
 
 PULSE_CHANNEL = "XRAY_SYNC"
 TUBE_PREFIX = "XRayTube:"
 SESSION_EPOCH_NS = 1_710_410_400_000_000_000  # 2024-03-14 10:00:00 UTC: the study's (fake) date
-
-
-@dataclass
-class Scene:
-    """What a session kind contributes (all positions mm, frame ``mocap``)."""
-
-    specs: list[MarkerSpec]
-    prefixes: list[str]
-    poses: Callable[[np.ndarray], dict[str, np.ndarray]]
-    drivers: Callable[[np.ndarray], dict[str, Any]] | None
-    render_items: Callable[[float], list[tuple[Primitive, np.ndarray]]]
-    bead_labels: set[str]
-    aim_mocap_mm: np.ndarray
-    trial: str
-    T_mocap_from_bone: Callable[[np.ndarray], np.ndarray] | None = None
-    extras: dict[str, Any] = field(default_factory=dict)
-    n_exposures: int | None = None  # None: seconds * rate
-    ideal: bool = False
-    fz: Callable[[np.ndarray], np.ndarray] | None = None
 
 
 @dataclass
@@ -209,13 +193,9 @@ def generate(cfg: PhantomConfig, out: str | Path, *, T_cam_from_mocap: RigidTran
         scene, f = walk_scene(cfg, rng, out)
         files.update(f)
     elif cfg.kind == "box":
-        from fluo_mocap_bringup.phantom.box import box_scene
-
         scene = box_scene(cfg, rng, aim_mocap_mm if aim_mocap_mm is not None else default_aim(cfg),
                           T_cam_from_mocap)
     else:
-        from fluo_mocap_bringup.phantom.pendulum import pendulum_scene
-
         scene = pendulum_scene(cfg, rng, aim_mocap_mm if aim_mocap_mm is not None else default_aim(cfg),
                                T_cam_from_mocap)
     # camera (source moves with its tube cluster)
@@ -271,7 +251,7 @@ def generate(cfg: PhantomConfig, out: str | Path, *, T_cam_from_mocap: RigidTran
                             phase=drv and drv["phase"], t_s=t)
 
     true_mm, skin_mm = marker_positions(t_mocap)
-    exp_s = train.exposure_ns[kept] * 1e-9
+    exp_s = train.exposure_ns[kept] / NS_PER_S
     _, exp_skin = marker_positions(exp_s)
     if scene.ideal:
         measured = skin_mm.copy()
@@ -324,7 +304,7 @@ def generate(cfg: PhantomConfig, out: str | Path, *, T_cam_from_mocap: RigidTran
     Tcm = T_cam_from_mocap.as_matrix()
     for i in iterator:
         k = int(kept[i])
-        t = float(train.exposure_ns[k]) * 1e-9
+        t = float(train.exposure_ns[k]) / NS_PER_S
         items = [(p, Tcm @ T) for p, T in scene.render_items(t)]
         for j in bead_idx:
             T = np.eye(4)
@@ -402,12 +382,10 @@ def generate(cfg: PhantomConfig, out: str | Path, *, T_cam_from_mocap: RigidTran
         "T_cam_from_bone": T_cam_from_bone if scene.T_mocap_from_bone else np.zeros((0, 4, 4)),
         "pose6": pose6 if scene.T_mocap_from_bone else np.zeros((0, 6)),
     }
-    mk = {"labels": np.array(labels), "mocap_times_ns": np.rint(t_mocap * 1e9).astype(np.int64),
+    mk = {"labels": np.array(labels), "mocap_times_ns": np.rint(t_mocap * NS_PER_S).astype(np.int64),
           "true_mm": true_mm, "skin_mm": skin_mm, "exposure_skin_mm": exp_skin, "visible": visible}
     save_truth(out / "truth", info=info, frames=frames, markers=mk, masks=masks)
     if cfg.kind == "box":
-        from fluo_mocap_bringup.phantom.box import write_annotations
-
         write_annotations(out, scene, intr, exp_skin[0], labels, rng, scale=cfg.scale)
     report = GenerationReport(out=out, n_frames=len(kept), n_pulses=len(train.pulse_ns),
                               seconds_elapsed=time.perf_counter() - t_start, files=files)

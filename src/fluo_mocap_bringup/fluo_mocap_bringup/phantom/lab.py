@@ -25,6 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from fluo_common.constants import NS_PER_MS, NS_PER_S
 from fluo_common.transforms import RigidTransform
 
 __all__ = [
@@ -117,10 +118,10 @@ def pulse_train(*, n_frames: int, first_exposure_s: float, rate_hz: float, drift
     k = np.arange(n_frames)
     period_mocap = (1.0 / rate_hz) / (1.0 + drift_ppm * 1e-6)
     exp_s = first_exposure_s + k * period_mocap
-    exposure_ns = np.rint(exp_s * 1e9).astype(np.int64)
+    exposure_ns = np.rint(exp_s * NS_PER_S).astype(np.int64)
     # fluoroscope clock = t0 + (1 + drift) t_mocap + offset: at exposure k it reads t_f(0) + k / rate
     # (DICOM DT stores microseconds: the stamps are rounded to them, in integer arithmetic)
-    rel_ns = (1.0 + drift_ppm * 1e-6) * first_exposure_s * 1e9 + offset_ms * 1e6 + k * (1e9 / rate_hz)
+    rel_ns = (1.0 + drift_ppm * 1e-6) * first_exposure_s * NS_PER_S + offset_ms * NS_PER_MS + k * (NS_PER_S / rate_hz)
     fluoro_clock_ns = np.int64(fluoro_t0_ns) + np.rint(rel_ns / 1000.0).astype(np.int64) * 1000
     edges = exp_s + latency_ms * 1e-3 + rng.normal(0.0, jitter_ms * 1e-3, n_frames) if jitter_ms > 0 \
         else exp_s + latency_ms * 1e-3
@@ -147,7 +148,7 @@ def pulse_train(*, n_frames: int, first_exposure_s: float, rate_hz: float, drift
     times, is_extra, src = times[order], is_extra[order], src[order]
     pulse_of_exposure = -np.ones(n_frames, int)
     pulse_of_exposure[src[src >= 0]] = np.flatnonzero(src >= 0)
-    return PulseTrain(exposure_ns, fluoro_clock_ns, np.rint(times * 1e9).astype(np.int64), pulse_of_exposure,
+    return PulseTrain(exposure_ns, fluoro_clock_ns, np.rint(times * NS_PER_S).astype(np.int64), pulse_of_exposure,
                       np.flatnonzero(is_extra))
 
 
@@ -161,7 +162,7 @@ def pulse_signal(pulse_ns: np.ndarray, sample_t_s: np.ndarray, *, rng: np.random
     r = rise_ms * 1e-3
     w = width_ms * 1e-3
     for p in np.asarray(pulse_ns, np.int64):
-        e = p * 1e-9
+        e = p / NS_PER_S
         i0, i1 = np.searchsorted(t, [e - r, e + w + r])
         seg = t[i0:i1]
         up = np.clip((seg - e) / r + 0.5, 0.0, 1.0)

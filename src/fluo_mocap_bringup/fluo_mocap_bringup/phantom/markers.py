@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fluo_common.constants import BEAD_DIAMETER_MM
 from fluo_mocap_bringup.phantom.anatomy import LegAnatomy
 
 __all__ = [
@@ -40,7 +41,7 @@ __all__ = [
 
 MARKER_RADIUS_MM = 7.0
 #: Radius of the radio-opaque bead rendered at each marker centre (mm).
-BEAD_RADIUS_MM = 3.5
+BEAD_RADIUS_MM = BEAD_DIAMETER_MM / 2
 SKIN_OVER_EPICONDYLE_MM = 6.0
 TUBE_LABELS = ("XR_TUBE1", "XR_TUBE2", "XR_TUBE3", "XR_TUBE4")
 #: Tube cluster in the thesis camera frame (origin at the focal spot), fixed to the tube housing.

@@ -13,6 +13,7 @@ import numpy as np
 from fluo_common.transforms import RigidTransform
 from fluo_mocap_bringup.phantom import lab
 from fluo_mocap_bringup.phantom.markers import MarkerSpec
+from fluo_mocap_bringup.phantom.scene import Scene
 
 __all__ = ["PENDULUM_LABEL", "pendulum_scene"]
 
@@ -21,8 +22,6 @@ G_MM_S2 = 9810.0
 
 
 def pendulum_scene(cfg, rng: np.random.Generator, aim: np.ndarray, T_cam_from_mocap: RigidTransform | None):
-    from fluo_mocap_bringup.phantom.generator import Scene
-
     if T_cam_from_mocap is None:
         src = cfg.source_distance_mm or lab.DEFAULT_SOURCE_DISTANCE_MM[cfg.view]
         T_cam_from_mocap = lab.camera_pose(cfg.view, leg_side=cfg.side, aim_mocap_mm=aim, source_distance_mm=src,

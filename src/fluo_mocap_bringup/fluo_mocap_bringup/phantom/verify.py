@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from fluo_common.camera import project_points
+from fluo_common.constants import NS_PER_S
 from fluo_common.session import load_session
 from fluo_common.truth import Truth, load_truth
 
@@ -158,7 +159,8 @@ def check_pulses(session_dir: Path, *, truth: Truth | None = None) -> CheckResul
     n_exp = int(truth.info["n_exposures"])
     expected = n_exp - int(truth.info["drop_pulses"]) + int(truth.info["extra_pulses"])
     ok_count = rise.size == expected == truth.pulse_times_ns.size
-    err_ms = np.abs(t - truth.pulse_times_ns * 1e-9).max() * 1e3 if rise.size == truth.pulse_times_ns.size else np.inf
+    same_count = rise.size == truth.pulse_times_ns.size
+    err_ms = np.abs(t - truth.pulse_times_ns / NS_PER_S).max() * 1e3 if same_count else np.inf
     n_frames = truth.frame_indices.size
     ok_frames = n_frames == n_exp - int(truth.info["drop_frames"])
     ok = bool(ok_count and ok_frames and err_ms < 0.2)

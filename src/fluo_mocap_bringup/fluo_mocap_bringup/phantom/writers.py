@@ -20,6 +20,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from fluo_common.constants import NS_PER_S, NS_PER_US
+
 __all__ = ["write_c3d", "write_dicom_frame", "write_session_yaml"]
 
 
@@ -112,8 +114,8 @@ def _uid(*parts) -> str:
 
 
 def _dt_str(ns: int) -> tuple[str, str, str]:
-    t = _dt.datetime.fromtimestamp(ns // 1_000_000_000, tz=_dt.UTC)
-    us = (ns % 1_000_000_000) // 1000
+    t = _dt.datetime.fromtimestamp(ns // NS_PER_S, tz=_dt.UTC)
+    us = (ns % NS_PER_S) // NS_PER_US
     date = t.strftime("%Y%m%d")
     tm = t.strftime("%H%M%S") + f".{us:06d}"
     return date + tm, date, tm

@@ -24,6 +24,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from std_srvs.srv import Trigger
 
+from fluo_common.constants import NS_PER_S
 from fluo_common.ros.qos import qos_profile
 from fluo_common.ros.raw_publish import RawPublisher
 from fluo_common.ros.status import StatusReporter
@@ -256,7 +257,7 @@ class PlayerNode(Node):
             return  # bag time is defined only while playing
         ns = self._pclock.bag_now_ns()
         msg = Clock()
-        msg.clock = Time(sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000)
+        msg.clock = Time(sec=ns // NS_PER_S, nanosec=ns % NS_PER_S)
         self._clock_pub.publish(msg)
 
     # -- playback thread ------------------------------------------------------------------------
@@ -279,8 +280,8 @@ class PlayerNode(Node):
             t0 = self._reader.start_ns
             if t0 is None or not self._pubs:
                 return
-            start = t0 + int(self.config.start_offset_s * 1e9)
-            end = start + int(self.config.duration_s * 1e9) if self.config.duration_s else None
+            start = t0 + int(self.config.start_offset_s * NS_PER_S)
+            end = start + int(self.config.duration_s * NS_PER_S) if self.config.duration_s else None
             while not self._stop.is_set():
                 self._pclock.anchor(start)
                 self._started = True
@@ -319,7 +320,7 @@ class PlayerNode(Node):
             due = self._pclock.due_in_ns(bag_ns)
             if due <= 0:
                 return True
-            self._pclock.wait(min(due / 1e9, 0.1))
+            self._pclock.wait(min(due / NS_PER_S, 0.1))
         return False
 
     # -- results --------------------------------------------------------------------------------

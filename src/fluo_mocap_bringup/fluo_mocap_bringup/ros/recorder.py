@@ -20,12 +20,11 @@ from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
-from rclpy.exceptions import ParameterUninitializedException
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy
 
 from fluo_common.ros.env import ensure_ros_environment
+from fluo_common.ros.params import declare_config
 from fluo_common.ros.qos import qos_profile
 from fluo_common.ros.status import StatusReporter
 from fluo_common.topics import TOPICS
@@ -115,18 +114,15 @@ class RecorderNode(Node):
 
     Parameters (ROS)
     ----------------
-    output : string
-        ``.mcap`` file ("" = ``recording_<date-time>.mcap``). With splitting: ``<stem>_<i>.mcap``.
-    topics : string array
-        Topics to record; empty = every topic of the contract (fluo_common.topics) except /clock.
-    all : bool (false)
-        Also record any other topic seen on the graph.
-    zstd : bool (false)
-        zstd-compress chunks (slower, ~18 % smaller on fluoroscopy frames).
-    split_size_mb : double (0.0 = off)
-    split_duration_s : double (0.0 = off)
-    max_queue_mb : double (512.0)
-        Backlog limit of the writer thread; beyond it messages are dropped and counted.
+    output, topics, all, zstd, split_size_mb, split_duration_s, max_queue_mb, discovery_period_s
+        The fields of :class:`RecorderConfig` (``all`` is ``all_topics``), with its types and
+        defaults (declared from the dataclass by :func:`fluo_common.ros.params.declare_config`):
+        ``output`` string ("" = ``recording_<date-time>.mcap``; with splitting ``<stem>_<i>.mcap``),
+        ``topics`` string array (unset = every contract topic except /clock), ``all`` bool (also
+        any other topic seen on the graph), ``zstd`` bool (zstd-compressed chunks, slower, ~18 %
+        smaller on fluoroscopy frames), ``split_size_mb`` / ``split_duration_s`` double (0 = off),
+        ``max_queue_mb`` double (backlog limit of the writer thread; beyond it messages are dropped
+        and counted), ``discovery_period_s`` double.
     session : string
         Accepted (the runner passes it to every node) and unused.
 
@@ -145,30 +141,9 @@ class RecorderNode(Node):
     def __init__(self, **kwargs):
         super().__init__(kwargs.pop("node_name", "recorder"), **kwargs)
         ensure_ros_environment()
-        self.declare_parameter("output", "")
-        self.declare_parameter("topics", Parameter.Type.STRING_ARRAY)
-        self.declare_parameter("all", False)
-        self.declare_parameter("zstd", False)
-        self.declare_parameter("split_size_mb", 0.0)
-        self.declare_parameter("split_duration_s", 0.0)
-        self.declare_parameter("max_queue_mb", 512.0)
-        self.declare_parameter("discovery_period_s", 0.5)
         self.declare_parameter("session", "")
-        try:
-            topics = tuple(self.get_parameter("topics").value or ())
-        except ParameterUninitializedException:
-            topics = ()
-        p = self.get_parameter
-        self.config = RecorderConfig(
-            output=str(p("output").value),
-            topics=tuple(t for t in topics if t),
-            all_topics=bool(p("all").value),
-            zstd=bool(p("zstd").value),
-            split_size_mb=float(p("split_size_mb").value),
-            split_duration_s=float(p("split_duration_s").value),
-            max_queue_mb=float(p("max_queue_mb").value),
-            discovery_period_s=float(p("discovery_period_s").value),
-        )
+        # every option and default from RecorderConfig (field all_topics is the parameter "all")
+        self.config = declare_config(self, RecorderConfig, names={"all_topics": "all"})
         self._share_dirs = share_dirs_from_env()
         self.output = self.config.output_path()
         self._bag = BagWriter(

@@ -10,7 +10,7 @@ import os
 import sys
 import threading
 import time
-from collections import deque
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -20,20 +20,34 @@ from sensor_msgs.msg import CameraInfo, Image
 from visualization_msgs.msg import MarkerArray
 
 from fluo_common.ros.messages import (
+    camera_from_msg,
     camera_info_to_intrinsics,
     image_to_msg,
     msg_to_image,
     msg_to_markers,
-    transform_msg_to_transform,
 )
 from fluo_common.ros.node_main import run_node
-from fluo_common.ros.qos import qos_for
+from fluo_common.ros.params import declare_config
+from fluo_common.ros.qos import deep_qos, qos_for
 from fluo_common.ros.status import StatusReporter
+from fluo_common.ros.work_queue import WorkQueue
+from fluo_segment.predict import PredictorConfig
 
 __all__ = ["SegmentationNode", "main"]
 
 ROLE = "segmentation"
 MASK_VALUE = 255  # femur pixels in the mono8 mask; background 0
+MARKER_SETS_KEPT = 64  # /sync/markers sets kept for frames still to come (bounded: oldest index out)
+
+
+@dataclass(frozen=True)
+class _Frame:
+    """One ``/sync/image`` waiting for the worker."""
+
+    image: np.ndarray
+    stamp_ns: int
+    index: int | None
+    frame: str
 
 
 class SegmentationNode(Node):
@@ -59,10 +73,9 @@ class SegmentationNode(Node):
         ``auto`` (nnU-Net when ``model`` is set, else the baseline with a warning).
     folds : string, ""
         Comma-separated folds to use; empty = all in the model folder.
-    checkpoint : string, "checkpoint_final.pth"
-    device : string, "cpu"
-    threads : int, 2
-        Torch threads.
+    checkpoint, device, threads, use_mirroring, tile_step_size
+        The other fields of :class:`fluo_segment.predict.PredictorConfig`, same name, type and
+        default (declared from the dataclass by :func:`fluo_common.ros.params.declare_config`).
     queue_size : int, 4
         Frames waiting for the worker before the oldest is dropped.
     isolate : bool, true
@@ -82,9 +95,6 @@ class SegmentationNode(Node):
         self.declare_parameter("model", "")
         self.declare_parameter("method", "auto")
         self.declare_parameter("folds", "")
-        self.declare_parameter("checkpoint", "checkpoint_final.pth")
-        self.declare_parameter("device", "cpu")
-        self.declare_parameter("threads", 2)
         self.declare_parameter("queue_size", 4)
         self.declare_parameter("isolate", True)
         self.declare_parameter("leg", "")
@@ -95,11 +105,14 @@ class SegmentationNode(Node):
 
         self.status = StatusReporter(self, ROLE)
         self.leg_prefix, self.spacing_mm = self._session_info(str(p("session")), str(p("leg")))
+        try:
+            folds = tuple(f if f == "all" else int(f) for f in str(p("folds")).split(",") if f) or None
+        except ValueError:
+            raise ValueError("parameter folds must be comma-separated fold numbers or 'all', "
+                             f"got {p('folds')!r}") from None
+        predictor = declare_config(self, PredictorConfig, values={"folds": folds})
         self.method, self.segmenter = self._load_method(
-            str(p("method")), str(p("model")) or os.environ.get("FLUO_SEGMENT_MODEL", ""),
-            str(p("folds")), str(p("checkpoint")), str(p("device")),
-            int(p("threads")),
-        )
+            str(p("method")), str(p("model")) or os.environ.get("FLUO_SEGMENT_MODEL", ""), predictor)
         self.queue_size = max(1, int(p("queue_size")))
         self.isolate = bool(p("isolate"))
         self.marker_wait_s = float(p("marker_wait_s"))
@@ -107,31 +120,27 @@ class SegmentationNode(Node):
         if not 0 <= self.worker_index < self.worker_count:
             raise ValueError(f"worker_index must be in 0..{self.worker_count - 1}, got {self.worker_index}")
 
-        self._lock = threading.Condition()
-        self._queue: deque[tuple[np.ndarray, int, int | None, str]] = deque()
+        self._lock = threading.Condition()  # markers and calibration, shared with the worker
         self._markers: dict[int, dict[str, np.ndarray]] = {}
         self._intrinsics = None
         self._T_cam_from_mocap = None
         self._stop = threading.Event()
         self.counts = {"received": 0, "skipped_other_worker": 0, "segmented": 0, "published": 0,
                        "dropped": 0, "failed": 0, "isolated": 0, "not_isolated": 0, "isolation_failed": 0}
-        self.dropped_indices: list[int] = []
         self.ms: list[float] = []
-        self.max_queue = 0
 
         self._mask_pub = self.create_publisher(Image, "/segment/mask", qos_for("/segment/mask"))
         # flow control (issue 4, replay graph): the sync releases up to ~25 frames at once after its clock
         # lock, and --fast bursts; a depth-10 reader queue loses the oldest silently. Depth is not matched.
-        deep = {t: qos_for(t) for t in ("/sync/image", "/sync/markers")}
-        for q in deep.values():
-            q.depth = max(q.depth, 64)
-        self.create_subscription(Image, "/sync/image", self._on_image, deep["/sync/image"])
-        self.create_subscription(MarkerArray, "/sync/markers", self._on_markers, deep["/sync/markers"])
+        self.create_subscription(Image, "/sync/image", self._on_image, deep_qos("/sync/image", 64))
+        self.create_subscription(MarkerArray, "/sync/markers", self._on_markers, deep_qos("/sync/markers", 64))
         self.create_subscription(TransformStamped, "/calib/camera", self._on_camera, qos_for("/calib/camera"))
         self.create_subscription(CameraInfo, "/calib/camera_info", self._on_camera_info,
                                  qos_for("/calib/camera_info"))
-        self._worker = threading.Thread(target=self._work, name="segmentation-worker", daemon=True)
-        self._worker.start()
+        # slow work off the executor: the shared drop-oldest queue (fluo_common.ros.work_queue)
+        self._queue = WorkQueue(self._work, maxsize=self.queue_size, name="segmentation-worker",
+                                identify=lambda f: -1 if f.index is None else f.index,
+                                on_drop=self._on_dropped, on_error=self._on_failed)
 
     # ------------------------------------------------------------ set-up helpers
     def _session_info(self, session: str, leg: str) -> tuple[str, tuple[float, float] | None]:
@@ -149,7 +158,7 @@ class SegmentationNode(Node):
             self.status.warn("no session and no leg parameter: target-leg isolation is off")
         return prefix, spacing
 
-    def _load_method(self, method, model, folds, checkpoint, device, threads):
+    def _load_method(self, method: str, model: str, predictor: PredictorConfig):
         if method not in ("auto", "nnunet", "baseline"):
             raise ValueError(f"parameter method must be auto, nnunet or baseline; got {method!r}")
         if method == "baseline" or (method == "auto" and not model):
@@ -158,11 +167,9 @@ class SegmentationNode(Node):
             return "baseline", None
         if not model:
             raise ValueError("parameter model (an nnU-Net model folder) is required with method:=nnunet")
-        from fluo_segment.predict import FemurSegmenter, PredictorConfig
+        from fluo_segment.predict import FemurSegmenter
 
-        fold_t = tuple(f if f == "all" else int(f) for f in folds.split(",") if f) or None
-        seg = FemurSegmenter(Path(model), PredictorConfig(folds=fold_t, checkpoint=checkpoint, device=device,
-                                                          threads=threads))
+        seg = FemurSegmenter(Path(model), predictor)
         self.get_logger().info(f"nnU-Net model {seg.model_dir} loaded in {seg.load_s:.1f} s")
         return "nnunet", seg
 
@@ -180,14 +187,18 @@ class SegmentationNode(Node):
             if index is not None and index % self.worker_count != self.worker_index:
                 self.counts["skipped_other_worker"] += 1
                 return
-            if len(self._queue) >= self.queue_size:
-                _, _, old_index, _ = self._queue.popleft()
-                self.counts["dropped"] += 1
-                self.dropped_indices.append(-1 if old_index is None else old_index)
-                self.status.warn(f"segmentation queue full: frame {old_index} dropped")
-            self._queue.append((image, stamp_ns, index, frame))
-            self.max_queue = max(self.max_queue, len(self._queue))
-            self._lock.notify_all()
+        self._queue.put(_Frame(image, stamp_ns, index, frame))
+
+    def _on_dropped(self, index: int) -> None:
+        with self._lock:
+            self.counts["dropped"] += 1
+        self.status.set("dropped", self.counts["dropped"])
+        self.status.warn(f"segmentation queue full: frame {index} dropped")
+
+    def _on_failed(self, index: int, exc: BaseException) -> None:
+        with self._lock:
+            self.counts["failed"] += 1
+        self.status.error(f"frame {index}: segmentation failed: {exc.__class__.__name__}: {exc}")
 
     def _on_markers(self, msg: MarkerArray) -> None:
         try:
@@ -199,14 +210,18 @@ class SegmentationNode(Node):
             return
         with self._lock:
             self._markers[index] = markers
-            while len(self._markers) > 64:  # bounded: oldest index out
+            while len(self._markers) > MARKER_SETS_KEPT:  # bounded: oldest index out
                 self._markers.pop(min(self._markers))
             self._lock.notify_all()
 
     def _on_camera(self, msg: TransformStamped) -> None:
-        T_mocap_from_cam, _ = transform_msg_to_transform(msg)
+        try:
+            T_cam_from_mocap, _ = camera_from_msg(msg)
+        except ValueError as exc:
+            self.status.error(f"/calib/camera ignored: {exc}")
+            return
         with self._lock:
-            self._T_cam_from_mocap = T_mocap_from_cam.inverse()
+            self._T_cam_from_mocap = T_cam_from_mocap
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
         intr = camera_info_to_intrinsics(msg)
@@ -254,48 +269,38 @@ class SegmentationNode(Node):
         self.counts["isolated" if knee is not None else "not_isolated"] += 1
         return mask
 
-    def _work(self) -> None:
-        while not self._stop.is_set():
-            with self._lock:
-                while not self._queue and not self._stop.is_set():
-                    self._lock.wait(0.5)
-                if self._stop.is_set():
-                    return
-                image, stamp_ns, index, frame = self._queue.popleft()
-            t0 = time.perf_counter()
-            try:
-                mask = self._segment(image, index)
-            except Exception as exc:  # a bad frame must not end the worker: count, report, go on
-                self.counts["failed"] += 1
-                self.status.error(f"frame {index}: segmentation failed: {exc.__class__.__name__}: {exc}")
-                continue
-            ms = (time.perf_counter() - t0) * 1000.0
-            self.ms.append(ms)
-            self.counts["segmented"] += 1
-            out = image_to_msg(mask.astype(np.uint8) * MASK_VALUE, stamp_ns, frame=frame, index=index)
-            try:
-                self._mask_pub.publish(out)
-                self.counts["published"] += 1
-            except Exception as exc:  # context shut down at exit
-                self.status.error(f"frame {index}: publish failed: {exc}")
-            for k, v in self.counts.items():
-                self.status.set(k, v)
-            self.status.set("ms_per_frame", round(float(np.mean(self.ms[-50:])), 1))
+    def _work(self, item: _Frame) -> None:
+        """Segment one frame and publish its mask (on the queue's worker thread; an exception is
+        counted and reported by the queue, :meth:`_on_failed`)."""
+        t0 = time.perf_counter()
+        mask = self._segment(item.image, item.index)
+        ms = (time.perf_counter() - t0) * 1000.0
+        self.ms.append(ms)
+        self.counts["segmented"] += 1
+        out = image_to_msg(mask.astype(np.uint8) * MASK_VALUE, item.stamp_ns, frame=item.frame, index=item.index)
+        try:
+            self._mask_pub.publish(out)
+            self.counts["published"] += 1
+        except Exception as exc:  # context shut down at exit
+            self.status.error(f"frame {item.index}: publish failed: {exc}")
+        for k, v in self.counts.items():
+            self.status.set(k, v)
+        self.status.set("ms_per_frame", round(float(np.mean(self.ms[-50:])), 1))
 
     # ------------------------------------------------------------ runner API
     def pending(self) -> int:
         """Frames received but not yet segmented (queued)."""
-        with self._lock:
-            return len(self._queue)
+        return self._queue.pending()
 
     def summary(self) -> dict:
+        q = self._queue.stats
         with self._lock:
             return {
                 "method": self.method,
                 "model": None if self.segmenter is None else str(self.segmenter.model_dir),
                 **self.counts,
-                "dropped_indices": list(self.dropped_indices),
-                "max_queue": self.max_queue,
+                "dropped_indices": list(q.dropped_ids),
+                "max_queue": q.max_depth,
                 "queue_size": self.queue_size,
                 "ms_per_frame": float(np.mean(self.ms)) if self.ms else None,
             }
@@ -303,8 +308,8 @@ class SegmentationNode(Node):
     def close(self) -> None:
         self._stop.set()
         with self._lock:
-            self._lock.notify_all()
-        self._worker.join(timeout=5.0)
+            self._lock.notify_all()  # a worker waiting for markers gives up
+        self._queue.stop(timeout_s=5.0)
 
 
 def main(args=None):

@@ -31,12 +31,12 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from fluo_common.plugins import eval_stages, verbs
+
 __all__ = ["main"]
 
 #: Replay speed of the demo graph (see step 4).
 DEMO_RATE = 0.25
-
-REPO_HINT = Path(__file__).resolve().parents[3]
 
 
 @dataclass
@@ -82,6 +82,12 @@ def _available(module: str) -> bool:
         return importlib.util.find_spec(module) is not None
     except ModuleNotFoundError:
         return False
+
+
+def _has(found: dict, name: str) -> bool:
+    """Whether the discovered plug-in ``name`` (a verb or an eval stage) loads and its module is installed."""
+    p = found.get(name)
+    return p is not None and p.spec is not None and _available(p.spec.module)
 
 
 def _fixtures(root: Path) -> list[Path]:
@@ -139,8 +145,9 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _pipeline(args, out: Path, log) -> list[Step]:
+    commands, stages = verbs(), eval_stages()
     steps: list[Step] = []
-    if not _available("fluo_mocap_bringup.phantom.cli"):
+    if not _has(commands, "phantom"):
         print("phantom generator not available in this build: only the fixtures were shown")
         return steps
     sess = args.sessions
@@ -153,24 +160,24 @@ def _pipeline(args, out: Path, log) -> list[Step]:
     plots = out / "plots"
     if (walk / "preview.png").is_file():
         shutil.copy(walk / "preview.png", plots / "phantom_preview.png")
-    if _available("fluo_calib.cli"):
+    if _has(commands, "calibrate"):
         steps.append(_run(Step("calibrate box", ["calibrate", str(box), "--json"]), log))
-    if _available("fluo_calib.evaluate_sync"):
+    if _has(stages, "sync"):
         steps.append(_run(Step("eval sync", ["eval", "sync", str(pend), "--json", "--plots", str(plots / "sync")]),
                           log))
-    if _available("fluo_mocap_bringup.ros.runner"):
+    if _has(commands, "run"):
         bag = out / "walk.mcap"
         summary = out / "run_summary.json"
         steps.append(_run(Step("run graph", ["run", str(walk), "--rate", str(DEMO_RATE), "--record", str(bag),
                                               "--summary-json", str(summary)]), log))
         if summary.is_file():
             steps[-1].json = json.loads(summary.read_text())
-        if bag.exists() and _available("fluo_mocap_bringup.ros.bag_cli"):
+        if bag.exists() and _has(commands, "bag"):
             steps.append(_run(Step("bag info", ["bag", "info", str(bag)]), log))
-    if _available("fluo_calib.evaluate_projection"):
+    if _has(stages, "projection"):
         steps.append(_run(Step("eval projection", ["eval", "projection", str(pend), "--json",
                                                    "--plots", str(plots / "projection")]), log))
-    if _available("fluo_init.evaluate"):
+    if _has(stages, "init"):
         steps.append(_run(Step("eval init", ["eval", "init", str(walk), "--json", "--plots", str(plots / "init")]),
                           log))
     return steps

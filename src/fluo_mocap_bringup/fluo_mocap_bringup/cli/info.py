@@ -36,6 +36,8 @@ from typing import Any
 
 import numpy as np
 
+from fluo_common.constants import NS_PER_MS, NS_PER_S
+
 __all__ = ["describe", "main"]
 
 _VOLUME_SUFFIXES = (".nii", ".nii.gz")
@@ -155,11 +157,11 @@ def c3d_summary(path: Path, *, pulse_channel: str | None = None) -> dict[str, An
 
 
 def _pulses(channel: str, times_ns: np.ndarray) -> dict[str, Any]:
-    d = np.diff(times_ns) / 1e6
+    d = np.diff(times_ns) / NS_PER_MS
     return {
         "channel": channel,
         "count": int(times_ns.size),
-        "times_s": [round(float(t) / 1e9, 9) for t in times_ns],
+        "times_s": [round(float(t) / NS_PER_S, 9) for t in times_ns],
         "mean_interval_ms": round(float(d.mean()), 4) if d.size else None,
     }
 

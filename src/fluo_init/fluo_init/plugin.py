@@ -1,0 +1,21 @@
+"""What fluo_init plugs into the application (entry points of its ``setup.py``).
+
+Light on purpose: the application imports this module to list roles and stages, so it names the node
+and the evaluation as strings and imports nothing but :mod:`fluo_common.plugins`.
+"""
+
+from __future__ import annotations
+
+from fluo_common.plugins import ORDER_INITIALIZER, CommandSpec, RoleSpec
+
+__all__ = ["INITIALIZER_ROLE", "INIT_EVAL"]
+
+#: Role ``initializer``: the MoCap-based initial femur pose (/init/pose).
+INITIALIZER_ROLE = RoleSpec(
+    node="fluo_init.nodes.initializer_node:InitializerNode",
+    order=ORDER_INITIALIZER,
+    help="MoCap-based initial femur pose (/init/pose)",
+)
+
+#: ``fluo eval init SESSION``.
+INIT_EVAL = CommandSpec("fluo_init.evaluate", "MoCap-based initial pose vs truth (thesis 3.2)")

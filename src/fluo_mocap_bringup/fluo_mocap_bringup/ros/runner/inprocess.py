@@ -1,0 +1,101 @@
+"""The default run path: every node of the run in this process, each on its own executor thread."""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Mapping
+from functools import partial
+
+from fluo_common.plugins import RoleSpec
+from fluo_mocap_bringup.plugin import RECORDER
+from fluo_mocap_bringup.ros.runner.config import RunConfig
+from fluo_mocap_bringup.ros.runner.monitor import await_recorder, close_recorder, make_monitor, wait_for_end
+from fluo_mocap_bringup.ros.runner.params import node_params
+from fluo_mocap_bringup.ros.runner.spin import Spinners
+from fluo_mocap_bringup.ros.runner.summary import add_callback_errors, cpu_s, expected_counts, summarize
+
+__all__ = ["run_in_process"]
+
+
+def run_in_process(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: list[str]) -> dict:
+    """Run the graph in this process until it is over; returns the summary.
+
+    Parameters
+    ----------
+    config : RunConfig
+        The run.
+    roles : Mapping[str, RoleSpec]
+        The roles to start, in start order.
+    skipped : list of str
+        Roles left out (for the summary).
+
+    Returns
+    -------
+    dict
+        :func:`fluo_mocap_bringup.ros.runner.summary.summarize`, with ``cpu_s`` (every node's CPU) and
+        ``executor_errors``.
+    """
+    import gc
+
+    import rclpy
+    from rclpy.parameter import Parameter
+    from rclpy.signals import SignalHandlerOptions
+
+    from fluo_common.ros.node_main import freeze_heap
+
+    not_monitored = config.not_monitored
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=config.domain_id, signal_handler_options=SignalHandlerOptions.NO)
+    nodes: dict = {}
+    recording = None
+    spinners = Spinners(context)
+    monitor = None
+    t0 = time.monotonic()
+    cpu0 = cpu_s()
+    try:
+        monitor = make_monitor(context, roles, skip=not_monitored)
+        spinners.add(monitor)
+        for role, spec in roles.items():
+            params = node_params(role, roles, config, processes=False, tmp=None)
+            overrides = [Parameter(k, value=v) for k, v in params.items()]
+            node = spec.load_class()(context=context, parameter_overrides=overrides)
+            nodes[role] = node
+            spinners.add(node)
+        freeze_heap()
+        wait_for_end(monitor, roles, config, t0)
+    except KeyboardInterrupt:
+        print("fluo run: interrupted, stopping", file=sys.stderr)
+    finally:
+        wall = time.monotonic() - t0
+        cpu = cpu_s() - cpu0
+        if RECORDER in nodes and monitor is not None:
+            await_recorder(nodes[RECORDER], partial(expected_counts, monitor, [
+                getattr(n, "published", None) for n in nodes.values()], not_monitored))
+        counts = dict(monitor.counts) if monitor is not None else {}
+        spinners.stop()
+        summaries = {}
+        for role, node in nodes.items():
+            if role == RECORDER:
+                recording = close_recorder(node)
+                continue
+            close = getattr(node, "close", None)
+            if callable(close):
+                try:
+                    close()
+                except Exception:
+                    pass
+            try:
+                summaries[role] = node.summary() if hasattr(node, "summary") else {}
+            except Exception as exc:
+                summaries[role] = {"error": f"{exc.__class__.__name__}: {exc}"}
+        for node in nodes.values():
+            node.destroy_node()
+        if monitor is not None:
+            monitor.destroy_node()
+        context.try_shutdown()
+        gc.unfreeze()  # freeze_heap(): the graph's objects can be collected again
+    out = summarize(counts, summaries, list(roles), skipped, recording, wall, not_monitored=not_monitored)
+    out["cpu_s"] = cpu
+    add_callback_errors(out, spinners.errors)
+    return out

@@ -1,0 +1,141 @@
+"""Watching a run: the runner's own node (it counts every contract topic and follows /fluo/progress),
+the end-of-run rule, and letting the recorder catch up before the bag is closed."""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable, Iterable
+from functools import partial
+
+from fluo_mocap_bringup.plugin import FLUORO_REPLAY, MOCAP_REPLAY, REPLAY_ROLES, RUNNER, SYNC
+from fluo_mocap_bringup.ros.runner.config import RunConfig
+
+__all__ = ["ENDING_ROLES", "READY_STREAMS", "await_recorder", "close_recorder", "finished", "make_monitor",
+           "wait_for_end"]
+
+#: role -> topics whose writers the monitor must be matched to before it reports ``ready``.
+READY_STREAMS = {MOCAP_REPLAY: ("/mocap/markers", "/clock"),
+                 FLUORO_REPLAY: ("/fluoro/image", "/fluoro/exposure"),
+                 SYNC: ("/sync/image", "/sync/markers")}
+#: Roles that end by themselves: the run is over when those of the run are done and the graph is quiet.
+ENDING_ROLES = (*REPLAY_ROLES, SYNC)
+
+
+def make_monitor(context, roles: Iterable[str], *, skip: frozenset[str] = frozenset()):
+    """The runner's node ``fluo_run``.
+
+    It counts every contract topic but ``skip`` (raw, no deserialisation) and follows /fluo/progress;
+    it reports ``ready`` (as :data:`fluo_mocap_bringup.plugin.RUNNER`) once it is matched to the
+    writers of the roles' streams (:data:`READY_STREAMS`).
+
+    Parameters
+    ----------
+    context : rclpy.Context
+        The run's context.
+    roles : iterable of str
+        The roles of the run.
+    skip : frozenset of str
+        Topics not to subscribe to (``RunConfig.not_monitored``).
+
+    Returns
+    -------
+    rclpy.node.Node
+        With ``counts`` (topic -> messages seen), ``last_change`` (monotonic s of the last message) and
+        ``progress`` (:class:`fluo_mocap_bringup.ros.progress.ProgressChannel`).
+    """
+    from rclpy.node import Node
+
+    from fluo_common.ros.qos import deep_qos
+    from fluo_common.topics import TOPICS
+    from fluo_mocap_bringup.ros.progress import ProgressChannel, drain
+    from fluo_mocap_bringup.ros.recorder import import_message_type
+
+    roles = list(roles)
+
+    class RunMonitor(Node):
+        def __init__(self):
+            super().__init__("fluo_run", context=context, start_parameter_services=False)
+            self.counts = {name: 0 for name in TOPICS}
+            self.last_change = time.monotonic()
+            self._by_topic: dict = {}
+            for name, spec in TOPICS.items():
+                if name in skip:
+                    continue
+                try:
+                    cls = import_message_type(spec.type_name)
+                except ImportError:
+                    continue
+                self._by_topic[name] = self.create_subscription(cls, name, partial(self._count, name),
+                                                                deep_qos(name, 300), raw=True)
+            self.progress = ProgressChannel(self, RUNNER)
+            self._need = [t for r in roles for t in READY_STREAMS.get(r, ()) if t not in skip]
+            self._subs = {s.topic_name: s for s in self.subscriptions}
+            self._ready = False
+            self._timer = self.create_timer(0.05, self._check_ready)
+
+        def _check_ready(self):
+            if self._ready:
+                return
+            if all(self._subs[t].get_publisher_count() > 0 for t in self._need if t in self._subs):
+                self._ready = True
+                self.progress.publish("ready")
+                self._timer.cancel()
+
+        def _count(self, name, _msg):
+            # and whatever else is queued: one executor wake-up per burst, not per message
+            self.counts[name] += 1 + sum(1 for _ in drain(self._by_topic[name]))
+            self.last_change = time.monotonic()
+
+    return RunMonitor()
+
+
+def finished(monitor, roles: Iterable[str], drain_s: float) -> bool:
+    """Whether the run is over: every ending role of the run (:data:`ENDING_ROLES`) reported ``done``
+    or ``stopped`` and no topic moved for ``drain_s`` seconds. A run without such roles never ends by
+    itself (Ctrl-C, ``--timeout``)."""
+    waits = [r for r in roles if r in ENDING_ROLES]
+    if not waits:
+        return False
+    for r in waits:
+        peer = monitor.progress.peer(r)
+        if peer is None or peer.state not in ("done", "stopped"):
+            return False
+    return time.monotonic() - monitor.last_change >= drain_s
+
+
+def wait_for_end(monitor, roles: Iterable[str], config: RunConfig, t0: float,
+                 check: Callable[[], None] | None = None) -> None:
+    """Poll until the run is over (:func:`finished`) or ``--timeout``; ``check()`` may raise."""
+    roles = list(roles)
+    while True:
+        time.sleep(0.05)
+        if finished(monitor, roles, config.drain_s):
+            return
+        if check is not None:
+            check()
+        if config.timeout_s and time.monotonic() - t0 > config.timeout_s:
+            print(f"fluo run: --timeout {config.timeout_s:g} s reached, stopping", file=sys.stderr)
+            return
+
+
+def await_recorder(recorder, expected: Callable[[], dict[str, int]], timeout_s: float = 5.0) -> None:
+    """Before the executors stop: let the recorder take what is still in its readers, until it has
+    received at least ``expected()`` (topic -> count: what the runner's own counter saw, and the
+    publishers' counts of topics it does not follow) on every recorded topic (or ``timeout_s``)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        received = recorder.summary().get("received", {})
+        want = expected()
+        behind = [t for t, n in received.items() if want.get(t, 0) > n]
+        if not behind:
+            return
+        time.sleep(0.05)
+
+
+def close_recorder(recorder) -> dict:
+    """Close the bag; a failure becomes the recording's ``error`` rather than an exception at exit."""
+    try:
+        return recorder.close()
+    except Exception as exc:
+        return {"error": f"{exc.__class__.__name__}: {exc}"}

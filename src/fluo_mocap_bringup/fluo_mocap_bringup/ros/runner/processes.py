@@ -1,0 +1,195 @@
+"""The ``--processes`` run path: each node as ``python -m <module> --ros-args -p ...``, meeting over DDS
+with the Fast DDS profile of :data:`FASTDDS_PROFILE_XML`; the monitor and the recorder stay in the runner."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Mapping
+from functools import partial
+from pathlib import Path
+
+from fluo_common.plugins import RoleSpec
+from fluo_mocap_bringup.plugin import RECORDER
+from fluo_mocap_bringup.ros.runner.config import RunConfig
+from fluo_mocap_bringup.ros.runner.monitor import await_recorder, close_recorder, make_monitor, wait_for_end
+from fluo_mocap_bringup.ros.runner.params import node_params, ros_value
+from fluo_mocap_bringup.ros.runner.spin import Spinners, malloc_env
+from fluo_mocap_bringup.ros.runner.summary import add_callback_errors, cpu_s, expected_counts, summarize
+
+__all__ = ["FASTDDS_PROFILE_XML", "dds_env", "run_processes"]
+
+#: Fast DDS profile for ``--processes`` (written to the run's temporary folder and named by
+#: FASTRTPS_DEFAULT_PROFILES_FILE, unless the environment names a profile already):
+#: * a 64 MB shared-memory segment (the default 512 kB cannot hold a 3.4 MB frame, which then goes
+#:   fragmented over UDP; ENVIRONMENT.md: 12.7 ms instead of 33-36 ms between processes);
+#: * a 0.1 s writer heartbeat instead of 3 s: a sample lost while two processes are still
+#:   discovering each other (the first pulse, typically) is repaired at the next heartbeat, and
+#:   reliable in-order delivery holds everything after it until then; with 3 s the sync sat on 46
+#:   images without a pulse and had to give the first 14 up unpaired.
+FASTDDS_PROFILE_XML = """<?xml version="1.0" encoding="UTF-8" ?>
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <transport_descriptors>
+    <transport_descriptor>
+      <transport_id>fluo_shm</transport_id>
+      <type>SHM</type>
+      <segment_size>67108864</segment_size>
+    </transport_descriptor>
+    <transport_descriptor>
+      <transport_id>fluo_udp</transport_id>
+      <type>UDPv4</type>
+    </transport_descriptor>
+  </transport_descriptors>
+  <participant profile_name="fluo_participant" is_default_profile="true">
+    <rtps>
+      <userTransports>
+        <transport_id>fluo_shm</transport_id>
+        <transport_id>fluo_udp</transport_id>
+      </userTransports>
+      <useBuiltinTransports>false</useBuiltinTransports>
+    </rtps>
+  </participant>
+  <data_writer profile_name="fluo_writer" is_default_profile="true">
+    <times>
+      <heartbeatPeriod><sec>0</sec><nanosec>100000000</nanosec></heartbeatPeriod>
+    </times>
+  </data_writer>
+</profiles>
+"""
+_PROFILE_VARS = ("FASTRTPS_DEFAULT_PROFILES_FILE", "FASTDDS_DEFAULT_PROFILES_FILE")
+
+
+def dds_env(folder: Path) -> dict[str, str]:
+    """Environment for processes of a ``--processes`` run.
+
+    Parameters
+    ----------
+    folder : Path
+        Where :data:`FASTDDS_PROFILE_XML` is written (``fastdds_profile.xml``).
+
+    Returns
+    -------
+    dict
+        ``FASTRTPS_DEFAULT_PROFILES_FILE`` -> the profile; empty (nothing written) when the environment
+        already names a Fast DDS profile.
+    """
+    if any(os.environ.get(v) for v in _PROFILE_VARS):
+        return {}
+    path = Path(folder) / "fastdds_profile.xml"
+    path.write_text(FASTDDS_PROFILE_XML)
+    return {"FASTRTPS_DEFAULT_PROFILES_FILE": str(path)}
+
+
+def _check_children(procs: dict, tmp: Path) -> None:
+    """Raise, with the last line of each log, if a node process has exited before the end."""
+    dead = [r for r, p in procs.items() if p.poll() is not None]
+    if dead:
+        logs = {r: (tmp / f"{r}.log").read_text(errors="replace")[-2000:] for r in dead}
+        raise RuntimeError(f"node process(es) {', '.join(dead)} exited early: "
+                           + " | ".join(f"{r}: {t.strip().splitlines()[-1] if t.strip() else '?'}"
+                                        for r, t in logs.items()))
+
+
+def run_processes(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: list[str]) -> dict:
+    """Run each node of the graph in its own process until the run is over; returns the summary.
+
+    Parameters
+    ----------
+    config : RunConfig
+        The run.
+    roles : Mapping[str, RoleSpec]
+        The roles to start, in start order (the recorder, if any, runs in this process).
+    skipped : list of str
+        Roles left out (for the summary).
+
+    Returns
+    -------
+    dict
+        :func:`fluo_mocap_bringup.ros.runner.summary.summarize`, with ``cpu_s`` (the runner's own CPU),
+        ``executor_errors`` and, when a node wrote no summary, ``process_logs`` (the kept folder).
+    """
+    import rclpy
+    from rclpy.parameter import Parameter
+    from rclpy.signals import SignalHandlerOptions
+
+    not_monitored = config.not_monitored
+    domain_id = config.domain_id
+    tmp = Path(tempfile.mkdtemp(prefix="fluo_run_"))
+    dds = dds_env(tmp)
+    os.environ.update(dds)  # the runner's own participant (monitor, recorder) too, before init
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
+    spinners = Spinners(context)
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
+    for k, v in malloc_env().items():
+        env.setdefault(k, v)
+    procs: dict[str, subprocess.Popen] = {}
+    recorder = None
+    recording = None
+    monitor = None
+    t0 = time.monotonic()
+    cpu0 = cpu_s()
+    try:
+        monitor = make_monitor(context, roles, skip=not_monitored)
+        spinners.add(monitor)
+        if RECORDER in roles:  # the recorder lives in the runner, so its close() result is at hand
+            params = node_params(RECORDER, roles, config, processes=True, tmp=tmp)
+            recorder = roles[RECORDER].load_class()(
+                context=context, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+            spinners.add(recorder)
+        for role, spec in roles.items():
+            if role == RECORDER:
+                continue
+            params = node_params(role, roles, config, processes=True, tmp=tmp)
+            cmd = [sys.executable, "-m", spec.runnable_module, "--ros-args"]
+            for k, v in params.items():
+                cmd += ["-p", f"{k}:={ros_value(v)}"]
+            log = open(tmp / f"{role}.log", "wb")  # the child keeps its own descriptor
+            procs[role] = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
+            log.close()
+        wait_for_end(monitor, roles, config, t0, check=partial(_check_children, procs, tmp))
+    except KeyboardInterrupt:
+        print("fluo run: interrupted, stopping", file=sys.stderr)
+    finally:
+        wall = time.monotonic() - t0
+        for p in procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        deadline = time.monotonic() + 15.0
+        for p in procs.values():
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        summaries = {}
+        for role in procs:  # written by each child at exit
+            f = tmp / f"{role}.json"
+            try:
+                summaries[role] = json.loads(f.read_text())
+            except (OSError, ValueError):
+                summaries[role] = {"error": "no summary written", "log": str(tmp / f"{role}.log")}
+        if recorder is not None:
+            if monitor is not None:
+                await_recorder(recorder, partial(expected_counts, monitor, [
+                    v.get("published") for v in summaries.values()], not_monitored))
+            recording = close_recorder(recorder)
+        counts = dict(monitor.counts) if monitor is not None else {}
+        spinners.stop()
+        context.try_shutdown()
+    for k in dds:
+        os.environ.pop(k, None)
+    out = summarize(counts, summaries, list(roles), skipped, recording, wall, not_monitored=not_monitored)
+    out["cpu_s"] = cpu_s() - cpu0
+    add_callback_errors(out, spinners.errors)
+    if all("error" not in v for v in summaries.values()):
+        shutil.rmtree(tmp, ignore_errors=True)
+    else:
+        out["process_logs"] = str(tmp)
+    return out
