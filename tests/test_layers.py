@@ -47,13 +47,22 @@ def imports_of(path: Path) -> list[tuple[int, str]]:
     return out
 
 
+def _shown(path: Path) -> str:
+    """``path`` relative to the repository when it is inside it."""
+    try:
+        return str(Path(path).resolve().relative_to(REPO))
+    except ValueError:
+        return str(path)
+
+
 def layer_violations(package: str, files) -> list[str]:
     """Imports of ``files`` (belonging to ``package``) that :data:`ALLOWED` forbids, one line each."""
     bad = []
     for f in files:
         for line, top in imports_of(f):
             if top in ALLOWED and top != package and top not in ALLOWED[package]:
-                bad.append(f"{f}:{line}: {package} imports {top} (allowed: {', '.join(sorted(ALLOWED[package]))})")
+                allowed = ", ".join(sorted(ALLOWED[package])) or "nothing of ours"
+                bad.append(f"{_shown(f)}:{line}: {package} imports {top} (allowed: {allowed})")
     return bad
 
 

@@ -261,17 +261,23 @@ def test_markers_never_cross_a_long_occlusion():
     np.testing.assert_allclose(short["B"], [1.0, 1.0, 205.0])
     long_ = buf.at(515_000_000)  # gap 490..550 ms = 60 ms: absent
     assert "B" not in long_ and "A" in long_
-    # newest frame 990 ms: an instant is covered once max_gap_ns (30 ms) and two frames lie beyond it
-    assert buf.covers(960_000_000) and not buf.covers(961_000_000)
+    # newest frame 990 ms, every marker seen in it: any instant up to it is decided
+    assert buf.covers(990_000_000) and not buf.covers(991_000_000)
 
 
-def test_marker_buffer_waits_for_the_cubic_frames():
+def test_marker_buffer_waits_only_for_a_marker_not_seen_again():
     buf = MarkerBuffer(max_gap_ns=30_000_000)
-    for t in (0, 10_000_000, 20_000_000):
-        buf.add(t, {"A": np.zeros(3)})
-    assert not buf.covers(5_000_000)  # newest 20 ms < 5 + 30 ms
+    for t in (0, 10_000_000):
+        buf.add(t, {"A": np.zeros(3), "B": np.ones(3)})
+    assert buf.covers(5_000_000) and not buf.covers(15_000_000)  # both seen at 10 ms: no wait
+    buf.add(20_000_000, {"A": np.zeros(3)})  # B occluded at 20 ms: it may come back by 40 ms
+    assert not buf.covers(15_000_000)
+    buf.add(30_000_000, {"A": np.zeros(3), "B": np.ones(3)})  # back at 30 ms: 15 ms is decided
+    assert buf.covers(15_000_000) and "B" in buf.at(15_000_000)
     buf.add(40_000_000, {"A": np.zeros(3)})
-    assert buf.covers(5_000_000) and not buf.covers(20_000_000)  # one frame after 20 ms: no i+2 yet
+    assert not buf.covers(35_000_000)
+    buf.add(70_000_000, {"A": np.zeros(3)})  # newest >= 35 + 30 ms: decided without B (gap 30 -> ?)
+    assert buf.covers(35_000_000) and "B" not in buf.at(35_000_000)
 
 
 def test_marker_buffer_forgets_old_frames_and_ignores_nan():

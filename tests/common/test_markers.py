@@ -33,40 +33,39 @@ def test_exact_at_sample_instants():
     np.testing.assert_array_equal(v[ok], pts[ok])
 
 
-def test_cubic_and_linear_are_exact_on_polynomials():
+def test_linear_is_exact_on_straight_lines_and_close_on_gait_curves():
     t, pts = _recording()
     q = t[1:-3] + 3_456_789
     s = (q - T0_NS) / 1e9
     v = markers_at(t, pts, q)
     np.testing.assert_allclose(v[:, 0], np.stack([100 * s, 2.0 + 0 * s, -50 * s], -1), atol=EXACT_MM)
-    np.testing.assert_allclose(v[:, 1], np.stack([300 * s**2 - 40 * s**3, 10 * s**3, 5 + s], -1), atol=EXACT_MM)
-    # the sine: cubic error ~ h^4 |x''''| / 128, far below the linear chord's h^2 |x''| / 8
+    # the chord error of a smooth curve is at most h^2 |x''| / 8: (10 ms)^2 * 4900 mm/s^2 / 8 = 0.061 mm
     true = np.stack([np.sin(7 * s) * 100, np.cos(5 * s) * 80, 3 * s], -1)
-    assert np.abs(v[:, 2] - true).max() < 0.002
+    err = np.abs(v[:, 2] - true).max()
+    assert 0.02 < err < 0.062
+    # and the value is the chord between the two frames that bracket the instant
+    i = np.searchsorted(t, q) - 1
+    w = ((q - t[i]) / (t[i + 1] - t[i]))[:, None]
+    np.testing.assert_allclose(v[:, 1], (1 - w) * pts[i, 1] + w * pts[i + 1, 1], atol=EXACT_MM)
 
 
-def test_uneven_spacing_keeps_the_cubic_exact():
+def test_uneven_spacing_interpolates_on_the_actual_frame_times():
     t, pts = _recording()
     keep = np.ones(t.size, bool)
     keep[[7, 20, 21]] = False  # dropped MoCap frames: spacings of 20 and 30 ms
     q = np.arange(t[1], t[-3], 7_000_001)
     s = (q - T0_NS) / 1e9
     v = markers_at(t[keep], pts[keep], q)
-    np.testing.assert_allclose(v[:, 1], np.stack([300 * s**2 - 40 * s**3, 10 * s**3, 5 + s], -1), atol=EXACT_MM)
+    np.testing.assert_allclose(v[:, 0], np.stack([100 * s, 2.0 + 0 * s, -50 * s], -1), atol=EXACT_MM)
 
 
-def test_occlusion_falls_back_to_linear_within_the_gap():
+def test_occlusion_is_bridged_within_the_gap():
     t, pts = _recording()
-    pts[20, 1] = np.nan  # frame 20 occluded: no cubic touching it, linear chord 19 -> 21 (20 ms)
+    pts[20, 1] = np.nan  # frame 20 occluded: chord 19 -> 21 (20 ms)
     q = np.array([t[19] + 4_000_000, t[20], t[20] + 5_000_000])
     v = markers_at(t, pts, q)[:, 1]
     w = (q - t[19]) / (t[21] - t[19])
     np.testing.assert_allclose(v, (1 - w)[:, None] * pts[19, 1] + w[:, None] * pts[21, 1], atol=EXACT_MM)
-    # the cubic is still used where its four frames are visible
-    q2 = np.array([t[23] + 5_000_000])
-    s = (q2 - T0_NS) / 1e9
-    np.testing.assert_allclose(markers_at(t, pts, q2)[0, 1], [300 * s[0]**2 - 40 * s[0]**3, 10 * s[0]**3, 5 + s[0]],
-                               atol=EXACT_MM)
 
 
 def test_gap_rule():

@@ -7,26 +7,26 @@ present or absent, and where it is, the same way everywhere (STYLE.md, "say a th
 The rule
 --------
 MoCap frames ``t_0 < t_1 < ... < t_{F-1}`` (int64 ns) hold marker positions (mm), NaN where occluded.
-For an instant ``t`` let ``i`` be the last frame with ``t_i <= t``:
+For an instant ``t``:
 
 1. **Outside the recording** (``t < t_0`` or ``t > t_{F-1}``): absent. Never extrapolated.
-2. **Cubic** when frames ``i-1, i, i+1, i+2`` exist, all four see the marker and each of their three
-   spacings is at most ``max_gap_ns``: the cubic through those four samples (Lagrange form, on the
-   actual frame times, so an uneven or dropped-frame spacing is handled exactly).
-3. **Linear** otherwise, between the last visible sample at or before ``t`` and the first visible
-   sample at or after ``t``, when those two are at most ``max_gap_ns`` apart (a short occlusion is
-   bridged, a longer one is not).
-4. Else **absent** (as an occluded marker is on ``/mocap/markers``): never zero-filled.
+2. **Linear** between the last visible sample at or before ``t`` and the first visible sample at or
+   after ``t``, when those two are at most ``max_gap_ns`` apart (a short occlusion is bridged, a longer
+   one is not).
+3. Else **absent** (as an occluded marker is on ``/mocap/markers``): never zero-filled.
 
-At a sample instant where the marker is visible every branch returns that sample exactly.
+At a sample instant where the marker is visible the rule returns that sample exactly.
 
-Why this rule: at 100 Hz a swinging knee (accelerations of tens of m/s^2) is off by up to ~0.1 mm
-with linear interpolation and by well under 0.001 mm with the local cubic; the cubic needs only the
-four frames around the instant, so it never reaches across an occlusion, and where it cannot be used
-the linear chord is the safe fallback. The thesis (2.1.2) interpolates the fluoroscopy trajectory with
-cubic splines for its synchronization check; a global spline would carry an occlusion's influence far
-from it, hence the local cubic here. ``max_gap_ns`` defaults to :data:`DEFAULT_MAX_GAP_NS` (30 ms: up to
-two missing frames at 100 Hz, far below a gait event).
+Why linear and not a local cubic (which the initial-pose evaluation used before): at 100 Hz the chord
+error of gait trajectories is a tenth of a millimetre or so (``a h^2 / 8`` with ``h`` = 10 ms), the size
+of the MoCap noise, and the cubic's negative side weights amplify that noise (noise gain 0.80 against
+0.71 at mid-interval). Measured on the demo sessions: the projection check's mean error was 0.296 px
+with this rule and 0.312 px with the cubic, the initial pose's per-DoF errors agreed within 0.01 mm and
+0.005 deg. Only noise-free markers favour the cubic (the ideal-marker phantom's largest initial-pose
+error: 0.13 mm with this rule, under 0.1 mm with the cubic). A global spline would in addition carry an
+occlusion's influence far from it.
+``max_gap_ns`` defaults to :data:`DEFAULT_MAX_GAP_NS` (30 ms: up to two missing frames at 100 Hz, far
+below a gait event).
 
 Two entry points share the rule: :func:`markers_at` over a whole recording (batch, ``(F, N, 3)``
 arrays), and the sync's streaming ``MarkerBuffer`` (``fluo_mocap_bringup.sync``), which calls
@@ -47,10 +47,6 @@ __all__ = ["DEFAULT_MAX_GAP_NS", "marker_dicts", "markers_at", "window_bounds"]
 #: Default longest span (ns) across which a marker is interpolated (see the module docstring).
 DEFAULT_MAX_GAP_NS = 30 * NS_PER_MS
 
-_EYE4 = np.eye(4, dtype=bool)
-_EYE4.setflags(write=False)
-
-
 def markers_at(
     frame_times_ns: np.ndarray,
     points_mm: np.ndarray,
@@ -69,7 +65,7 @@ def markers_at(
     times_ns : int or array_like of int64, shape (T,)
         The instants wanted, on the same clock (e.g. exposures on the MoCap clock).
     max_gap_ns : int, optional
-        Longest span between two samples interpolated across (cubic spacings and the linear chord).
+        Longest span between the two samples interpolated across.
 
     Returns
     -------
@@ -84,12 +80,8 @@ def markers_at(
 
     Notes
     -----
-    Cubic weights of the four frames ``k = i-1 .. i+2`` (Lagrange):
-    ``w_k = prod_{m != k} (t - t_m) / (t_k - t_m)``; with equal spacing and
-    ``s = (t - t_i) / (t_{i+1} - t_i)`` they are ``-s(s-1)(s-2)/6, (s+1)(s-1)(s-2)/2, -(s+1)s(s-2)/2,
-    (s+1)s(s-1)/6``. Linear: ``(1 - w) p_a + w p_b`` with ``w = (t - t_a) / (t_b - t_a)``. Both are exact
-    for polynomials of their degree. Time differences are taken in int64 before any float, so
-    epoch-sized stamps lose nothing.
+    ``(1 - w) p_a + w p_b`` with ``w = (t - t_a) / (t_b - t_a)``, exact for straight-line motion. Time
+    differences are taken in int64 before any float, so epoch-sized stamps lose nothing.
     """
     ft = np.asarray(frame_times_ns, dtype=np.int64).reshape(-1)
     pts = np.asarray(points_mm, dtype=float)
@@ -128,24 +120,6 @@ def markers_at(
     value = (1.0 - w) * pts[a, cols] + w * pts[b, cols]
     value[~ok] = np.nan
 
-    # cubic through frames i-1 .. i+2 where available
-    has4 = (i >= 1) & (i + 2 <= F - 1)
-    if np.any(has4):
-        k = np.flatnonzero(has4)
-        idx = i[k][:, None] + np.arange(-1, 3)  # (K4, 4)
-        tt = ft[idx]
-        even = (np.diff(tt, axis=1) <= gap).all(axis=1)
-        k, idx, tt = k[even], idx[even], tt[even]
-        if k.size:
-            # w[:, p] = prod_{m != p} (t - t_m) / (t_p - t_m); the diagonal factors are set to 1
-            num = np.repeat((t[k][:, None] - tt).astype(float)[:, None, :], 4, axis=1)  # (K4, p, m)
-            den = (tt[:, :, None] - tt[:, None, :]).astype(float)
-            num[:, _EYE4] = 1.0
-            den[:, _EYE4] = 1.0
-            wc = (num / den).prod(axis=2)  # (K4, 4)
-            use = vis[idx].all(axis=1)  # (K4, N)
-            cub = np.einsum("kp,kpnc->knc", wc, pts[idx])
-            value[k] = np.where(use[..., None], cub, value[k])
     out[rows] = value
     return out
 
@@ -180,7 +154,8 @@ def window_bounds(frame_times_ns: Sequence[int], t_ns: int, *, max_gap_ns: int =
     """Index range ``[lo, hi)`` of the frames the value at ``t_ns`` can depend on.
 
     :func:`markers_at` on ``frame_times_ns[lo:hi]`` gives the same answer at ``t_ns`` as on all frames
-    (the linear chord lies within ``max_gap_ns`` of ``t_ns``; the cubic uses frames ``i-1 .. i+2``).
+    (the chord's two samples lie within ``max_gap_ns`` of ``t_ns``; the frames bracketing ``t_ns`` are
+    always included).
 
     Parameters
     ----------
@@ -194,6 +169,6 @@ def window_bounds(frame_times_ns: Sequence[int], t_ns: int, *, max_gap_ns: int =
     """
     n = len(frame_times_ns)
     i = bisect.bisect_right(frame_times_ns, t_ns) - 1
-    lo = min(bisect.bisect_left(frame_times_ns, t_ns - max_gap_ns), i - 1)
-    hi = max(bisect.bisect_right(frame_times_ns, t_ns + max_gap_ns), i + 3)
+    lo = min(bisect.bisect_left(frame_times_ns, t_ns - max_gap_ns), i)
+    hi = max(bisect.bisect_right(frame_times_ns, t_ns + max_gap_ns), i + 2)
     return max(lo, 0), min(hi, n)

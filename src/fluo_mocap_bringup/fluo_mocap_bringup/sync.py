@@ -42,11 +42,10 @@ resolves it through the residual.
 
 Markers (:class:`MarkerBuffer`)
 -------------------------------
-Markers at the exposure instant follow the project's one rule, :mod:`fluo_common.markers` (cubic through
-the four frames around the instant when all see the marker, else linear between the bracketing visible
-samples when at most ``max_gap_ns`` apart, else absent; never extrapolated): the buffer keeps the recent
-frames and applies :func:`fluo_common.markers.markers_at` to the few around the instant, so streaming
-and the offline evaluations agree.
+Markers at the exposure instant follow the project's one rule, :mod:`fluo_common.markers` (linear
+between the bracketing visible samples when at most ``max_gap_ns`` apart, else absent; never
+extrapolated): the buffer keeps the recent frames and applies :func:`fluo_common.markers.markers_at` to
+the few around the instant, so streaming and the offline evaluations agree.
 """
 
 from __future__ import annotations
@@ -755,13 +754,21 @@ class MarkerBuffer:
             del self._frames[:cut]
 
     def covers(self, t_ns: int) -> bool:
-        """True once every frame the value at ``t_ns`` can depend on is in (frames arriving in time
-        order): the newest frame is at least ``max_gap_ns`` after ``t_ns`` and two frames follow it
-        (the cubic's ``i+1`` and ``i+2``)."""
+        """True once every frame the value at ``t_ns`` can depend on is in (frames arrive in time order).
+
+        That is the case when the newest frame is ``max_gap_ns`` or more after ``t_ns``, or, earlier,
+        when a frame at or after ``t_ns`` is in and every marker seen in the ``max_gap_ns`` before it has
+        been seen again since (the usual case: no occlusion, no wait beyond the next frame).
+        """
         t_ns = int(t_ns)
-        if not self._t or self._t[-1] < t_ns + self.max_gap_ns:
+        if not self._t or self._t[-1] < t_ns:
             return False
-        return len(self._t) - bisect.bisect_right(self._t, t_ns) >= 2
+        if self._t[-1] >= t_ns + self.max_gap_ns:
+            return True
+        k = bisect.bisect_left(self._t, t_ns)  # first frame >= t
+        after = set().union(*self._frames[k:])
+        lo = bisect.bisect_left(self._t, t_ns - self.max_gap_ns)
+        return all(set(f) <= after for f in self._frames[lo:k])
 
     def at(self, t_ns: int) -> dict[str, np.ndarray]:
         """Markers at ``t_ns`` (mm), by :func:`fluo_common.markers.markers_at`; absent markers (too
