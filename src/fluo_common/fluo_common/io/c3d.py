@@ -31,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fluo_common.constants import NS_PER_S
+
 __all__ = ["C3DTrial", "ChannelNotFoundError", "point_kinds", "read_c3d", "strip_subject_prefix"]
 
 # C3D POINT:UNITS -> factor to millimetres.
@@ -107,7 +109,7 @@ class C3DTrial:
     def frame_times_ns(self) -> np.ndarray:
         """MoCap-clock time of every point frame, shape (F,), int64 ns: ``(first_frame + i) / rate``."""
         frames = self.first_frame + np.arange(self.n_frames, dtype=np.float64)
-        return np.round(frames * (1e9 / self.point_rate_hz)).astype(np.int64)
+        return np.round(frames * (NS_PER_S / self.point_rate_hz)).astype(np.int64)
 
     def analog_times_ns(self) -> np.ndarray:
         """MoCap-clock time of every analog sample, shape (S,), int64 ns."""

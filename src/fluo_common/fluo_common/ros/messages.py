@@ -18,6 +18,7 @@ from sensor_msgs.msg import CameraInfo, Image, TimeReference
 from visualization_msgs.msg import Marker, MarkerArray
 
 from fluo_common.camera import Intrinsics
+from fluo_common.constants import NS_PER_S
 from fluo_common.frames import CAM, MOCAP, join_frame_id, split_frame_id
 from fluo_common.transforms import RigidTransform
 
@@ -57,11 +58,11 @@ def ns_to_time(stamp_ns: int) -> Time:
     stamp_ns = int(stamp_ns)
     if stamp_ns < 0:
         raise ValueError(f"ROS time cannot be negative: {stamp_ns} ns")
-    return Time(sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000)
+    return Time(sec=stamp_ns // NS_PER_S, nanosec=stamp_ns % NS_PER_S)
 
 
 def time_to_ns(t: Time) -> int:
-    return int(t.sec) * 1_000_000_000 + int(t.nanosec)
+    return int(t.sec) * NS_PER_S + int(t.nanosec)
 
 
 # ---------------------------------------------------------------- markers
@@ -292,7 +293,7 @@ def markers_from_cdr(data) -> tuple[dict[str, np.ndarray], int | None, int | Non
         _DECODER_LAYOUTS[len(data)] = lay
     if last is None:
         return out, None, None
-    return out, int(last[0]) * 1_000_000_000 + int(last[1]), _frame_index(last[2])
+    return out, int(last[0]) * NS_PER_S + int(last[1]), _frame_index(last[2])
 
 
 def _frame_index(frame_id: bytes) -> int | None:
@@ -384,7 +385,7 @@ class _DecoderLayout:
         xyz = f64[self.xyz_word] * MM_PER_M
         sec, nsec = _STAMP.unpack_from(data, self.stamp)
         index = _frame_index(data[self.fid:self.fid + self.n_fid])
-        return dict(zip(self.labels, xyz, strict=True)), int(sec) * 1_000_000_000 + int(nsec), index
+        return dict(zip(self.labels, xyz, strict=True)), int(sec) * NS_PER_S + int(nsec), index
 
 
 _DECODER_LAYOUTS: dict[int, _DecoderLayout] = {}  # by message length
@@ -526,7 +527,7 @@ def image_cdr_header(data) -> tuple[int, str, int]:
         raise ValueError(f"malformed sensor_msgs/Image CDR: frame_id of {n} bytes in {len(buf)}")
     frame_id = bytes(buf[16:end - 1]).decode()
     end += -(end - 4) % 4
-    return int(sec) * 1_000_000_000 + int(nsec), frame_id, end
+    return int(sec) * NS_PER_S + int(nsec), frame_id, end
 
 
 def image_cdr_restamp(data, stamp_ns: int, frame_id: str) -> bytes:

@@ -15,6 +15,7 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from visualization_msgs.msg import MarkerArray
 
+from fluo_common.constants import NS_PER_S
 from fluo_common.frames import MOCAP
 from fluo_common.io.c3d import read_c3d
 from fluo_common.ros.messages import markers_to_cdr, ns_to_time
@@ -186,7 +187,7 @@ class MocapReplayNode(Node):
         wall = None
         if self.started_wall is not None:
             wall = (self.finished_wall or time.monotonic()) - self.started_wall
-        sim = self.schedule.duration_ns / 1e9
+        sim = self.schedule.duration_ns / NS_PER_S
         return {
             "role": ROLE,
             "done": self.done,

@@ -19,7 +19,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 from sensor_msgs.msg import Image, TimeReference
 from visualization_msgs.msg import Marker, MarkerArray
 
-from fluo_common.constants import NS_PER_MS
+from fluo_common.constants import NS_PER_MS, NS_PER_S
 from fluo_common.frames import MOCAP, XRAY_DETECTOR, join_frame_id, split_frame_id
 from fluo_common.markers import DEFAULT_MAX_GAP_NS
 from fluo_common.ros.messages import (
@@ -267,7 +267,7 @@ class SyncNode(Node):
             elif isinstance(ev, UnpairedPulse):
                 self.unpaired_pulses.append(ev.pulse_index)
                 self.status.increment("unpaired_pulses")
-                self.status.warn(f"pulse {ev.pulse_index} at {ev.stamp_ns / 1e9:.4f} s not paired: {ev.reason}")
+                self.status.warn(f"pulse {ev.pulse_index} at {ev.stamp_ns / NS_PER_S:.4f} s not paired: {ev.reason}")
         if events:
             st = self.core.stats()
             for key in ("clock_offset_ms", "clock_drift_ppm", "frame_period_ms", "ambiguous"):
