@@ -11,7 +11,7 @@ def phantom(out: Path, **kw) -> Path:
     from fluo_mocap_bringup.phantom.config import PhantomConfig
     from fluo_mocap_bringup.phantom.generator import generate
 
-    cfg = dict(kind="walk", seconds=2.0, scale=0.125, progress=False)
+    cfg = dict(kind="walk", difficulty="easy", seconds=2.0, scale=0.125, progress=False)
     cfg.update(kw)
     generate(PhantomConfig(**cfg), out)
     return out

@@ -17,7 +17,7 @@ import json, sys
 from fluo_mocap_bringup.phantom.config import PhantomConfig
 from fluo_mocap_bringup.phantom.generator import generate
 for out, cfg in json.loads(sys.argv[1]):
-    generate(PhantomConfig(kind="walk", progress=False, **cfg), out)
+    generate(PhantomConfig(kind="walk", progress=False, **({"difficulty": "easy"} | cfg)), out)
 """
 
 

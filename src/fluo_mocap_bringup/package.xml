@@ -7,7 +7,6 @@
   <maintainer email="maintainers@fluo-mocap.invalid">fluo-mocap maintainers</maintainer>
   <license>Apache-2.0</license>
   <exec_depend>fluo_common</exec_depend>
-  <exec_depend>fluo_init</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>

@@ -113,6 +113,70 @@ def test_real_files_json(capsys, shared_data):
     assert d["shape"] == [122, 101, 30] and d["spacing_mm"] == [3.0, 3.0, 3.0]
 
 
+def _box_stl(path: Path, shift=(0.0, 0.0, 0.0), drop_face: bool = False) -> Path:
+    import trimesh
+
+    box = trimesh.creation.box((20.0, 30.0, 40.0))
+    faces = box.faces[1:] if drop_face else box.faces
+    trimesh.Trimesh(box.vertices + np.asarray(shift), faces, process=False).export(str(path))
+    return path
+
+
+def test_mesh_json_and_text(capsys, tmp_path):
+    p = _box_stl(tmp_path / "femur.stl", shift=(1.0, -2.0, 3.0))
+    d = _json(capsys, p)
+    assert d["kind"] == "mesh" and d["path"] == str(p)
+    assert (d["vertices"], d["faces"], d["watertight"]) == (8, 12, True)
+    assert d["volume_mm3"] == pytest.approx(24000.0) and d["volume_cm3"] == pytest.approx(24.0)
+    assert d["area_mm2"] == pytest.approx(2 * (600 + 800 + 1200))
+    assert d["extent_mm"] == [20.0, 30.0, 40.0] and d["centre_mm"] == [1.0, -2.0, 3.0]
+    assert d["bounds_mm"] == [[-9.0, -17.0, -17.0], [11.0, 13.0, 23.0]]
+    assert len(d["sha256"]) == 64
+    assert fluo(["info", str(p)]) == 0
+    out = capsys.readouterr().out
+    assert "surface mesh" in out and "8 vertices, 12 faces, watertight: yes" in out
+    assert "24.00 cm³" in out and "(1, -2, 3) mm" in out and d["sha256"] in out
+
+
+def test_real_mesh_json(capsys, shared_data):
+    d = _json(capsys, shared_file(shared_data, "bone/femur_r_TLEM2.stl"))
+    assert (d["kind"], d["faces"], d["watertight"]) == ("mesh", 75486, True)
+    assert 413.5 < max(d["extent_mm"]) < 414.5
+
+
+def test_open_mesh_one_line(capsys, tmp_path):
+    line = _error(capsys, _box_stl(tmp_path / "holey.stl", drop_face=True))
+    assert "holey.stl" in line and "open mesh" in line and "not watertight" in line
+
+
+def _mesh_session(tmp_path: Path, **files: str) -> Path:
+    import yaml
+
+    d = tmp_path / "walk"
+    d.mkdir()
+    raw = yaml.safe_load((FIX / "session" / "session.yaml").read_text())
+    raw["files"] = {"c3d": str(FIX / "tiny_walk.c3d"), "fluoro": str(FIX / "tiny_fluoro.dcm"), **files}
+    (d / "session.yaml").write_text(yaml.safe_dump(raw))
+    return d
+
+
+def test_session_with_mesh_bone_and_optional_files(capsys, tmp_path):
+    stl = _box_stl(tmp_path / "femur.stl")
+    d = _json(capsys, _mesh_session(tmp_path, bone=str(stl)))
+    assert d["files"]["bone"]["kind"] == "mesh" and d["files"]["bone"]["faces"] == 12
+    assert "bone_mesh" not in d["files"] and "bone_ct" not in d["files"]
+    shutil.rmtree(tmp_path / "walk")
+    session = _mesh_session(tmp_path, bone=str(FIX / "tiny_femur.nii.gz"), bone_mesh=str(stl),
+                            bone_ct=str(FIX / "tiny_femur.nii.gz"))
+    d = _json(capsys, session)
+    f = d["files"]
+    assert (f["bone"]["kind"], f["bone_mesh"]["kind"], f["bone_ct"]["kind"]) == ("volume", "mesh", "volume")
+    assert f["bone_mesh"]["volume_mm3"] == pytest.approx(24000.0) and f["bone_ct"]["shape"] == [20, 18, 40]
+    assert fluo(["info", str(session)]) == 0
+    out = capsys.readouterr().out
+    assert out.count("surface mesh") == 1 and out.count("volume (RAS") == 2
+
+
 # --- errors ------------------------------------------------------------------------------------------------
 
 

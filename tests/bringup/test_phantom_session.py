@@ -71,7 +71,7 @@ def test_walk_truth_api(walk):
         T = t.T_cam_from_bone_at(i)
         back = Pose6.from_array(t.pose6[i]).T_cam_from_bone()
         dt, dr = T.distance_to(back)
-        assert dt < 1e-6 and dr < 1e-6
+        assert dt < 1e-6 and dr < 1e-5  # deg: the z-y-x Euler round trip loses digits near beta = 90
     # markers: ideal=False -> skin differs from rigid by the STA (mm scale), rigid markers are rigid on the femur
     kne_true = t.markers_true_mm["LKNE"]
     kne_skin = t.markers_skin_mm["LKNE"]

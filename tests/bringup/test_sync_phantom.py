@@ -19,8 +19,8 @@ from fluo_mocap_bringup.sync import pair_offline
 
 @pytest.mark.parametrize("seed", [0, 1, 2, 5, 8, 11])
 def test_pairs_match_truth_with_drops_and_extras(tmp_path, seed):
-    cfg = PhantomConfig(kind="walk", seconds=4.0, scale=0.05, seed=seed, drop_pulses=0.05, extra_pulses=0.05,
-                        drop_frames=0.03, progress=False)
+    cfg = PhantomConfig(kind="walk", difficulty="easy", seconds=4.0, scale=0.05, seed=seed, drop_pulses=0.05,
+                        extra_pulses=0.05, drop_frames=0.03, progress=False)
     generate(cfg, tmp_path / "walk")
     session = load_session(tmp_path / "walk")
     truth = load_truth(tmp_path / "walk")

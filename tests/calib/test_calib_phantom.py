@@ -34,8 +34,8 @@ def make_sessions(root, *, scale: float, box_depth_mm: float = 300.0, sid_error_
     from fluo_mocap_bringup.phantom.config import PhantomConfig
     from fluo_mocap_bringup.phantom.generator import default_aim, generate
 
-    cfg = PhantomConfig(kind="box", seed=0, scale=scale, box_depth_mm=box_depth_mm, sid_error_pct=sid_error_pct,
-                        seconds=2.0, progress=False)
+    cfg = PhantomConfig(kind="box", difficulty="easy", seed=0, scale=scale, box_depth_mm=box_depth_mm,
+                        sid_error_pct=sid_error_pct, seconds=2.0, progress=False)
     aim = default_aim(cfg)
     T_box = lab.camera_pose(cfg.view, leg_side=cfg.side, aim_mocap_mm=aim, source_distance_mm=1100.0,
                             rng=np.random.default_rng([0, 17]))

@@ -142,10 +142,14 @@ def test_bad_volumes(tmp_path):
     cut.write_bytes(FIXTURE.read_bytes()[:300])
     with pytest.raises(ValueError, match=r"cut\.nii\.gz: unreadable NIfTI"):
         read_volume(cut)
-    other = tmp_path / "bone.stl"
+    other = tmp_path / "bone.vtk"
     other.write_text("solid")
-    with pytest.raises(ValueError, match=r"bone\.stl: unknown volume format"):
+    with pytest.raises(ValueError, match=r"bone\.vtk: unknown volume format .*STL/PLY/OBJ mesh"):
         read_volume(other)
+    empty = tmp_path / "bone.stl"  # a mesh suffix goes to the mesh reader (tests/common/test_io_mesh.py)
+    empty.write_text("solid")
+    with pytest.raises(ValueError, match=r"bone\.stl: empty mesh"):
+        read_volume(empty)
     four_d = tmp_path / "4d.nii"
     nib.save(nib.Nifti1Image(np.zeros((3, 3, 3, 2), np.uint8), np.eye(4)), str(four_d))
     with pytest.raises(ValueError, match=r"4d\.nii: a volume of shape \(3, 3, 3, 2\); expected 3-D"):

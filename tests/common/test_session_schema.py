@@ -168,3 +168,65 @@ def test_not_yaml_or_not_a_mapping(session_dir):
 def test_no_session_file(tmp_path):
     with pytest.raises(SessionError, match=r"session\.yaml: no such session file"):
         load_session(tmp_path)
+
+
+# --- bone as a mesh; the optional bone_mesh and bone_ct ------------------------------------------------
+
+
+def _mesh_file(path: Path) -> Path:
+    import trimesh
+
+    trimesh.creation.box((10.0, 12.0, 30.0)).export(str(path))
+    return path
+
+
+def test_bone_may_be_a_mesh_or_a_dicom_folder(session_dir):
+    _mesh_file(session_dir / "bone" / "femur.stl")
+    _write(session_dir, _base() | {"files": _base()["files"] | {"bone": "bone/femur.stl"}})
+    assert load_session(session_dir).bone_path == (session_dir / "bone" / "femur.stl").resolve()
+    (session_dir / "bone" / "ct").mkdir()
+    _write(session_dir, _base() | {"files": _base()["files"] | {"bone": "bone/ct"}})
+    assert load_session(session_dir).bone_path == (session_dir / "bone" / "ct").resolve()
+
+
+def test_optional_bone_mesh_and_ct(session_dir):
+    s = load_session(_write(session_dir, _base()))
+    assert s.bone_mesh_path is None and s.bone_ct_path is None
+    _mesh_file(session_dir / "bone" / "femur.ply")
+    shutil.copy(FIX / "tiny_femur.nii.gz", session_dir / "bone" / "ct.nii.gz")
+    raw = _base()
+    raw["files"] |= {"bone_mesh": "bone/femur.ply", "bone_ct": "bone/ct.nii.gz"}
+    s = load_session(_write(session_dir, raw))
+    assert s.bone_mesh_path == (session_dir / "bone" / "femur.ply").resolve()
+    assert s.bone_ct_path == (session_dir / "bone" / "ct.nii.gz").resolve()
+    assert s.bone_path == (session_dir / "bone" / "femur.nii.gz").resolve()
+
+
+@pytest.mark.parametrize("key", ["bone_mesh", "bone_ct"])
+def test_optional_bone_file_missing(session_dir, key):
+    raw = _base()
+    raw["files"][key] = f"bone/nothere_{key}.stl"
+    _fails(session_dir, raw, f"files.{key}", "which does not exist")
+
+
+@pytest.mark.parametrize(
+    ("key", "value", "message"),
+    [
+        ("bone", "trial.c3d", "must be a NIfTI, DICOM folder or STL/PLY/OBJ mesh"),
+        ("bone_mesh", "bone/femur.nii.gz", "must be an STL/PLY/OBJ mesh"),
+        ("bone_ct", "bone/femur.stl", "must be a NIfTI or DICOM folder"),
+        ("bone_mesh", 3, "must be a relative path string"),
+    ],
+)
+def test_bone_file_of_the_wrong_kind(session_dir, key, value, message):
+    _mesh_file(session_dir / "bone" / "femur.stl")
+    raw = _base()
+    raw["files"][key] = value
+    _fails(session_dir, raw, f"files.{key}", message)
+
+
+def test_missing_bone_names_the_accepted_kinds(session_dir):
+    raw = _base()
+    del raw["files"]["bone"]
+    _fails(session_dir, raw, "files.bone", "is missing: a walk session needs the bone model, a NIfTI, DICOM "
+                                           "folder or STL/PLY/OBJ mesh")

@@ -34,7 +34,7 @@ def ideal_session(tmp_path_factory):
     from fluo_mocap_bringup.phantom.config import PhantomConfig
 
     out = tmp_path_factory.mktemp("walk_ideal")
-    G.generate(PhantomConfig(kind="walk", seconds=1.0, scale=0.1, seed=5, ideal_markers=True,
+    G.generate(PhantomConfig(kind="walk", difficulty="easy", seconds=1.0, scale=0.1, seed=5, ideal_markers=True,
                              progress=False), out)
     return out
 

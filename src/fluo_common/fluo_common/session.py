@@ -14,13 +14,19 @@ Example (every key documented in ``bags/README.md``)::
     files:
       c3d: trial.c3d            # paths relative to the session folder
       fluoro: fluoro            # a folder of per-frame DICOM files or one multi-frame file
-      bone: bone/femur.nii.gz   # segmented bone model (walk sessions)
+      bone: bone/femur.nii.gz   # segmented bone model (walk sessions): a NIfTI file (.nii, .nii.gz),
+                                # a DICOM folder or a closed STL/PLY/OBJ surface mesh (mm, RAS axes)
+      bone_mesh: bone/femur.stl # optional: a surface mesh of the same bone, in the same scanner
+                                # coordinates as the volume (STL/PLY/OBJ)
+      bone_ct: bone/ct.nii.gz   # optional: a CT-like intensity volume of the bone (NIfTI or DICOM folder)
     calibration:
       file: ../box/calibration.yaml   # written by `fluo calibrate`, optional
       box_session: ../box             # optional
       tube_markers: [TUBE1, TUBE2, TUBE3, TUBE4]
 
-Validation errors name the file and the field (:class:`SessionError`).
+Validation errors name the file and the field (:class:`SessionError`). A bone model given as a mesh
+is voxelised on reading (:func:`fluo_common.io.volume.read_volume`); its bone frame is the mesh's
+coordinates minus the centre of its axis-aligned bounding box (:mod:`fluo_common.io.volume`).
 """
 
 from __future__ import annotations
@@ -31,12 +37,16 @@ from typing import Any
 
 import yaml
 
-__all__ = ["FORMAT", "KINDS", "LEGS", "VIEWS", "Session", "SessionError", "load_session"]
+__all__ = ["FORMAT", "KINDS", "LEGS", "MESH_SUFFIXES", "VIEWS", "VOLUME_SUFFIXES", "Session", "SessionError",
+           "load_session"]
 
 FORMAT = "fluo-session/1"
 KINDS = ("walk", "box", "pendulum")
 LEGS = ("left", "right")
 VIEWS = ("lateral", "ap")
+#: File endings of a bone volume file (a DICOM series is a folder) and of a surface mesh.
+VOLUME_SUFFIXES = (".nii", ".nii.gz")
+MESH_SUFFIXES = (".stl", ".ply", ".obj")
 
 
 class SessionError(ValueError):
@@ -65,6 +75,11 @@ class Session:
     pulse_channel : str
     c3d_path, fluoro_path : Path
     bone_path : Path or None
+        The bone model: NIfTI file, DICOM folder or STL/PLY/OBJ mesh.
+    bone_mesh_path : Path or None
+        ``files.bone_mesh``: a surface mesh of the same bone (same scanner coordinates as the volume).
+    bone_ct_path : Path or None
+        ``files.bone_ct``: a CT-like intensity volume (NIfTI file or DICOM folder).
     calibration_file, box_session : Path or None
     tube_markers : tuple[str, ...]
     truth_dir : Path
@@ -89,6 +104,8 @@ class Session:
     box_session: Path | None
     tube_markers: tuple[str, ...]
     raw: dict[str, Any] = field(repr=False, compare=False)
+    bone_mesh_path: Path | None = None
+    bone_ct_path: Path | None = None
 
     @property
     def truth_dir(self) -> Path:
@@ -140,6 +157,23 @@ def _file(root: Path, rel: Any, path: Path, name: str, *, must_exist: bool = Tru
     return p
 
 
+_BONE_KINDS = {
+    (True, True): "a NIfTI, DICOM folder or STL/PLY/OBJ mesh (.nii, .nii.gz, a folder, .stl, .ply, .obj)",
+    (False, True): "a NIfTI or DICOM folder (.nii, .nii.gz or a folder of DICOM files)",
+    (True, False): "an STL/PLY/OBJ mesh (.stl, .ply, .obj)",
+}
+
+
+def _bone_file(root: Path, rel: Any, path: Path, name: str, *, mesh: bool, volume: bool) -> Path:
+    """An existing bone file whose kind (volume file, DICOM folder, mesh) is one the field accepts."""
+    p = _file(root, rel, path, name)
+    low = p.name.lower()
+    if (volume and (p.is_dir() or low.endswith(VOLUME_SUFFIXES))) or (
+            mesh and p.is_file() and low.endswith(MESH_SUFFIXES)):
+        return p
+    raise SessionError(path, name, f"must be {_BONE_KINDS[mesh, volume]}; got {p}")
+
+
 def load_session(path: str | Path) -> Session:
     """Read and validate a session folder (or its ``session.yaml``).
 
@@ -180,12 +214,22 @@ def load_session(path: str | Path) -> Session:
     pulse = _str(raw, "pulse_channel", path)
     files = _req(raw, "files", path)
     if not isinstance(files, dict):
-        raise SessionError(path, "files", "must be a mapping with c3d, fluoro and (for walk) bone")
+        raise SessionError(path, "files", "must be a mapping with c3d, fluoro and (for walk) bone "
+                           "(a NIfTI, DICOM folder or STL/PLY/OBJ mesh)")
     c3d = _file(root, _req(files, "c3d", path, "files."), path, "files.c3d")
     fluoro = _file(root, _req(files, "fluoro", path, "files."), path, "files.fluoro")
     bone = None
     if kind == "walk" or files.get("bone") is not None:
-        bone = _file(root, _req(files, "bone", path, "files."), path, "files.bone")
+        if files.get("bone") is None:
+            raise SessionError(path, "files.bone", f"is missing: a {kind} session needs the bone model, "
+                                                   f"{_BONE_KINDS[True, True]}")
+        bone = _bone_file(root, files["bone"], path, "files.bone", mesh=True, volume=True)
+    bone_mesh = None
+    if files.get("bone_mesh") is not None:
+        bone_mesh = _bone_file(root, files["bone_mesh"], path, "files.bone_mesh", mesh=True, volume=False)
+    bone_ct = None
+    if files.get("bone_ct") is not None:
+        bone_ct = _bone_file(root, files["bone_ct"], path, "files.bone_ct", mesh=False, volume=True)
     calib = raw.get("calibration") or {}
     if not isinstance(calib, dict):
         raise SessionError(path, "calibration", "must be a mapping")
@@ -202,4 +246,5 @@ def load_session(path: str | Path) -> Session:
         root=root, kind=kind, subject=subject, trial=trial, leg=leg, view=view, sid_mm=sid,
         pixel_spacing_mm=sp, pulse_channel=pulse, c3d_path=c3d, fluoro_path=fluoro, bone_path=bone,
         calibration_file=cal_file, box_session=box, tube_markers=tuple(tube), raw=raw,
+        bone_mesh_path=bone_mesh, bone_ct_path=bone_ct,
     )

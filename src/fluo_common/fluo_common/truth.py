@@ -64,6 +64,9 @@ class Truth:
     sid_true_mm: float
     sid_nominal_mm: float
     info: dict[str, Any] = field(default_factory=dict)
+    #: (N, 4, 4) from the femur mesh file's own coordinates to ``cam`` (mirror and scale included),
+    #: when the phantom rendered a mesh femur; None otherwise
+    T_cam_from_mesh: np.ndarray | None = None
     _masks: np.ndarray | None = field(default=None, repr=False)
 
     @property
@@ -153,4 +156,5 @@ def load_truth(session_dir: str | Path) -> Truth:
         markers_true=mk["true_mm"], markers_skin=mk["skin_mm"], exposure_skin_mm=mk["exposure_skin_mm"],
         clock_offset_ms=float(info["clock_offset_ms"]), clock_drift_ppm=float(info["clock_drift_ppm"]),
         sid_true_mm=float(info["sid_true_mm"]), sid_nominal_mm=float(info["sid_nominal_mm"]), info=info,
+        T_cam_from_mesh=fr.get("T_cam_from_mesh"),
     )

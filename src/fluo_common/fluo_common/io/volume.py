@@ -1,4 +1,5 @@
-"""Bone volumes (CT/MRI or a segmentation of them): NIfTI (nibabel) or a DICOM series (SimpleITK).
+"""Bone volumes (CT/MRI or a segmentation of them): NIfTI (nibabel), a DICOM series (SimpleITK) or a
+closed surface mesh (STL, PLY, OBJ; trimesh), voxelised into a partial-volume bone fraction.
 
 The bone frame
 --------------
@@ -13,6 +14,18 @@ of the volume, as the thesis defines it (section 2.2.1, "Bone Coordinate System"
 
 An oblique acquisition is brought to the closest RAS axes (nibabel ``as_closest_canonical``; for DICOM
 SimpleITK ``DICOMOrient``); the small residual rotation is kept in ``affine_ras`` only.
+
+Surface meshes
+--------------
+A mesh's vertex coordinates are read as mm in RAS axes (:mod:`fluo_common.io.mesh`). It is voxelised
+(:func:`fluo_common.io.mesh.mesh_to_volume`: float32 bone fraction in [0, 1], 0.8 mm voxels, 2 mm margin)
+on a grid with the mesh's own axes that is symmetric about the centre of the mesh's axis-aligned
+bounding box, so for a mesh the bone frame is exactly::
+
+    p_bone = p_mesh - (bounds_min + bounds_max) / 2          [mm]
+
+independent of the voxel size; ``affine_ras`` maps voxel indices to mesh coordinates and
+:attr:`Volume.mesh` keeps the surface itself.
 """
 
 from __future__ import annotations
@@ -21,12 +34,17 @@ import locale
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from .mesh import SurfaceMesh
 
 __all__ = ["Volume", "read_volume"]
 
 _NIFTI_SUFFIXES = (".nii", ".nii.gz")
+_MESH_SUFFIXES = (".stl", ".ply", ".obj")  # fluo_common.io.mesh.MESH_SUFFIXES
 
 
 @dataclass(frozen=True, eq=False)
@@ -41,13 +59,16 @@ class Volume:
     spacing_mm : ndarray, shape (3,)
         Voxel size along i, j, k (mm).
     affine_ras : ndarray, shape (4, 4)
-        Voxel index -> scanner RAS mm of the reoriented array.
+        Voxel index -> scanner RAS mm of the reoriented array (for a mesh: -> mesh coordinates, mm).
+    mesh : SurfaceMesh or None
+        The surface the volume was voxelised from (None for a NIfTI or DICOM volume).
     """
 
     path: Path
     data: np.ndarray
     spacing_mm: np.ndarray
     affine_ras: np.ndarray
+    mesh: SurfaceMesh | None = None
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -97,12 +118,15 @@ class Volume:
 
 
 def read_volume(path: str | os.PathLike) -> Volume:
-    """Read a NIfTI file (``.nii``, ``.nii.gz``) or a folder holding one DICOM series.
+    """Read a NIfTI file (``.nii``, ``.nii.gz``), a folder holding one DICOM series, or a closed surface
+    mesh (``.stl``, ``.ply``, ``.obj``), voxelised with the defaults of
+    :func:`fluo_common.io.mesh.mesh_to_volume` (see "Surface meshes" above).
 
     Raises
     ------
     ValueError
-        Unreadable or not a 3-D volume; the message names the file.
+        Unreadable or not a 3-D volume, or a mesh that is not a closed, manifold, consistently wound
+        surface; the message names the file.
     OSError
         The path does not exist.
     """
@@ -113,7 +137,12 @@ def read_volume(path: str | os.PathLike) -> Volume:
         raise FileNotFoundError(f"{path}: no such volume file or DICOM folder")
     if path.name.lower().endswith(_NIFTI_SUFFIXES):
         return _read_nifti(path)
-    raise ValueError(f"{path}: unknown volume format (expected .nii, .nii.gz or a folder of DICOM files)")
+    if path.name.lower().endswith(_MESH_SUFFIXES):
+        from .mesh import mesh_to_volume, read_mesh
+
+        return mesh_to_volume(read_mesh(path))
+    raise ValueError(f"{path}: unknown volume format (expected a NIfTI file .nii/.nii.gz, a folder of DICOM "
+                     f"files or an STL/PLY/OBJ mesh)")
 
 
 def _read_nifti(path: Path) -> Volume:

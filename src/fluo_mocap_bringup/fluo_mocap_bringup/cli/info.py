@@ -1,4 +1,4 @@
-"""``fluo info``: what a C3D trial, a DICOM fluoroscopy series, a bone volume or a session holds.
+"""``fluo info``: what a C3D trial, a DICOM fluoroscopy series, a bone volume or mesh or a session holds.
 
 Examples::
 
@@ -6,6 +6,7 @@ Examples::
     fluo info trial.c3d --pulse-channel XRAY_SYNC --json  also the exposure pulses found on that channel
     fluo info fluoro/            (or one multi-frame .dcm) frames, size, timing, SID, pixel spacing
     fluo info bone/femur.nii.gz  (or a DICOM CT folder)    shape, spacing, extent in the bone frame
+    fluo info bone/femur.stl     (or .ply, .obj)           vertices, faces, volume, area, extent, centre
     fluo info SESSION_DIR        (or its session.yaml)     the session and a summary of each of its files
 
 With ``--json`` one JSON object is printed. Its keys, by ``kind``:
@@ -18,12 +19,17 @@ With ``--json`` one JSON object is printed. Its keys, by ``kind``:
   ([row, col] mm), ``source_to_patient_mm`` (each null when the file does not say), ``timing_source``,
   ``bits_stored``, ``transfer_syntax``, ``modality``, ``missing_frames`` (acquisition indices absent).
 * ``"volume"``: ``shape``, ``spacing_mm``, ``dtype``, ``extent_mm``, ``value_range``, ``nonzero_voxels``.
-* ``"session"``: the validated session.yaml fields, ``has_truth``, ``files`` (the three summaries above
-  under ``c3d``, ``fluoro``, ``bone``), the pulses of the session's pulse channel (or
+* ``"mesh"`` (a closed STL/PLY/OBJ bone surface, mm): ``vertices``, ``faces``, ``watertight``,
+  ``volume_mm3``, ``volume_cm3``, ``area_mm2``, ``extent_mm``, ``bounds_mm`` ([min, max] corners),
+  ``centre_mm`` (AABB centre: the bone-frame origin of the mesh), ``sha256`` (of the file).
+* ``"session"``: the validated session.yaml fields, ``has_truth``, ``files`` (the summaries above under
+  ``c3d``, ``fluoro``, ``bone`` (a volume or a mesh summary) and, when the session names them,
+  ``bone_mesh`` (mesh) and ``bone_ct`` (volume)), the pulses of the session's pulse channel (or
   ``--pulse-channel``) and ``warnings`` (e.g. pulses vs frames, SID in the yaml vs the DICOM).
 
 Units: times in seconds (``_s``) or milliseconds (``_ms``), lengths in mm. Patient tags are never shown.
-A bad file exits with status 2 and one line naming the file and the problem.
+A bad file (a mesh that is open, non-manifold, degenerate or inconsistently wound included) exits with
+status 2 and one line naming the file and the problem.
 """
 
 from __future__ import annotations
@@ -41,6 +47,7 @@ from fluo_common.constants import NS_PER_MS, NS_PER_S
 __all__ = ["describe", "main"]
 
 _VOLUME_SUFFIXES = (".nii", ".nii.gz")
+_MESH_SUFFIXES = (".stl", ".ply", ".obj")
 _C3D_SUFFIXES = (".c3d",)
 _SESSION_SUFFIXES = (".yaml", ".yml")
 _VOLUME_MODALITIES = {"CT", "MR", "PT", "NM", "SEG"}
@@ -51,7 +58,7 @@ def build_parser(prog: str = "fluo info") -> argparse.ArgumentParser:
                                 epilog=__doc__.split("\n\n", 1)[1],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("path", type=Path, help="a .c3d file, a DICOM file or folder, a .nii/.nii.gz volume, "
-                                           "a session folder or session.yaml")
+                                           "an .stl/.ply/.obj mesh, a session folder or session.yaml")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     p.add_argument("--pulse-channel", metavar="NAME", default=None,
                    help="C3D analog channel with the exposure pulses (default for a session: its "
@@ -83,6 +90,8 @@ def describe(path: str | Path, *, pulse_channel: str | None = None) -> dict[str,
         return dicom_summary(path)
     if kind == "volume":
         return volume_summary(path)
+    if kind == "mesh":
+        return mesh_summary(path)
     return session_summary(path, pulse_channel=pulse_channel)
 
 
@@ -99,6 +108,8 @@ def _kind(path: Path) -> str:
         return "c3d"
     if name.endswith(_VOLUME_SUFFIXES):
         return "volume"
+    if name.endswith(_MESH_SUFFIXES):
+        return "mesh"
     if name.endswith(_SESSION_SUFFIXES):
         return "session"
     if name.endswith((".dcm", ".dicom", ".ima")) or _is_dicom(path):
@@ -107,8 +118,8 @@ def _kind(path: Path) -> str:
         head = f.read(2)
     if len(head) == 2 and head[1] == 0x50:
         return "c3d"
-    raise ValueError(f"{path}: unknown file type (expected .c3d, DICOM, .nii/.nii.gz, a session folder or "
-                     f"session.yaml)")
+    raise ValueError(f"{path}: unknown file type (expected .c3d, DICOM, .nii/.nii.gz, .stl/.ply/.obj, a "
+                     f"session folder or session.yaml)")
 
 
 def _is_dicom(p: Path) -> bool:
@@ -205,6 +216,30 @@ def volume_summary(path: Path) -> dict[str, Any]:
     }
 
 
+def mesh_summary(path: Path) -> dict[str, Any]:
+    from fluo_common.io.mesh import read_mesh
+
+    m = read_mesh(path)  # refuses open, non-manifold, degenerate or inconsistently wound surfaces
+    return {
+        "kind": "mesh",
+        "path": str(path),
+        "vertices": m.n_vertices,
+        "faces": m.n_faces,
+        "watertight": True,
+        "volume_mm3": round(m.volume_mm3, 3),
+        "volume_cm3": round(m.volume_mm3 / 1000.0, 6),
+        "area_mm2": round(m.area_mm2, 3),
+        "extent_mm": [round(float(x), 4) for x in m.extent_mm],
+        "bounds_mm": [[round(float(x), 4) for x in row] for row in m.bounds_mm],
+        "centre_mm": [round(float(x), 4) for x in m.centre_mm],
+        "sha256": m.sha256,
+    }
+
+
+def _bone_summary(path: Path) -> dict[str, Any]:
+    return mesh_summary(path) if path.name.lower().endswith(_MESH_SUFFIXES) else volume_summary(path)
+
+
 def session_summary(path: Path, *, pulse_channel: str | None = None) -> dict[str, Any]:
     from fluo_common.session import load_session
 
@@ -214,7 +249,11 @@ def session_summary(path: Path, *, pulse_channel: str | None = None) -> dict[str
     fluoro = dicom_summary(s.fluoro_path)
     files: dict[str, Any] = {"c3d": c3d, "fluoro": fluoro}
     if s.bone_path is not None:
-        files["bone"] = volume_summary(s.bone_path)
+        files["bone"] = _bone_summary(s.bone_path)
+    if s.bone_mesh_path is not None:
+        files["bone_mesh"] = mesh_summary(s.bone_mesh_path)
+    if s.bone_ct_path is not None:
+        files["bone_ct"] = volume_summary(s.bone_ct_path)
     warnings = []
     n_pulses = c3d["pulses"]["count"]
     n_expected = fluoro["frames"] + len(fluoro["missing_frames"])
@@ -306,6 +345,17 @@ def _text(info: dict[str, Any], indent: str = "") -> str:
             f"  extent: {' x '.join(f'{e:g}' for e in info['extent_mm'])} mm; values {info['value_range']}, "
             f"{info['nonzero_voxels']} non-zero voxels",
         ]
+    elif k == "mesh":
+        c = info["centre_mm"]
+        lines += [
+            f"{info['path']}: surface mesh (mm; bone frame at its bounding-box centre)",
+            f"  {info['vertices']} vertices, {info['faces']} faces, watertight: "
+            f"{'yes' if info['watertight'] else 'no'}",
+            f"  volume: {info['volume_mm3']:.1f} mm³ ({info['volume_cm3']:.2f} cm³); area {info['area_mm2']:.1f} mm²",
+            f"  extent: {' x '.join(f'{e:g}' for e in info['extent_mm'])} mm; bounding-box centre (bone-frame "
+            f"origin): ({c[0]:g}, {c[1]:g}, {c[2]:g}) mm",
+            f"  sha256: {info['sha256']}",
+        ]
     else:
         lines += [
             f"{info['path']}: {info['session_kind']} session, subject {info['subject']}, trial {info['trial']}, "
@@ -314,7 +364,7 @@ def _text(info: dict[str, Any], indent: str = "") -> str:
             f"{info['pulse_channel']!r}; calibration: {info['calibration_file'] or 'none'}; "
             f"truth: {'yes' if info['has_truth'] else 'no'}",
         ]
-        for key in ("c3d", "fluoro", "bone"):
+        for key in ("c3d", "fluoro", "bone", "bone_mesh", "bone_ct"):
             if key in info["files"]:
                 lines.append(_text(info["files"][key], "  "))
         lines += [f"  warning: {w}" for w in info["warnings"]]

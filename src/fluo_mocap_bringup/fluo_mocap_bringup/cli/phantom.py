@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from fluo_common.transforms import RigidTransform
-from fluo_mocap_bringup.phantom.config import PhantomConfig
+from fluo_mocap_bringup.phantom.config import DIFFICULTIES, PRESETS, PhantomConfig
 
 __all__ = ["build_parser", "main"]
 
@@ -21,21 +21,34 @@ what it writes (a session folder, as a lab hands it over):
                         XRAY_SYNC (one pulse per exposure), Force.Fz1/Fz2, EMG.VL, AUX1
   fluoro/IM_00001.dcm   15 Hz X-ray frames, mono16 (12 bits), one file per frame, InstanceNumber =
                         acquisition index + 1, AcquisitionDateTime on the fluoroscope's own clock
-  bone/femur.nii.gz     (walk) segmented distal femur, RAS, 0.8 mm, partial-volume edges
+  bone/femur.nii.gz     (walk) segmented distal femur, RAS, 0.8 mm, partial-volume edges, with model error
+  bone/femur_ct.nii.gz  (walk, mesh femur) CT-like volume of it (int16 HU: cortical shell, cancellous core)
+  bone/femur.stl        (walk, mesh femur) its surface (marching cubes of the segmentation), same coordinates
   annotations.csv       (box) clicked 2D marker centres with human noise
   truth/                ground truth for evaluation tools only (never read by a node)
   preview.png           with --preview: one frame, true femur outline (green), true markers (red)
+
+difficulty presets (--difficulty; an option given explicitly wins):
+  easy       procedural femur, per-marker STA only, one leg, one instant per frame, no clutter
+  realistic  (default) the real TLEM2 femur (../shared/data/bone; procedural where absent, said in
+             truth.json), 0.5 mm model error, femur tilted ~3 deg in the scanner, thigh cluster moving
+             rigidly (STA 15 mm), KNE/KNM palpation error and thicker medial skin, 6 ms exposure blur,
+             both legs, cables, image-intensifier field, automatic exposure, principal point offset
+  thesis     as realistic, harder: STA 25 mm (rigid 20 mm / 10 deg), 1 mm model error, 5 deg tilt,
+             6 mm palpation error, 14 mm medial skin, 8 ms exposure
 
 image convention: MONOCHROME2, brighter = more transmitted X-rays: air brightest, bone darker than
 soft tissue, metal marker beads darkest (as a fluoroscopy monitor shows it).
 
 examples:
   fluo phantom runs/ph/walk01 --kind walk --seconds 4 --scale 0.25 --preview
+  fluo phantom runs/ph/easy --kind walk --difficulty easy --scale 0.25       # the analytic femur, kind
+  fluo phantom runs/ph/thesis --kind walk --difficulty thesis --scale 0.25   # initial poses as bad as the thesis
   fluo phantom runs/ph/walk01 --kind walk --with-calibration       # also walk01_box, walk01_pendulum
   fluo phantom runs/ph/box --kind box --box-depth-mm 150           # deep calibration box
   fluo phantom runs/ph/walk02 --kind walk --calibration-box runs/ph/box --sid-error-pct 3
   fluo phantom runs/ph/hard --kind walk --drop-pulses 2 --extra-pulses 1 --drop-frames 3 \\
-      --clock-drift-ppm 200 --pulse-jitter-ms 1 --both-legs --sta-mm 25
+      --clock-drift-ppm 200 --pulse-jitter-ms 1 --sta-mm 25
 """
 
 
@@ -50,6 +63,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seconds", type=float, default=d.seconds,
                    help=f"fluoroscopy duration in s (MoCap records 0.4 s more each side; default {d.seconds}; "
                    "box: MoCap duration, one exposure)")
+    p.add_argument("--difficulty", choices=DIFFICULTIES, default=d.difficulty,
+                   help="preset of the realism options below (default realistic; see the list after the options)")
     p.add_argument("--seed", type=int, default=d.seed, help="random seed: subject, gait, noise (default 0)")
     p.add_argument("--view", choices=("lateral", "ap"), default=d.view, help="default lateral")
     p.add_argument("--sid-mm", type=float, default=None,
@@ -61,11 +76,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scale", type=float, default=d.scale,
                    help="detector downscale: 1 = 1296x1328 px at 0.32 mm (default 1; tests use 0.1-0.25)")
     p.add_argument("--leg", choices=("left", "right"), default=d.leg, help="target leg (default left)")
-    p.add_argument("--sta-mm", type=float, default=d.sta_mm,
-                   help=f"soft-tissue artefact: peak-to-peak of LTHI in mm, others scaled (default {d.sta_mm})")
+    r = PRESETS["realistic"]
+    p.add_argument("--sta-mm", type=float, default=None,
+                   help=f"soft-tissue artefact: peak-to-peak of LTHI in mm, others scaled; with the rigid mode the "
+                   f"thigh cluster moves 0.8 x and 0.4 deg/mm x this (preset; realistic {r['sta_mm']})")
+    p.add_argument("--no-sta-rigid", dest="sta_rigid", action="store_const", const=False, default=None,
+                   help="no rigid thigh-cluster mode, only the per-marker STA")
     p.add_argument("--ideal-markers", action="store_true",
-                   help="target femur markers exactly where the thesis cubes are exact; no STA, noise or gaps")
-    p.add_argument("--both-legs", action="store_true", help="render the contralateral leg too (it crosses the view)")
+                   help="target femur markers exactly where the thesis cubes are exact; no STA, noise or gaps "
+                   "(forces the procedural femur without model error)")
+    p.add_argument("--femur", choices=("mesh", "procedural"), default=None,
+                   help="the rendered femur: the real mesh (default of realistic / thesis) or the analytic one")
+    p.add_argument("--femur-mesh", type=Path, default=None,
+                   help="a whole right femur mesh (STL/PLY/OBJ, mm) to use instead of the shared TLEM2 one")
+    p.add_argument("--model-error-mm", type=float, default=None,
+                   help=f"RMS surface error of the bone model handed over (preset; realistic {r['model_error_mm']})")
+    p.add_argument("--exposure-ms", type=float, default=None,
+                   help=f"exposure window (motion blur) and pulse width, 0 = one instant (preset; realistic "
+                   f"{r['exposure_ms']})")
+    p.add_argument("--both-legs", dest="both_legs", action="store_const", const=True, default=None,
+                   help="render the contralateral leg too (default of realistic / thesis walks)")
+    p.add_argument("--one-leg", dest="both_legs", action="store_const", const=False,
+                   help="render the target leg only")
     p.add_argument("--drop-pulses", type=float, default=0, metavar="P",
                    help="remove exposure pulses from the C3D: P < 1 is a fraction of the exposures (0.05 = 5 %%), "
                    "P >= 1 a count")
@@ -103,9 +135,11 @@ PENDULUM_SID_CHANGE_MM = 100.0
 
 def _config(args, kind: str, **over) -> PhantomConfig:
     kw = dict(
-        kind=kind, seconds=args.seconds, seed=args.seed, view=args.view, sid_mm=args.sid_mm,
+        kind=kind, difficulty=args.difficulty, seconds=args.seconds, seed=args.seed, view=args.view, sid_mm=args.sid_mm,
         source_distance_mm=args.source_distance_mm, scale=args.scale, leg=args.leg, sta_mm=args.sta_mm,
-        ideal_markers=args.ideal_markers, both_legs=args.both_legs, drop_pulses=args.drop_pulses,
+        ideal_markers=args.ideal_markers, both_legs=args.both_legs, sta_rigid=args.sta_rigid, femur=args.femur,
+        femur_mesh=str(args.femur_mesh) if args.femur_mesh else None, model_error_mm=args.model_error_mm,
+        exposure_ms=args.exposure_ms, drop_pulses=args.drop_pulses,
         extra_pulses=args.extra_pulses, drop_frames=args.drop_frames, clock_offset_ms=args.clock_offset_ms,
         clock_drift_ppm=args.clock_drift_ppm, pulse_jitter_ms=args.pulse_jitter_ms,
         pulse_latency_ms=args.pulse_latency_ms, sid_error_pct=args.sid_error_pct, box_depth_mm=args.box_depth_mm,

@@ -22,6 +22,7 @@ Left and right legs are mirror images: ``side = -1`` for left (lateral is -x), `
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -142,6 +143,23 @@ class LegAnatomy:
     shank_semi_mm: np.ndarray
     knee_soft_center_mm: np.ndarray
     knee_soft_semi_mm: np.ndarray
+    femur_mesh: Any = None  # femur.MeshFemur when the femur is a real mesh (then no femur primitives)
+    group_prefix: str = ""
+
+    @property
+    def femur_source(self) -> str:
+        return "mesh" if self.femur_mesh is not None else "procedural"
+
+    def femur_solids(self) -> list:
+        """The mesh femur as render solids (outer bone, inner cancellous core); empty if procedural."""
+        from fluo_mocap_bringup.phantom.meshray import MeshSolid
+
+        m = self.femur_mesh
+        if m is None:
+            return []
+        gp = self.group_prefix
+        return [MeshSolid("femur", "bone", gp + "femur", m.vertices_mm, m.faces),
+                MeshSolid("femur", "inner", gp + "femur_inner", m.inner_vertices_mm, m.faces)]
 
     def femur_primitives(self, *, tissue: str | None = None) -> list[Primitive]:
         return [p for p in self.primitives if p.segment == "femur" and p.group.startswith("femur")
@@ -157,7 +175,7 @@ class LegAnatomy:
         return float((-b + np.sqrt(max(b * b - 4 * a * c, 0.0))) / (2 * a))
 
 
-def build_leg(*, side: int, scale: float = 1.0, group_prefix: str = "") -> LegAnatomy:
+def build_leg(*, side: int, scale: float = 1.0, group_prefix: str = "", femur_mesh: Any = None) -> LegAnatomy:
     """The analytic leg of a male adult (distal femur about 85 mm wide), scaled by ``scale``.
 
     Parameters
@@ -169,6 +187,11 @@ def build_leg(*, side: int, scale: float = 1.0, group_prefix: str = "") -> LegAn
     group_prefix : str
         Prefix of the union groups (``""`` for the target leg, ``"contra_"`` for the other leg), so
         the two legs' bones are kept apart (the femur mask is the target femur only).
+    femur_mesh : femur.MeshFemur, optional
+        A real femur (already mirrored and scaled for this leg): it replaces the femur primitives and
+        gives the femur length, the epicondyles and the flexion axis (through the centre of the
+        posterior condyles, 20 mm x scale above their lowest and in front of their most posterior
+        point).
 
     Notes
     -----
@@ -199,13 +222,17 @@ def build_leg(*, side: int, scale: float = 1.0, group_prefix: str = "") -> LegAn
         ("ellipsoid", (0.0, -2.0, 26.0), (34.0, 24.0, 38.0)),         # metaphysis
         ("ellipsoid", (0.0, 10.0, 4.0), (24.0, 17.0, 24.0)),          # trochlea / anterior condyles
     ]
-    for kind, c, semi in fem_outer:
-        add(kind, "femur", "bone", "femur", c, semi)
-        add(kind, "femur", "inner", "femur_inner", c, np.asarray(semi) * 0.8)
-    shaft_top = Lf / s  # hip height in unscaled units
-    add("cylinder", "femur", "bone", "femur", (0.0, 2.0, (45.0 + shaft_top) / 2), (13.5, 13.0, (shaft_top - 45.0) / 2))
-    add("cylinder", "femur", "inner", "femur_inner", (0.0, 2.0, (75.0 + shaft_top - 40) / 2),
-        (8.0, 7.5, (shaft_top - 40 - 75.0) / 2))
+    if femur_mesh is not None:
+        Lf = float(femur_mesh.femur_length_mm)
+    else:
+        for kind, c, semi in fem_outer:
+            add(kind, "femur", "bone", "femur", c, semi)
+            add(kind, "femur", "inner", "femur_inner", c, np.asarray(semi) * 0.8)
+        shaft_top = Lf / s  # hip height in unscaled units
+        add("cylinder", "femur", "bone", "femur", (0.0, 2.0, (45.0 + shaft_top) / 2),
+            (13.5, 13.0, (shaft_top - 45.0) / 2))
+        add("cylinder", "femur", "inner", "femur_inner", (0.0, 2.0, (75.0 + shaft_top - 40) / 2),
+            (8.0, 7.5, (shaft_top - 40 - 75.0) / 2))
     # --- tibia and fibula (frame coincides with femur at zero flexion) ---
     add("ellipsoid", "tibia", "bone", "tibia", (0.0, -4.0, -41.0), (38.0, 26.0, 11.0))       # plateau
     add("ellipsoid", "tibia", "bone", "tibia", (0.0, 2.0, -62.0), (27.0, 21.0, 26.0))        # proximal metaphysis
@@ -227,9 +254,14 @@ def build_leg(*, side: int, scale: float = 1.0, group_prefix: str = "") -> LegAn
     add("ellipsoid", "tibia", "soft", "soft", shank_c, shank_s)
     epi_lat = np.array([lat * 42.0, -3.0, 2.0]) * s
     epi_med = np.array([-lat * 43.5, -4.0, 3.0]) * s
+    flex = np.array([0.0, -9.5, -5.5]) * s
+    if femur_mesh is not None:
+        epi_lat = np.asarray(femur_mesh.epicondyle_lateral_mm, float)
+        epi_med = np.asarray(femur_mesh.epicondyle_medial_mm, float)
+        flex = np.array([0.0, femur_mesh.posterior_y_mm + 20.0 * s, femur_mesh.distal_z_mm + 20.0 * s])
     return LegAnatomy(
         side=side, femur_length_mm=Lf, tibia_length_mm=Lt, primitives=P,
-        flexion_centre_mm=np.array([0.0, -9.5, -5.5]) * s,
+        flexion_centre_mm=flex, femur_mesh=femur_mesh, group_prefix=gp,
         epicondyle_lateral_mm=epi_lat, epicondyle_medial_mm=epi_med, distal_cut_mm=150.0 * s,
         thigh_center_mm=thigh_c * s, thigh_semi_mm=thigh_s * s,
         shank_center_mm=shank_c * s, shank_semi_mm=shank_s * s,

@@ -17,6 +17,20 @@ a unit direction with long-axis : AP : ML components 1 : 0.6 : 0.3 (random signs
 damped 15 Hz wobble after each heel strike (15 % of ``a_m``). The peak-to-peak amplitude ``a_m`` of
 LTHI is ``--sta-mm``; the others scale as in PHANTOM-FACTS: KNE/KNM 0.66, THAD 0.86, THAP 0.8, shank
 markers 0.4, pelvis 0.2, foot 0.15 (times a per-marker factor U(0.8, 1.2)).
+
+Rigid mode (``sta_rigid``; Ancillao 2021, PHANTOM-FACTS): the thigh cluster (THI, THAP, THAD, and
+KNE/KNM at weight 0.6) also moves as one rigid body over the bone, driven by the same ``g(t)``: a
+translation of peak-to-peak ``0.8 sta_mm`` along a per-subject direction (long axis : AP : ML about
+1 : 0.7 : 0.4) and a rotation of peak-to-peak ``0.4 deg/mm x sta_mm`` about an axis close to the
+medial-lateral axis with some long-axis part (Moissenet/Dumas 2017: the main modes are long-axis
+translation and rotation about the medial-lateral axis), about the cluster centroid.
+The per-marker part then has peak-to-peak ``0.4 sta_mm x ratio``. ``--sta-mm`` scales the whole.
+
+Placement (realistic markers): KNE/KNM sit on the skin over the epicondyles, ``skin_lateral_mm`` /
+``skin_medial_mm`` thick (the medial side is thicker), with a per-subject palpation error of SD
+``knee_axis_sd_mm`` along the epicondylar axis and ``placement_sd_mm`` across it; THI/THAP/THAD with
+``2 placement_sd_mm`` across the thigh. Every marker's placement error is recorded
+(:attr:`MarkerSpec.placement_error_mm`).
 """
 
 from __future__ import annotations
@@ -24,6 +38,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from fluo_common.constants import BEAD_DIAMETER_MM
 from fluo_mocap_bringup.phantom.anatomy import LegAnatomy
@@ -33,6 +48,7 @@ __all__ = [
     "TUBE_LABELS",
     "TUBE_MARKERS_CAM_MM",
     "MarkerSpec",
+    "RigidSTA",
     "cgm25_markers",
     "ideal_femur_markers",
     "occlusion_mask",
@@ -86,6 +102,24 @@ class MarkerSpec:
     sta_dir: np.ndarray | None = None
     wobble_dir: np.ndarray | None = None
     side: str = ""
+    placement_error_mm: np.ndarray | None = None
+    rigid: RigidSTA | None = None
+    rigid_weight: float = 0.0
+
+
+@dataclass(frozen=True)
+class RigidSTA:
+    """The thigh cluster's rigid soft-tissue motion over the femur (segment frame, mm / deg).
+
+    ``d(t) = g(t) * (translation_pp_mm * direction) `` and ``R(t) = rot(g(t) * rotation_pp_deg * axis)``
+    about ``centre_mm``, with ``g`` the normalised knee/hip drive of :func:`trajectories`.
+    """
+
+    centre_mm: np.ndarray
+    direction: np.ndarray
+    translation_pp_mm: float
+    axis: np.ndarray
+    rotation_pp_deg: float
 
 
 def ideal_femur_markers(p_medial_bone: np.ndarray, p_lateral_bone: np.ndarray, *, femur_length_mm: float,
@@ -145,6 +179,10 @@ def cgm25_markers(
     ideal_target: dict[str, np.ndarray] | None = None,
     target: str = "L",
     placement_sd_mm: float = 4.0,
+    sta_rigid: bool = False,
+    knee_axis_sd_mm: float = 0.0,
+    skin_lateral_mm: float = SKIN_OVER_EPICONDYLE_MM,
+    skin_medial_mm: float = SKIN_OVER_EPICONDYLE_MM,
 ) -> list[MarkerSpec]:
     """CGM2.5 lower-body markers for both legs (pelvis, thigh, knee, shank, ankle, foot).
 
@@ -154,12 +192,19 @@ def cgm25_markers(
     ideal_target : dict, optional
         Femur-frame positions for the target leg's KNE, KNM, THI, THAP, THAD (ideal placement); the
         target leg's markers then carry no STA and no placement error.
+    sta_rigid : bool
+        Add the thigh cluster's rigid mode (module docstring).
+    knee_axis_sd_mm, skin_lateral_mm, skin_medial_mm : float
+        KNE/KNM palpation error along the epicondylar axis and skin over the epicondyles.
     """
     specs: list[MarkerSpec] = []
+    per_marker = 0.4 if sta_rigid else 1.0
 
-    def add(label, seg, pos, key, side, ideal=False):
-        pp = 0.0 if ideal else sta_mm * STA_RATIO[key] * rng.uniform(0.8, 1.2)
-        specs.append(MarkerSpec(label, seg, np.asarray(pos, float), pp, _sta_dir(rng), _sta_dir(rng), side))
+    def add(label, seg, pos, key, side, ideal=False, error=None):
+        pp = 0.0 if ideal else per_marker * sta_mm * STA_RATIO[key] * rng.uniform(0.8, 1.2)
+        err_mm = np.zeros(3) if error is None else np.asarray(error, float)
+        specs.append(MarkerSpec(label, seg, np.asarray(pos, float) + err_mm, pp, _sta_dir(rng), _sta_dir(rng),
+                                side, placement_error_mm=err_mm))
 
     for side in ("L", "R"):
         a = legs[side]
@@ -171,22 +216,28 @@ def cgm25_markers(
         def err(n=3, _ideal=ideal):
             return np.zeros(n) if _ideal else rng.normal(0.0, placement_sd_mm, n)
 
-        off = SKIN_OVER_EPICONDYLE_MM + MARKER_RADIUS_MM
         if ideal:
             for key in ("KNE", "KNM", "THI", "THAP", "THAD"):
                 add(side + key, seg_f, ideal_target[key], key, side, ideal=True)
         else:
-            add(side + "KNE", seg_f, a.epicondyle_lateral_mm + [lat * off, 0, 0] + err() * [0, 1, 1], "KNE", side)
-            add(side + "KNM", seg_f, a.epicondyle_medial_mm + [-lat * off, 0, 0] + err() * [0, 1, 1], "KNM", side)
+            ax_sd = np.array([knee_axis_sd_mm, placement_sd_mm, placement_sd_mm])
+            out_lat = np.array([lat * (skin_lateral_mm + MARKER_RADIUS_MM), 0.0, 0.0])
+            out_med = np.array([-lat * (skin_medial_mm + MARKER_RADIUS_MM), 0.0, 0.0])
+            add(side + "KNE", seg_f, a.epicondyle_lateral_mm + out_lat, "KNE", side,
+                error=rng.normal(0.0, 1.0, 3) * ax_sd)
+            add(side + "KNM", seg_f, a.epicondyle_medial_mm + out_med, "KNM", side,
+                error=rng.normal(0.0, 1.0, 3) * ax_sd)
             z = 0.5 * Lf
             r = a.skin_offset_mm(a.thigh_center_mm, a.thigh_semi_mm, z, np.array([lat, 0, 0]))
-            add(side + "THI", seg_f, [lat * (r + MARKER_RADIUS_MM), rng.normal(0, 2 * placement_sd_mm),
-                                      z + rng.normal(0, 2 * placement_sd_mm)], "THI", side)
+            add(side + "THI", seg_f, [lat * (r + MARKER_RADIUS_MM), 0.0, z], "THI", side,
+                error=[0.0, rng.normal(0, 2 * placement_sd_mm), rng.normal(0, 2 * placement_sd_mm)])
             for key, frac in (("THAP", 2.0 / 3.0), ("THAD", 1.0 / 3.0)):
                 z = frac * Lf
                 r = a.skin_offset_mm(a.thigh_center_mm, a.thigh_semi_mm, z, np.array([0, 1.0, 0]))
-                add(side + key, seg_f, [rng.normal(0, 2 * placement_sd_mm), r + MARKER_RADIUS_MM,
-                                        z + rng.normal(0, placement_sd_mm)], key, side)
+                add(side + key, seg_f, [0.0, r + MARKER_RADIUS_MM, z], key, side,
+                    error=[rng.normal(0, 2 * placement_sd_mm), 0.0, rng.normal(0, placement_sd_mm)])
+            if sta_rigid and sta_mm > 0:
+                _attach_rigid(specs, side, rng, sta_mm)
         # shank (tibia frame, knee centre origin)
         z = -0.5 * Lt
         r = a.skin_offset_mm(a.shank_center_mm, a.shank_semi_mm, z, np.array([lat, 0, 0]))
@@ -205,6 +256,21 @@ def cgm25_markers(
         add(side + "ASI", "pelvis", np.array([sx * hw, 10.0, 0.0]) + rng.normal(0, 2, 3), "ASI", "")
         add(side + "PSI", "pelvis", np.array([sx * 45.0, -165.0, 25.0]) + rng.normal(0, 2, 3), "PSI", "")
     return specs
+
+
+def _attach_rigid(specs: list[MarkerSpec], side: str, rng: np.random.Generator, sta_mm: float) -> None:
+    """Give the thigh cluster of ``side`` (the last five specs) one shared rigid STA."""
+    from dataclasses import replace
+
+    idx = [i for i, s in enumerate(specs) if s.side == side and s.label[1:] in ("KNE", "KNM", "THI", "THAP", "THAD")]
+    centre = np.mean([specs[i].pos_mm for i in idx if specs[i].label[1:] in ("THI", "THAP", "THAD")], axis=0)
+    d = np.array([0.4, 0.7, 1.0]) * rng.choice([-1.0, 1.0], 3)
+    axis = np.array([1.0, rng.normal(0, 0.3), rng.normal(0, 0.6)]) * rng.choice([-1.0, 1.0])
+    rig = RigidSTA(centre_mm=centre, direction=d / np.linalg.norm(d), translation_pp_mm=0.8 * sta_mm,
+                   axis=axis / np.linalg.norm(axis), rotation_pp_deg=0.4 * sta_mm)
+    for i in idx:
+        w = 0.6 if specs[i].label[1:] in ("KNE", "KNM") else 1.0
+        specs[i] = replace(specs[i], rigid=rig, rigid_weight=w)
 
 
 def trajectories(
@@ -244,6 +310,11 @@ def trajectories(
             h = (hip_deg[s.side] - 10.0) / 50.0
             g = 0.75 * k + 0.25 * h
             disp = s.sta_pp_mm * g[:, None] * s.sta_dir[None, :]
+            if s.rigid is not None:
+                r = s.rigid
+                rot = Rotation.from_rotvec(np.radians(r.rotation_pp_deg) * g[:, None] * r.axis[None, :])
+                moved = rot.apply(s.pos_mm - r.centre_mm) + r.centre_mm + r.translation_pp_mm * g[:, None] * r.direction
+                disp = disp + s.rigid_weight * (moved - s.pos_mm)
             if phase is not None and t_s is not None:
                 since = np.mod(phase[s.side], 1.0)  # fraction of cycle since foot strike
                 tau = since / 0.95  # ~seconds at about 1 Hz strides

@@ -34,3 +34,7 @@ class Scene:
     n_exposures: int | None = None  # None: seconds * rate
     ideal: bool = False
     fz: Callable[[np.ndarray], np.ndarray] | None = None
+    #: (MeshSolid, T_mocap_from_segment) at a MoCap time: closed meshes rendered by exact path lengths
+    render_meshes: Callable[[float], list[tuple[Any, np.ndarray]]] | None = None
+    #: T_mocap_from_femur (N, 4, 4) at MoCap times, when the femur is a mesh (for T_cam_from_mesh)
+    T_mocap_from_femur: Callable[[np.ndarray], np.ndarray] | None = None

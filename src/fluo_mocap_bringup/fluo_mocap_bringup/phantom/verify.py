@@ -7,6 +7,9 @@
   darker than a band just outside it, and the mask is non-empty where the femur is in view.
 * :func:`check_pulses`: pulse count = frame count unless drops/extras were asked, and then the
   mismatch equals what was asked; the pulses detected in the C3D channel match the truth.
+* :func:`check_mesh_mask`: (mesh femurs) the true mask agrees with an independent projection of the
+  femur mesh file at ``T_cam_from_mesh``: every triangle filled as a polygon (Pillow) at 4x resolution,
+  the union thresholded at half a pixel; Dice per frame.
 * :func:`check_files`: every file opens with ezc3d / pydicom / nibabel directly.
 """
 
@@ -22,7 +25,11 @@ from fluo_common.constants import NS_PER_S
 from fluo_common.session import load_session
 from fluo_common.truth import Truth, load_truth
 
-__all__ = ["CheckResult", "check_files", "check_marker_discs", "check_mask", "check_pulses", "verify_session"]
+__all__ = ["CheckResult", "check_files", "check_marker_discs", "check_mask", "check_mesh_mask", "check_pulses",
+           "verify_session"]
+
+#: Smallest Dice of the true mask against the independent mesh projection (acceptance of issue 12).
+MIN_MESH_DICE = 0.98
 
 
 @dataclass
@@ -114,7 +121,8 @@ def check_marker_discs(session_dir: Path, *, max_frames: int = 5, tol_px: float 
 
 
 def check_mask(session_dir: Path, *, truth: Truth | None = None, max_frames: int = 8) -> CheckResult:
-    """Inside the true mask the image is darker than in a 3-pixel band outside it."""
+    """Inside the true mask the image is darker than in a 3-pixel band outside it: by more than 10 grey
+    levels in every checked frame and by more than 100 in the median frame."""
     from scipy import ndimage
 
     truth = truth or load_truth(session_dir)
@@ -135,9 +143,66 @@ def check_mask(session_dir: Path, *, truth: Truth | None = None, max_frames: int
     if not diffs:
         return CheckResult("mask", False, "no frame shows enough femur to check")
     d = np.asarray(diffs)
-    ok = bool(np.all(d > 50.0))
+    # with both legs in view the other femur, the patella or a cable can lie along part of the outline
+    # (measured down to 22 grey levels in such frames): every frame darker inside, most by far
+    ok = bool(np.all(d > 10.0) and np.median(d) > 100.0)
     return CheckResult("mask", ok, f"{d.size} frames: outside-minus-inside edge contrast min {d.min():.0f}, "
                        f"median {np.median(d):.0f} grey levels", {"contrast": d})
+
+
+def mesh_silhouette(vertices_cam_mm: np.ndarray, faces: np.ndarray, intrinsics, *, oversample: int = 4
+                    ) -> np.ndarray:
+    """Pixels (H, W) bool whose centre region is at least half covered by the projected mesh: every
+    triangle is filled as a polygon with Pillow on an ``oversample`` x finer canvas."""
+    from PIL import Image, ImageDraw
+
+    K = intrinsics
+    V = np.asarray(vertices_cam_mm, float)
+    o = int(oversample)
+    u = (K.fx_px * V[:, 0] / V[:, 1] + K.cx_px + 0.5) * o
+    v = (-K.fy_px * V[:, 2] / V[:, 1] + K.cy_px + 0.5) * o
+    canvas = Image.new("L", (K.width_px * o, K.height_px * o), 0)
+    draw = ImageDraw.Draw(canvas)
+    for f in np.asarray(faces):
+        draw.polygon([(u[f[0]], v[f[0]]), (u[f[1]], v[f[1]]), (u[f[2]], v[f[2]])], fill=1)
+    a = np.asarray(canvas, np.float32).reshape(K.height_px, o, K.width_px, o).mean(axis=(1, 3))
+    return a >= 0.5
+
+
+def check_mesh_mask(session_dir: Path, *, truth: Truth | None = None, max_frames: int = 6) -> CheckResult:
+    """The target-femur mask vs an independent silhouette of the mesh file at ``T_cam_from_mesh``."""
+    import hashlib
+
+    import trimesh
+
+    from fluo_mocap_bringup.phantom.femur import default_femur_mesh
+
+    truth = truth or load_truth(session_dir)
+    src = truth.extras.get("bone_source", {})
+    if src.get("kind") != "mesh" or truth.T_cam_from_mesh is None:
+        return CheckResult("mesh_mask", True, "procedural femur: no mesh to compare")
+    path = default_femur_mesh()
+    if path is None or path.name != src["file"] or hashlib.sha256(path.read_bytes()).hexdigest() != src["sha256"]:
+        return CheckResult("mesh_mask", False, f"mesh {src['file']} (sha256 {src['sha256'][:12]}...) not found")
+    m = trimesh.load(str(path), force="mesh", process=True)
+    V = np.asarray(m.vertices, float)
+    n = truth.frame_indices.size
+    picks = np.unique(np.linspace(0, n - 1, min(max_frames, n)).round().astype(int))
+    dice = []
+    for i in picks:
+        T = truth.T_cam_from_mesh[i]
+        sil = mesh_silhouette(V @ T[:3, :3].T + T[:3, 3], m.faces, truth.intrinsics)
+        mask = truth.mask(int(i))
+        tot = sil.sum() + mask.sum()
+        if tot == 0:
+            continue
+        dice.append(2.0 * np.logical_and(sil, mask).sum() / tot)
+    if not dice:
+        return CheckResult("mesh_mask", False, "the femur is in no checked frame")
+    d = np.asarray(dice)
+    return CheckResult("mesh_mask", bool(d.min() >= MIN_MESH_DICE),
+                       f"{d.size} frames: Dice of the mask vs the mesh projected at T_cam_from_mesh min {d.min():.4f}, "
+                       f"median {np.median(d):.4f} (>= {MIN_MESH_DICE})", {"dice": d})
 
 
 def check_pulses(session_dir: Path, *, truth: Truth | None = None) -> CheckResult:
@@ -199,4 +264,6 @@ def verify_session(session_dir: str | Path) -> list[CheckResult]:
         out.append(check_marker_discs(session_dir, truth=truth))
     if truth.kind == "walk":
         out.append(check_mask(session_dir, truth=truth))
+        if truth.extras.get("bone_source", {}).get("kind") == "mesh":
+            out.append(check_mesh_mask(session_dir, truth=truth))
     return out

@@ -124,7 +124,7 @@ def _dt_str(ns: int) -> tuple[str, str, str]:
 def write_dicom_frame(path: Path, pixels: np.ndarray, *, instance_number: int, acquisition_ns: int,
                       series_key: str, subject: str, sid_mm: float, pixel_spacing_mm: tuple[float, float],
                       source_to_patient_mm: float | None, frame_time_ms: float, view: str,
-                      study_ns: int, series_description: str) -> Path:
+                      study_ns: int, series_description: str, exposure_ms: float = 8.0) -> Path:
     """Write one fluoroscopy frame as a DICOM file (explicit VR little endian, uncompressed)."""
     from pydicom.dataset import Dataset, FileMetaDataset
     from pydicom.uid import ExplicitVRLittleEndian
@@ -178,7 +178,7 @@ def write_dicom_frame(path: Path, pixels: np.ndarray, *, instance_number: int, a
     ds.RecommendedDisplayFrameRate = round(1000.0 / frame_time_ms)
     ds.KVP = "66"
     ds.XRayTubeCurrent = 40
-    ds.ExposureTime = 8
+    ds.ExposureTime = max(1, round(exposure_ms))
     ds.RadiationSetting = "GR"
     ds.SamplesPerPixel = 1
     ds.PhotometricInterpretation = "MONOCHROME2"

@@ -9,8 +9,10 @@ shapes are not counted twice). The attenuation line integral is
 :data:`TISSUE_MU`).
 
 Detector model (:func:`detector_image`): primary intensity ``N0 exp(-int mu)`` with a heel-effect /
-vignetting gain, a low-frequency scatter term, a Gaussian detector PSF, quantum noise (Gaussian
-approximation of Poisson), then the logarithmic 12-bit display mapping used by fluoroscopes.
+vignetting gain, a low-frequency scatter term, optionally an image-intensifier field and an exposure
+gain (:mod:`.detector`), a Gaussian detector PSF, quantum noise (Gaussian approximation of Poisson),
+then the logarithmic 12-bit display mapping used by fluoroscopes (fixed reference photon count, so
+automatic exposure changes move the grey levels).
 
 Intensity convention (stated once): stored pixel values increase with transmitted intensity, so the
 background (air) is brightest, soft tissue is mid-grey, bone is darker than soft tissue and the
@@ -27,6 +29,7 @@ from scipy import ndimage
 
 from fluo_common.camera import Intrinsics
 from fluo_mocap_bringup.phantom.anatomy import MU_PER_MM, Primitive
+from fluo_mocap_bringup.phantom.detector import IntensifierField
 
 __all__ = ["TISSUE_MU", "detector_image", "line_integral", "ray_directions", "render_paths"]
 
@@ -38,6 +41,13 @@ TISSUE_MU = {
     "marker": MU_PER_MM["marker"],
     "pmma": MU_PER_MM["pmma"],
     "pmma_inner": -MU_PER_MM["pmma"],
+    # Insulated copper lead (shielded EMG / sensor cable, ~2 mm) averaged over its cross-section:
+    # copper (mu ~1.43 /mm at 60 keV) fills ~12 % (stranded core plus shield braid), PVC / silicone
+    # insulation (~0.04 /mm) the rest: 0.12 * 1.43 + 0.88 * 0.04 ~ 0.21 -> 0.20 /mm, ten times soft
+    # tissue. Real knee frames (L_Hop_Cam1_001_UND.0138) show ~2 mm leads at <= 0.67 of the
+    # (saturated) air level, i.e. mu L >= 0.4 over ~2 mm, so >= 0.2 /mm; a lead with 4 % copper
+    # (0.10 /mm) would be fainter than the real ones.
+    "cable": 0.20,
 }
 
 _BIG = 1e9
@@ -239,32 +249,64 @@ def detector_image(
     psf_sigma_mm: float = 0.30,
     scatter_fraction: float = 0.18,
     noise: bool = True,
+    field: IntensifierField | None = None,
+    exposure_gain: float = 1.0,
 ) -> np.ndarray:
     """Detector signal to stored 12-bit pixels (uint16, MONOCHROME2, bright = more transmission).
 
     Parameters
     ----------
     mu_integral : ndarray (H, W)
-        Attenuation line integral per pixel.
+        Attenuation line integral per pixel (dimensionless).
+    rng : numpy.random.Generator
+        Draws the quantum noise (one (H, W) float32 normal field when ``noise``).
     pixel_mm : float
         Stored pixel size at the detector (mm); sets photons per pixel and the PSF width in pixels.
+    photons_per_mm2 : float
+        Unattenuated photons per mm^2 at exposure gain 1; ``N0 = photons_per_mm2 pixel_mm^2``.
+    psf_sigma_mm : float
+        Gaussian detector PSF (mm at the detector).
+    scatter_fraction : float
+        Weight of the low-frequency scatter term relative to the primary.
+    noise : bool
+        Add quantum noise (Gaussian approximation of Poisson), at full resolution.
+    field : IntensifierField or None
+        Image-intensifier field (circular aperture, dark surround, measured vignetting) replacing the
+        generic radial vignetting ``1 - 0.12 r^2``; the heel effect is kept. ``None``: the generic
+        flat-panel-like gain (the behaviour before fields existed, bit for bit at gain 1).
+    exposure_gain : float
+        Tube output relative to the reference (from :class:`~.detector.AutoExposure`): multiplies
+        the photons, so primary, scatter and the signal-to-noise ratio. The grey mapping keeps the
+        reference ``N0`` of gain 1, so a gain ``k`` shifts grey levels by ``560 ln k``.
+
+    Returns
+    -------
+    ndarray (H, W) uint16
+        Values in [0, 4095].
 
     Notes
     -----
-    ``I = N0 g(u, v) exp(-mu_int)``; ``I += s * G_big * I``; ``I = G_psf * I``; ``I += sqrt(I) n``;
-    stored value ``= clip(3700 + 560 ln(I / N0), 0, 4095)``.
+    ``P = k N0 h(u) g(u, v) exp(-mu_int)`` (``k`` the exposure gain, ``h`` the heel effect,
+    ``g = 1 - 0.12 r^2`` without a field); ``I = P + s G_big * P``; with a field ``I = g_field I``;
+    ``I = G_psf * I``; ``I += sqrt(I) n``; stored value ``= clip(3700 + 560 ln(I / N0), 0, 4095)``.
     """
     H, W = mu_integral.shape
     n0 = photons_per_mm2 * pixel_mm * pixel_mm
     yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
-    r2 = ((xx - (W - 1) / 2) / (W / 2)) ** 2 + ((yy - (H - 1) / 2) / (H / 2)) ** 2
-    gain = (1.0 - 0.12 * r2) * (1.0 + 0.06 * (xx / max(W - 1, 1) - 0.5))  # vignetting + heel effect
-    primary = n0 * gain * np.exp(-mu_integral.astype(np.float32))
+    heel = 1.0 + 0.06 * (xx / max(W - 1, 1) - 0.5)
+    if field is None:
+        r2 = ((xx - (W - 1) / 2) / (W / 2)) ** 2 + ((yy - (H - 1) / 2) / (H / 2)) ** 2
+        gain = (1.0 - 0.12 * r2) * heel  # vignetting + heel effect
+    else:
+        gain = heel
+    primary = (n0 * float(exposure_gain)) * gain * np.exp(-mu_integral.astype(np.float32))
     small = ndimage.zoom(primary, 1 / 8, order=1) if min(H, W) >= 64 else primary
     scat = ndimage.gaussian_filter(small, sigma=max(2.0, 60.0 / (pixel_mm * 8)))
     if small is not primary:
         scat = ndimage.zoom(scat, (H / scat.shape[0], W / scat.shape[1]), order=1)[:H, :W]
     intensity = primary + scatter_fraction * scat
+    if field is not None:
+        intensity = intensity * field.gain(H, W)
     sigma_px = psf_sigma_mm / pixel_mm
     if sigma_px > 0.2:
         intensity = ndimage.gaussian_filter(intensity, sigma_px)
