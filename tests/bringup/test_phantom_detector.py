@@ -18,28 +18,14 @@ from fluo_mocap_bringup.phantom.xray import TISSUE_MU, detector_image, line_inte
 H, W, PIX = 664, 648, 0.64  # half the generator's full frame
 
 
-def _reference_detector_image(mu_integral, *, rng, pixel_mm, photons_per_mm2=20000.0, psf_sigma_mm=0.30,
-                              scatter_fraction=0.18, noise=True):
-    """Verbatim copy of ``detector_image`` before fields and exposure gains existed."""
-    H, W = mu_integral.shape
-    n0 = photons_per_mm2 * pixel_mm * pixel_mm
-    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
-    r2 = ((xx - (W - 1) / 2) / (W / 2)) ** 2 + ((yy - (H - 1) / 2) / (H / 2)) ** 2
-    gain = (1.0 - 0.12 * r2) * (1.0 + 0.06 * (xx / max(W - 1, 1) - 0.5))
-    primary = n0 * gain * np.exp(-mu_integral.astype(np.float32))
-    small = ndimage.zoom(primary, 1 / 8, order=1) if min(H, W) >= 64 else primary
-    scat = ndimage.gaussian_filter(small, sigma=max(2.0, 60.0 / (pixel_mm * 8)))
-    if small is not primary:
-        scat = ndimage.zoom(scat, (H / scat.shape[0], W / scat.shape[1]), order=1)[:H, :W]
-    intensity = primary + scatter_fraction * scat
-    sigma_px = psf_sigma_mm / pixel_mm
-    if sigma_px > 0.2:
-        intensity = ndimage.gaussian_filter(intensity, sigma_px)
-    if noise:
-        intensity = intensity + np.sqrt(np.maximum(intensity, 0)) * rng.standard_normal((H, W), dtype=np.float32)
-    intensity = np.maximum(intensity, 0.5)
-    value = 3700.0 + 560.0 * np.log(intensity / n0)
-    return np.clip(np.rint(value), 0, 4095).astype(np.uint16)
+#: sha256 of ``detector_image``'s output for these inputs, computed with the function as it was before
+#: fields and exposure gains existed (commit bfb7fdd; numpy / scipy as pinned in constraints.txt).
+BEFORE_SHA256 = {
+    (H, W, PIX, True): "02bcfc28dae849d02432e657e2cfd5e27478ab79dac216975e75ca5e31267dee",
+    (133, 130, 3.2, True): "d33c7f4ad72d2f1b880f3b9da31c641d4360f4b74fe0b1b8ac8cecbff66f96b1",
+    (40, 52, 1.0, True): "abe42fd1151f077e1c1d312733e2ef0fd5382dc34348f99c179abccd6185db13",
+    (H, W, PIX, False): "d5498030d03a0f5bfa2d817e050b3ed9fdc3bee2f9fbfab2662430c4e7cbf696",
+}
 
 
 def _radius(field, h=H, w=W):
@@ -55,16 +41,16 @@ def _blob_mu(h, w, seed):
     return mu
 
 
-@pytest.mark.parametrize(("h", "w", "pix", "noise"), [(H, W, PIX, True), (133, 130, 3.2, True), (40, 52, 1.0, True),
-                                                      (H, W, PIX, False)])
+@pytest.mark.parametrize(("h", "w", "pix", "noise"), list(BEFORE_SHA256))
 def test_no_field_gain_one_is_bit_identical_to_before(h, w, pix, noise):
+    import hashlib
+
     mu = _blob_mu(h, w, 1)
     new = detector_image(mu, rng=np.random.default_rng(7), pixel_mm=pix, noise=noise)
     new2 = detector_image(mu, rng=np.random.default_rng(7), pixel_mm=pix, noise=noise, field=None, exposure_gain=1.0)
-    ref = _reference_detector_image(mu, rng=np.random.default_rng(7), pixel_mm=pix, noise=noise)
     assert new.dtype == np.uint16
-    np.testing.assert_array_equal(new, ref)
-    np.testing.assert_array_equal(new2, ref)
+    np.testing.assert_array_equal(new, new2)
+    assert hashlib.sha256(np.ascontiguousarray(new).tobytes()).hexdigest() == BEFORE_SHA256[(h, w, pix, noise)]
 
 
 def test_field_darkens_the_surround_with_a_little_noisy_signal():

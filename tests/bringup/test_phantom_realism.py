@@ -145,8 +145,16 @@ def test_realistic_bone_model_is_not_the_rendered_bone(realistic):
     assert m.is_watertight and m.volume > 0
 
 
-def test_realistic_markers_carry_rigid_sta_and_placement_errors(realistic):
-    out, _ = realistic
+@pytest.fixture(scope="module")
+def realistic_procedural(tmp_path_factory):
+    """The realistic preset without the shared femur (what a fresh clone makes)."""
+    out = tmp_path_factory.mktemp("realproc") / "walk"
+    gen.generate(PhantomConfig(kind="walk", seconds=1.0, scale=0.15, seed=4, progress=False, femur="procedural"), out)
+    return out
+
+
+def test_realistic_markers_carry_rigid_sta_and_placement_errors(realistic_procedural):
+    out = realistic_procedural
     t = load_truth(out)
     ex = t.extras
     assert ex["sta_rigid"] is True
@@ -163,11 +171,42 @@ def test_realistic_markers_carry_rigid_sta_and_placement_errors(realistic):
     assert np.abs(own).mean() < np.abs(common).mean()
 
 
-def test_realistic_frames_integrate_the_exposure_window(realistic):
-    out, _ = realistic
+def test_realistic_frames_integrate_the_exposure_window(realistic_procedural):
+    out = realistic_procedural
     with np.load(out / "truth" / "frames.npz") as z:
         blur = z["blur_samples"]
     assert blur.max() > 1 and np.all(blur % 2 == 1)
     info = json.loads((out / "truth" / "truth.json").read_text())
     assert info["exposure_ms"] == PRESETS["realistic"]["exposure_ms"]
     assert info["config"]["both_legs"] is True
+    checks = {c.name: c for c in verify_session(out)}
+    assert all(c.ok for c in checks.values()), [c.detail for c in checks.values()]
+
+
+def test_eval_init_takes_the_sessions_bone_mesh(realistic, tmp_path, capsys):
+    """files.bone pointed at the phantom's marching-cubes STL gives about the initial-pose errors of its
+    NIfTI (the mesh's bone frame is its bounding-box centre; the truth says where that is)."""
+    import shutil
+
+    import yaml
+
+    from fluo_init.evaluate import main
+
+    out, _ = realistic
+    copy = tmp_path / "walk_mesh"
+    shutil.copytree(out, copy)
+    raw = yaml.safe_load((copy / "session.yaml").read_text())
+    raw["files"]["bone"] = raw["files"]["bone_mesh"]
+    (copy / "session.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))
+    res = {}
+    for name, s in (("nifti", out), ("mesh", copy)):
+        assert main([str(s), "--json"]) == 0
+        res[name] = json.loads(capsys.readouterr().out)["methods"]["AD_AP"]
+    # the same frames (those refused for occluded markers are refused by both)
+    assert res["mesh"]["frames"] == res["nifti"]["frames"] > 0
+    assert res["mesh"]["frames_refused"] == res["nifti"]["frames_refused"]
+    # the re-voxelised marching-cubes surface ends half a voxel differently at the cut, which moves the
+    # shaft-axis estimate a little: measured up to 2.6 deg and 3.0 mm apart (seed 4)
+    for k in "xyz":
+        assert res["mesh"]["translation_error_mm"][k] == pytest.approx(res["nifti"]["translation_error_mm"][k], abs=3.5)
+        assert res["mesh"]["rotation_error_deg"][k] == pytest.approx(res["nifti"]["rotation_error_deg"][k], abs=3.0)

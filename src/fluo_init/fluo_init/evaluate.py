@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from fluo_common.frames import CAM, MOCAP
+from fluo_common.io.mesh import MESH_SUFFIXES
 from fluo_common.markers import marker_dicts, markers_at
 from fluo_common.session import Session, load_session
 from fluo_common.transforms import Pose6, RigidTransform
@@ -112,6 +113,21 @@ class _Truth:
     T_cam_from_mocap: RigidTransform
 
 
+def _mesh_bone_shift(extras: dict, mesh_path: Path) -> np.ndarray:
+    """``T_volume_bone_from_mesh_bone``: a mesh's bone frame has its origin at the mesh's bounding-box
+    centre (fluo_common.io.volume); the phantom's truth is in the bone frame of its NIfTI and records
+    where the bone mesh it wrote puts that centre (truth only, to compare)."""
+    bm = extras.get("bone_model") or {}
+    off = bm.get("mesh_bone_frame_in_bone_mm")
+    written = (bm.get("files") or {}).get("bone_mesh")
+    if off is None or written is None or Path(written).name != mesh_path.name:
+        raise ValueError(f"{mesh_path}: files.bone is a mesh the phantom's truth does not describe "
+                         "(only its own bone/femur.stl can be evaluated)")
+    T = np.eye(4)
+    T[:3, 3] = np.asarray(off, float)
+    return T
+
+
 def _load_truth(session: Session) -> _Truth:
     if not session.has_truth:
         raise ValueError(f"{session.root}: no truth/ folder; `fluo eval init` needs a phantom session "
@@ -121,6 +137,8 @@ def _load_truth(session: Session) -> _Truth:
     tr = load_truth(session.root)
     idx = np.asarray(tr.frame_indices, dtype=int)
     Ts = np.asarray(tr.T_cam_from_bone, float)
+    if session.bone_path is not None and session.bone_path.name.lower().endswith(MESH_SUFFIXES):
+        Ts = Ts @ _mesh_bone_shift(tr.extras, session.bone_path)
     exp = np.asarray(tr.exposure_times_ns, dtype=np.int64)
     if exp.shape[0] != Ts.shape[0]:  # exposures listed by acquisition index, poses per written frame
         exp = exp[idx]

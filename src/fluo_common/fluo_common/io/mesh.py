@@ -56,8 +56,10 @@ __all__ = ["MESH_SUFFIXES", "SurfaceMesh", "mesh_to_volume", "read_mesh"]
 
 #: File name endings read as a surface mesh (case-insensitive).
 MESH_SUFFIXES = (".stl", ".ply", ".obj")
-#: A face whose area is at most this times the squared AABB diagonal counts as degenerate (zero area).
-_DEGENERATE_REL_AREA = 1e-12
+#: A face whose area is at most this times the squared AABB diagonal counts as degenerate (zero area up
+#: to rounding). Marching cubes legitimately leaves slivers of 1e-13 of it (a femur segmentation's STL:
+#: 5e-9 mm² against 5e4 mm²), which are kept.
+_DEGENERATE_REL_AREA = 1e-18
 #: Candidate (triangle, column) pairs tested at once by :func:`mesh_to_volume` (bounds its memory).
 _CHUNK_PAIRS = 4_000_000
 

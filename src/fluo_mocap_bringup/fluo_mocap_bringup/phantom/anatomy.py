@@ -145,6 +145,11 @@ class LegAnatomy:
     knee_soft_semi_mm: np.ndarray
     femur_mesh: Any = None  # femur.MeshFemur when the femur is a real mesh (then no femur primitives)
     group_prefix: str = ""
+    thigh_rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
+
+    def thigh_skin_mm(self, z: float, direction: np.ndarray) -> float:
+        """Distance from the femur axis point ``(0, 0, z)`` to the thigh's skin along ``direction``."""
+        return self.skin_offset_mm(self.thigh_center_mm, self.thigh_semi_mm, z, direction, self.thigh_rotation)
 
     @property
     def femur_source(self) -> str:
@@ -165,17 +170,20 @@ class LegAnatomy:
         return [p for p in self.primitives if p.segment == "femur" and p.group.startswith("femur")
                 and (tissue is None or p.tissue == tissue)]
 
-    def skin_offset_mm(self, center: np.ndarray, semi: np.ndarray, z: float, direction: np.ndarray) -> float:
-        """Distance from ``(0, 0, z)`` to the surface of the soft-tissue ellipsoid along ``direction``
-        (a unit vector perpendicular to z)."""
-        # point p = (0,0,z) + s*d on ellipsoid: |(p - c)/semi| = 1, solve for s > 0.
-        o = (np.array([0.0, 0.0, z]) - center) / semi
-        d = np.asarray(direction, float) / semi
+    def skin_offset_mm(self, center: np.ndarray, semi: np.ndarray, z: float, direction: np.ndarray,
+                       R: np.ndarray | None = None) -> float:
+        """Distance from ``(0, 0, z)`` to the surface of the soft-tissue ellipsoid (axes ``R``, columns
+        in the segment frame; identity by default) along ``direction`` (a unit vector perpendicular to z)."""
+        # point p = (0,0,z) + s*d on ellipsoid: |R^T (p - c) / semi| = 1, solve for s > 0.
+        Rm = np.eye(3) if R is None else np.asarray(R, float)
+        o = (Rm.T @ (np.array([0.0, 0.0, z]) - center)) / semi
+        d = (Rm.T @ np.asarray(direction, float)) / semi
         a, b, c = d @ d, 2 * o @ d, o @ o - 1.0
         return float((-b + np.sqrt(max(b * b - 4 * a * c, 0.0))) / (2 * a))
 
 
-def build_leg(*, side: int, scale: float = 1.0, group_prefix: str = "", femur_mesh: Any = None) -> LegAnatomy:
+def build_leg(*, side: int, scale: float = 1.0, group_prefix: str = "", femur_mesh: Any = None,
+              thigh_tilt_deg: float = 0.0) -> LegAnatomy:
     """The analytic leg of a male adult (distal femur about 85 mm wide), scaled by ``scale``.
 
     Parameters
@@ -192,6 +200,10 @@ def build_leg(*, side: int, scale: float = 1.0, group_prefix: str = "", femur_me
         gives the femur length, the epicondyles and the flexion axis (through the centre of the
         posterior condyles, 20 mm x scale above their lowest and in front of their most posterior
         point).
+    thigh_tilt_deg : float
+        The thigh's soft tissue tilted forwards by this angle about the medial-lateral axis through a
+        point 60 mm above the knee centre: its anterior skin slopes away from the femoral shaft going up,
+        as the conical thigh of a real subject does (0 = the symmetric ellipsoid).
 
     Notes
     -----
@@ -249,7 +261,10 @@ def build_leg(*, side: int, scale: float = 1.0, group_prefix: str = "", femur_me
     thigh_c, thigh_s = np.array([-lat * 8.0, -6.0, 235.0]), np.array([72.0, 80.0, 300.0])
     knee_c, knee_s = np.array([0.0, 2.0, 0.0]), np.array([52.0, 54.0, 85.0])
     shank_c, shank_s = np.array([-lat * 4.0, -18.0, -165.0]), np.array([50.0, 55.0, 245.0])
-    add("ellipsoid", "femur", "soft", "soft", thigh_c, thigh_s)
+    thigh_R = _rx(-thigh_tilt_deg)  # local z leans anteriorly going up
+    pivot = np.array([0.0, 0.0, 60.0])
+    thigh_c = pivot + thigh_R @ (thigh_c - pivot)
+    add("ellipsoid", "femur", "soft", "soft", thigh_c, thigh_s, thigh_R)
     add("ellipsoid", "femur", "soft", "soft", knee_c, knee_s)
     add("ellipsoid", "tibia", "soft", "soft", shank_c, shank_s)
     epi_lat = np.array([lat * 42.0, -3.0, 2.0]) * s
@@ -261,7 +276,7 @@ def build_leg(*, side: int, scale: float = 1.0, group_prefix: str = "", femur_me
         flex = np.array([0.0, femur_mesh.posterior_y_mm + 20.0 * s, femur_mesh.distal_z_mm + 20.0 * s])
     return LegAnatomy(
         side=side, femur_length_mm=Lf, tibia_length_mm=Lt, primitives=P,
-        flexion_centre_mm=flex, femur_mesh=femur_mesh, group_prefix=gp,
+        flexion_centre_mm=flex, femur_mesh=femur_mesh, group_prefix=gp, thigh_rotation=thigh_R,
         epicondyle_lateral_mm=epi_lat, epicondyle_medial_mm=epi_med, distal_cut_mm=150.0 * s,
         thigh_center_mm=thigh_c * s, thigh_semi_mm=thigh_s * s,
         shank_center_mm=shank_c * s, shank_semi_mm=shank_s * s,

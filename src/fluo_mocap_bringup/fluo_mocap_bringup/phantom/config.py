@@ -20,21 +20,30 @@ DIFFICULTIES = ("easy", "realistic", "thesis")
 #: * ``volume_tilt_deg``: SD of the femur's tilt in the scanner (the shaft is not on a volume axis);
 #: * ``sta_mm``: peak-to-peak of the thigh STA (LTHI); ``sta_rigid``: the thigh cluster also moves as
 #:   a rigid body (translation 0.8 x sta_mm, rotation 0.4 deg/mm x sta_mm, peak-to-peak; Ancillao 2021);
+#: * ``thigh_tilt_deg``: the thigh's soft tissue leans forwards going up (a conical thigh), so the
+#:   anterior thigh markers' line is not parallel to the femoral shaft;
 #: * ``knee_axis_sd_mm``: palpation error of KNE/KNM along the epicondylar axis (per subject);
+#:   ``placement_sd_mm``: placement error of the other markers across the skin (thigh markers twice it);
 #:   ``skin_lateral_mm`` / ``skin_medial_mm``: soft tissue over the epicondyles;
 #: * ``exposure_ms``: exposure window (motion blur; 0 = one instant);
 #: * ``both_legs``, ``clutter`` (cables), ``intensifier`` (circular field, vignetting),
 #:   ``auto_exposure`` (brightness changes between frames), ``principal_offset_mm`` (detector mm).
 PRESETS = {
-    "easy": dict(femur="procedural", model_error_mm=0.0, volume_tilt_deg=0.0, sta_mm=15.0, sta_rigid=False,
-                 knee_axis_sd_mm=0.0, skin_lateral_mm=6.0, skin_medial_mm=6.0, exposure_ms=0.0, both_legs=False,
-                 clutter=False, intensifier=False, auto_exposure=False, principal_offset_mm=0.0),
-    "realistic": dict(femur="mesh", model_error_mm=0.5, volume_tilt_deg=3.0, sta_mm=15.0, sta_rigid=True,
-                      knee_axis_sd_mm=3.0, skin_lateral_mm=5.0, skin_medial_mm=9.0, exposure_ms=6.0, both_legs=True,
-                      clutter=True, intensifier=True, auto_exposure=True, principal_offset_mm=1.5),
-    "thesis": dict(femur="mesh", model_error_mm=1.0, volume_tilt_deg=5.0, sta_mm=25.0, sta_rigid=True,
-                   knee_axis_sd_mm=6.0, skin_lateral_mm=5.0, skin_medial_mm=14.0, exposure_ms=8.0, both_legs=True,
-                   clutter=True, intensifier=True, auto_exposure=True, principal_offset_mm=3.0),
+    "easy": dict(
+        femur="procedural", model_error_mm=0.0, volume_tilt_deg=0.0, sta_mm=15.0, sta_rigid=False,
+        knee_axis_sd_mm=0.0, placement_sd_mm=4.0, thigh_tilt_deg=0.0,
+        skin_lateral_mm=6.0, skin_medial_mm=6.0, exposure_ms=0.0,
+        both_legs=False, clutter=False, intensifier=False, auto_exposure=False, principal_offset_mm=0.0),
+    "realistic": dict(
+        femur="mesh", model_error_mm=0.5, volume_tilt_deg=3.0, sta_mm=15.0, sta_rigid=True,
+        knee_axis_sd_mm=3.0, placement_sd_mm=4.0, thigh_tilt_deg=4.0,
+        skin_lateral_mm=5.0, skin_medial_mm=9.0, exposure_ms=6.0,
+        both_legs=True, clutter=True, intensifier=True, auto_exposure=True, principal_offset_mm=1.5),
+    "thesis": dict(
+        femur="mesh", model_error_mm=1.0, volume_tilt_deg=5.0, sta_mm=25.0, sta_rigid=True,
+        knee_axis_sd_mm=6.0, placement_sd_mm=7.0, thigh_tilt_deg=10.0,
+        skin_lateral_mm=5.0, skin_medial_mm=14.0, exposure_ms=8.0,
+        both_legs=True, clutter=True, intensifier=True, auto_exposure=True, principal_offset_mm=3.0),
 }
 
 
@@ -63,6 +72,8 @@ class PhantomConfig:
     model_error_mm: float | None = None
     volume_tilt_deg: float | None = None
     knee_axis_sd_mm: float | None = None
+    thigh_tilt_deg: float | None = None
+    placement_sd_mm: float | None = None
     skin_lateral_mm: float | None = None
     skin_medial_mm: float | None = None
     exposure_ms: float | None = None

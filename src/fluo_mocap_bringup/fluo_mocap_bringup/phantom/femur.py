@@ -48,12 +48,14 @@ CORTEX_DIAPHYSIS_MM = 5.0
 
 
 def default_femur_mesh() -> Path | None:
-    """Where the shared femur mesh is: ``$FLUO_SHARED_DATA/bone``, else ``shared/data/bone`` beside the
-    repository (next to the source tree, then the working directory); None when absent."""
-    cands = []
+    """Where the shared femur mesh is: ``$FLUO_SHARED_DATA/bone`` when that variable is set (and only
+    there), else ``shared/data/bone`` beside the repository (next to the source tree, then the working
+    directory); None when absent."""
     env = os.environ.get("FLUO_SHARED_DATA")
     if env:
-        cands.append(Path(env) / "bone" / FEMUR_MESH_NAME)
+        p = Path(env) / "bone" / FEMUR_MESH_NAME
+        return p if p.is_file() else None
+    cands = []
     here = Path(__file__).resolve()
     if len(here.parents) > 5:
         cands.append(here.parents[5] / "shared" / "data" / "bone" / FEMUR_MESH_NAME)

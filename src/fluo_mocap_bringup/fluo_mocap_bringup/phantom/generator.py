@@ -1,8 +1,14 @@
 """Assemble a phantom session: scene -> MoCap, pulses, fluoroscopy, bone model, truth, session.yaml.
 
 A *scene* (walk here, :mod:`.box`, :mod:`.pendulum`) supplies the markers, the segment poses as
-functions of MoCap time, the primitives to render and the aim point; this module owns the clocks,
-the C3D / DICOM / NIfTI writing and the truth, identically for every kind.
+functions of MoCap time, the primitives and closed meshes to render and the aim point; this module owns
+the clocks, the C3D / DICOM / NIfTI writing and the truth, identically for every kind.
+
+Realism (issue 12; ``--difficulty``, :data:`.config.PRESETS`): the walk's femur is the TLEM2 mesh where
+the shared data has it (:mod:`.femur`, rendered by :mod:`.meshray`), else the procedural one, said in
+``truth.json``; each frame integrates its exposure window (:func:`_blur_samples`); the detector has an
+intensifier field, automatic exposure (:mod:`.detector`) and a principal point off the image centre; the
+walk has cables (:mod:`.clutter`) and both legs. Every truth quantity comes from the phantom's own code.
 """
 
 from __future__ import annotations
@@ -107,7 +113,7 @@ def _walk_subject(cfg: PhantomConfig, rng: np.random.Generator):
     for side, sgn in (("L", -1), ("R", 1)):
         fm = _femur(mesh_path, sgn, MESH_SCALE * size) if mesh_path is not None else None
         legs[side] = build_leg(side=sgn, scale=size, group_prefix="" if cfg.prefix == side else "contra_",
-                               femur_mesh=fm)
+                               femur_mesh=fm, thigh_tilt_deg=cfg.thigh_tilt_deg)
     # hip to ankle plus the ankle's height above the belt (900 mm x size for the procedural leg)
     leg_length = legs["L"].femur_length_mm + legs["L"].tibia_length_mm + 70.0 * size
     gait = make_gait(rng, leg_length_mm=leg_length)
@@ -150,6 +156,7 @@ def walk_scene(cfg: PhantomConfig, rng: np.random.Generator, out: Path) -> tuple
     specs = cgm25_markers(legs, rng=rng, sta_mm=0.0 if cfg.ideal_markers else cfg.sta_mm,
                           asis_width_mm=gait.asis_width_mm, ideal_target=ideal, target=tgt,
                           sta_rigid=cfg.sta_rigid, knee_axis_sd_mm=cfg.knee_axis_sd_mm,
+                          placement_sd_mm=cfg.placement_sd_mm,
                           skin_lateral_mm=cfg.skin_lateral_mm, skin_medial_mm=cfg.skin_medial_mm)
 
     def poses(t):
@@ -175,8 +182,8 @@ def walk_scene(cfg: PhantomConfig, rng: np.random.Generator, out: Path) -> tuple
         c_rng = np.random.default_rng([cfg.seed, 37])
         a = legs[tgt]
         z_mid = 0.5 * a.femur_length_mm
-        skin_lat = a.skin_offset_mm(a.thigh_center_mm, a.thigh_semi_mm, z_mid, np.array([a.side, 0.0, 0.0]))
-        skin_ant = a.skin_offset_mm(a.thigh_center_mm, a.thigh_semi_mm, z_mid, np.array([0.0, 1.0, 0.0]))
+        skin_lat = a.thigh_skin_mm(z_mid, np.array([a.side, 0.0, 0.0]))
+        skin_ant = a.thigh_skin_mm(z_mid, np.array([0.0, 1.0, 0.0]))
         for p in thigh_leads(c_rng, side=a.side, femur_length_mm=a.femur_length_mm, skin_lateral_mm=skin_lat,
                              skin_anterior_mm=skin_ant):
             clutter.append((f"{tgt}.femur", p))

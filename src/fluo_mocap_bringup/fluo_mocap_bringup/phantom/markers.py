@@ -228,12 +228,12 @@ def cgm25_markers(
             add(side + "KNM", seg_f, a.epicondyle_medial_mm + out_med, "KNM", side,
                 error=rng.normal(0.0, 1.0, 3) * ax_sd)
             z = 0.5 * Lf
-            r = a.skin_offset_mm(a.thigh_center_mm, a.thigh_semi_mm, z, np.array([lat, 0, 0]))
+            r = a.thigh_skin_mm(z, np.array([lat, 0, 0]))
             add(side + "THI", seg_f, [lat * (r + MARKER_RADIUS_MM), 0.0, z], "THI", side,
                 error=[0.0, rng.normal(0, 2 * placement_sd_mm), rng.normal(0, 2 * placement_sd_mm)])
             for key, frac in (("THAP", 2.0 / 3.0), ("THAD", 1.0 / 3.0)):
                 z = frac * Lf
-                r = a.skin_offset_mm(a.thigh_center_mm, a.thigh_semi_mm, z, np.array([0, 1.0, 0]))
+                r = a.thigh_skin_mm(z, np.array([0, 1.0, 0]))
                 add(side + key, seg_f, [0.0, r + MARKER_RADIUS_MM, z], key, side,
                     error=[rng.normal(0, 2 * placement_sd_mm), 0.0, rng.normal(0, placement_sd_mm)])
             if sta_rigid and sta_mm > 0:

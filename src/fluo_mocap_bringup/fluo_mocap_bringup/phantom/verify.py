@@ -28,6 +28,8 @@ from fluo_common.truth import Truth, load_truth
 __all__ = ["CheckResult", "check_files", "check_marker_discs", "check_mask", "check_mesh_mask", "check_pulses",
            "verify_session"]
 
+#: Beads that travel further than this many bead radii during their exposure are not centroided.
+MAX_SMEAR_RADII = 0.6
 #: Smallest Dice of the true mask against the independent mesh projection (acceptance of issue 12).
 MIN_MESH_DICE = 0.98
 
@@ -91,10 +93,14 @@ def check_marker_discs(session_dir: Path, *, max_frames: int = 5, tol_px: float 
     K = truth.intrinsics
     errs = []
     pick = np.unique(np.linspace(0, len(frames) - 1, min(max_frames, len(frames))).round().astype(int))
+    window_ns = float(truth.info.get("exposure_ms") or 0.0) * 1e6
+    with np.load(truth.root / "frames.npz") as z:
+        n_sub = z["blur_samples"] if "blur_samples" in z.files else None
+    n_blurred = 0
     for i in pick:
         _, img = frames[i]
         P = truth.exposure_skin_mm[i][idx]
-        uv = project_points(P, K, truth.T_cam_from_mocap)
+        uv, smear = _blurred_centres(truth, i, idx, window_ns, int(n_sub[i]) if n_sub is not None else 1)
         depth = truth.T_cam_from_mocap.apply(P)[:, 1]
         rad = K.fx_px * float(truth.info["bead_radius_mm"]) / depth
         for q in range(len(idx)):
@@ -102,6 +108,9 @@ def check_marker_discs(session_dir: Path, *, max_frames: int = 5, tol_px: float 
                 continue
             others = np.delete(uv, q, axis=0)
             if others.size and np.min(np.linalg.norm(others - uv[q], axis=1)) < 6 * rad[q] + 4:
+                continue
+            if smear[q] > MAX_SMEAR_RADII * rad[q]:  # the smeared disc would leave the centroid window
+                n_blurred += 1
                 continue
             c, rough = disc_centroid(img, uv[q], rad[q])
             if c is None or rough > 40.0:
@@ -113,11 +122,40 @@ def check_marker_discs(session_dir: Path, *, max_frames: int = 5, tol_px: float 
             return CheckResult("marker_discs", True,
                                f"skipped: beads are about {r_px:.1f} px in radius at this scale "
                                "(check at scale >= 0.25)")
+        if n_blurred:
+            return CheckResult("marker_discs", True, f"skipped: all {n_blurred} isolated beads in the checked "
+                               "frames are smeared by their exposure (use --exposure-ms 0 to check them)")
         return CheckResult("marker_discs", False, "no marker disc could be measured")
     e = np.asarray(errs)
     ok = bool(np.max(e) < tol)
     return CheckResult("marker_discs", ok, f"{e.size} discs: max {e.max():.3f} px, median {np.median(e):.3f} px "
-                       f"(tolerance {tol:.2f} px)", {"errors_px": e})
+                       f"(tolerance {tol:.2f} px; {n_blurred} beads smeared over > {MAX_SMEAR_RADII:g} radius "
+                       "in their exposure not measured)", {"errors_px": e})
+
+
+def _blurred_centres(truth: Truth, i: int, idx: list[int], window_ns: float, n_sub: int
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Where the centroid of each marker's rendered disc belongs in frame ``i``, and how far (px) the
+    marker travels during the exposure.
+
+    The frame integrates ``n_sub`` instants across the window (truth ``blur_samples``), so a blurred
+    disc's centroid is the mean of their projections: the exact mid-window position plus the mean
+    offset of the instants, taken from the 100 Hz true skin trajectories (linear between samples; the
+    interpolation error is common to the instants and cancels in the offsets)."""
+    P = truth.exposure_skin_mm[i][idx]
+    uv = project_points(P, truth.intrinsics, truth.T_cam_from_mocap)
+    if window_ns <= 0 or n_sub <= 1:
+        return uv, np.zeros(len(idx))
+    t = float(truth.exposure_times_ns[i])
+    tm = truth.mocap_times_ns.astype(float)
+
+    def at(te):
+        Q = np.stack([[np.interp(te, tm, truth.markers_skin[:, j, a]) for a in range(3)] for j in idx])
+        return project_points(Q, truth.intrinsics, truth.T_cam_from_mocap)
+
+    mid = at(t)
+    subs = [at(t + (k / (n_sub - 1) - 0.5) * window_ns) for k in range(n_sub)]
+    return uv + np.mean(subs, axis=0) - mid, np.linalg.norm(subs[-1] - subs[0], axis=1)
 
 
 def check_mask(session_dir: Path, *, truth: Truth | None = None, max_frames: int = 8) -> CheckResult:
