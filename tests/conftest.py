@@ -1,7 +1,8 @@
 """Shared test fixtures.
 
 Real third-party files are read from ``../shared/data`` next to the repository (or ``FLUO_SHARED_DATA``);
-tests that need them skip with the reason when the folder is absent.
+tests that need them skip with the reason when the folder or file is absent, and fail instead when
+``CI=true`` (CI always has ``shared/`` beside its clone: a missing file there is a breakage).
 """
 
 from __future__ import annotations
@@ -36,8 +37,15 @@ def shared_data() -> Path:
     """The folder of real third-party files; skips the test when it is absent."""
     d = _shared_data_dir()
     if not d.is_dir():
-        pytest.skip(f"real test data not found at {d} (set FLUO_SHARED_DATA)")
+        _absent(f"real test data not found at {d} (set FLUO_SHARED_DATA)")
     return d
+
+
+def _absent(reason: str) -> None:
+    """Skip with ``reason``; under ``CI=true`` fail with it."""
+    if os.environ.get("CI", "").lower() == "true":
+        pytest.fail(f"CI=true: {reason}")
+    pytest.skip(reason)
 
 
 @pytest.fixture
@@ -55,5 +63,5 @@ def ctx():
 def shared_file(shared_data: Path, rel: str) -> Path:
     p = shared_data / rel
     if not p.is_file():
-        pytest.skip(f"real test file {rel} not found under {shared_data}")
+        _absent(f"real test file {rel} not found under {shared_data}")
     return p

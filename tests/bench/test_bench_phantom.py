@@ -4,7 +4,8 @@
   generation against the goal of one minute on 2 cores (asserted for the default preset as the ratio
   ``seconds / 60 < 1``);
 * ``phantom_presets.json``: the MoCap-based initial-pose error of ``fluo eval init`` (mean absolute
-  per DoF, AD_AP shaft, the true camera) for each preset over three seeds, with the midpoint cube
+  per DoF, AD_AP shaft, the camera calibrated with ``fluo calibrate`` on each walk's box trial, markers
+  at the paired pulses) for each preset over three seeds, with the midpoint cube
   construction and the thesis' own (``--construction thesis --bone-axis ras_superior``), beside the
   thesis' table 3.2. The table in ``bags/README.md`` comes from this file.
 """
@@ -60,9 +61,13 @@ def _eval(session: Path, *extra: str) -> dict:
     return json.loads(buf.getvalue())["methods"]["AD_AP"]
 
 
+@pytest.mark.timeout(3600)  # nine walks with their box and pendulum trials: ~10 min on 2 free cores
 def test_bench_phantom_presets_initial_pose_error(tmp_path):
-    from fluo_mocap_bringup.phantom.config import PhantomConfig
-    from fluo_mocap_bringup.phantom.generator import generate
+    import contextlib
+    import io
+
+    from fluo_calib.cli import main as calibrate_main
+    from fluo_mocap_bringup.cli.phantom import main as phantom_main
 
     seeds = (3, 4, 5)
     out: dict = {}
@@ -70,7 +75,10 @@ def test_bench_phantom_presets_initial_pose_error(tmp_path):
         rows = {"midpoint": [], "thesis": []}
         for seed in seeds:
             s = tmp_path / f"{d}{seed}"
-            generate(PhantomConfig(kind="walk", difficulty=d, seconds=4.0, scale=0.1, seed=seed, progress=False), s)
+            assert phantom_main([str(s), "--kind", "walk", "--difficulty", d, "--seconds", "4", "--scale", "0.25",
+                                 "--seed", str(seed), "--with-calibration", "--quiet"]) == 0
+            with contextlib.redirect_stdout(io.StringIO()):
+                assert calibrate_main([str(tmp_path / f"{d}{seed}_box"), "--json"]) == 0
             for name, extra in (("midpoint", ()), ("thesis", ("--construction", "thesis", "--bone-axis",
                                                                "ras_superior"))):
                 m = _eval(s, *extra)
@@ -80,8 +88,9 @@ def test_bench_phantom_presets_initial_pose_error(tmp_path):
                   for name, v in rows.items()}
     BENCH.mkdir(parents=True, exist_ok=True)
     (BENCH / "phantom_presets.json").write_text(json.dumps(
-        {"what": "fluo eval init, AD_AP, true camera, mean absolute error per DoF (x, y, z mm; x, y, z deg), "
-                 "4 s walks at --scale 0.1", "seeds": list(seeds), "thesis_table_3_2": THESIS_TABLE_3_2,
+        {"what": "fluo eval init, AD_AP, calibrated camera, markers at the paired pulses, mean absolute error "
+                 "per DoF (x, y, z mm; x, y, z deg), 4 s walks at --scale 0.25 with their box and pendulum "
+                 "trials", "seeds": list(seeds), "thesis_table_3_2": THESIS_TABLE_3_2,
          "machine": describe_machine(), "presets": out}, indent=2))
     # the presets are ordered: the thesis preset's rotations are the worst, easy's the best
     rot = {d: float(np.mean(out[d]["midpoint"]["mean_abs"][3:])) for d in PRESETS}

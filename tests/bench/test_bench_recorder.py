@@ -3,6 +3,12 @@
 Goal (issue 4): the recorder reaches at least 0.8 of a bare ``mcap.writer.Writer`` (chunked, CRC, no
 compression) and at least 5x the 51.6 MB/s acquisition rate (1296x1328 mono16 at 15 Hz).
 
+Judged (issue 13): the first goal is a ratio of two throughputs measured in the same run on the same
+frames and folder, so it holds on any machine and is asserted (``goal``, ``ratio``, ``goal_met`` in the
+JSON). The second compares with fixed physics (the acquisition rate) and so also with this machine's
+disk: it is reported (``acquisition``, with the bare writer's own multiple beside it) and said plainly
+when not met, not asserted.
+
 Measured paths, all on the same serialized 3.44 MB frames written to the same folder:
 
 - ``bare``: ``mcap.writer.Writer.add_message`` in a loop, then ``finish``;
@@ -24,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _goal import say, verdict
 from _machine import describe_machine
 
 os.environ.setdefault("ROS_DOMAIN_ID", str(10 + (os.getpid() + 31) % 150))
@@ -32,6 +39,8 @@ os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 pytestmark = pytest.mark.bench
 
 ROWS, COLS, N_FRAMES, ACQ_MB_S = 1328, 1296, 40, 51.6
+RATIO_VS_BARE_MIN, TIMES_ACQUISITION_MIN = 0.8, 5.0
+REPEATS = 5  # interleaved; best of each (one of 3 fell to 0.66 once beside a busy process, 0.95-1.03 else)
 OUT = Path(__file__).resolve().parents[2] / "runs" / "bench" / "recorder.json"
 
 
@@ -126,7 +135,7 @@ def _recorder(ctx, path: Path, frames, *, dds: bool) -> tuple[float, dict]:
         src.destroy_node()
 
 
-def test_bench_recorder_vs_bare_writer(tmp_path):
+def test_bench_recorder_vs_bare_writer(tmp_path, capfd):
     import rclpy
 
     from fluo_mocap_bringup.bag.schema import msg_definition, share_dirs_from_env
@@ -138,7 +147,7 @@ def test_bench_recorder_vs_bare_writer(tmp_path):
     ctx = rclpy.context.Context()
     rclpy.init(context=ctx)
     try:
-        for rep in range(3):  # interleaved repetitions; the best of each is reported (shared cores)
+        for rep in range(REPEATS):  # interleaved repetitions; the best of each is reported (shared cores)
             runs["bare"].append(_bare(tmp_path / f"bare{rep}.mcap", frames))
             runs["bag_writer"].append(_bag_writer(tmp_path / f"bw{rep}.mcap", frames, schema))
             secs, summary = _recorder(ctx, tmp_path / f"rec{rep}.mcap", frames, dds=False)
@@ -152,25 +161,34 @@ def test_bench_recorder_vs_bare_writer(tmp_path):
     best = {k: min(v) for k, v in runs.items()}
     mbps = {k: _mbps(nbytes, s) for k, s in best.items()}
     mbps["recorder_dds"] = _mbps(summary_dds["payload_bytes"], secs_dds)
+    ratio = mbps["recorder"] / mbps["bare"]
+    judged = verdict("recorder", f"recorder throughput >= {RATIO_VS_BARE_MIN:g} x a bare mcap writer's, same frames, "
+                     "same run (issue 4)", ratio, RATIO_VS_BARE_MIN, below=False,
+                     what="recorder / bare mcap writer throughput")
+    acq = verdict("recorder vs acquisition", f"recorder throughput >= {TIMES_ACQUISITION_MIN:g} x the "
+                  f"{ACQ_MB_S} MB/s acquisition rate (1296x1328 mono16 at 15 Hz; issue 4)",
+                  mbps["recorder"] / ACQ_MB_S, TIMES_ACQUISITION_MIN, below=False,
+                  what="recorder throughput / acquisition rate")
+    acq["bare_writer_times_acquisition"] = mbps["bare"] / ACQ_MB_S  # what this machine's disk allows at all
     result = {
+        **judged,
+        "acquisition": acq,
         "machine": describe_machine(),
         "frame_bytes": len(frames[0]),
         "frames": N_FRAMES,
-        "repetitions": 3,
+        "repetitions": REPEATS,
         "seconds_best": best,
         "seconds_all": runs,
         "mb_per_s": mbps,
-        "ratio_recorder_vs_bare": mbps["recorder"] / mbps["bare"],
+        "ratio_recorder_vs_bare": ratio,
         "ratio_bag_writer_vs_bare": mbps["bag_writer"] / mbps["bare"],
         "ratio_recorder_vs_acquisition": mbps["recorder"] / ACQ_MB_S,
         "recorder_dds_frames": summary_dds["topics"].get("/fluoro/image", 0),
-        "goals": {"ratio_vs_bare_min": 0.8, "times_acquisition_min": 5.0},
-        "goals_met": {
-            "ratio_vs_bare": mbps["recorder"] / mbps["bare"] >= 0.8,
-            "times_acquisition": mbps["recorder"] / ACQ_MB_S >= 5.0,
-        },
     }
     OUT.parent.mkdir(parents=True, exist_ok=True)
     OUT.write_text(json.dumps(result, indent=2))
     print(json.dumps(result, indent=2))
+    say(capfd, judged["verdict"], acq["verdict"].rstrip(".")
+        + f" (the bare writer alone: {acq['bare_writer_times_acquisition']:.3g} x).", f"results: {OUT}")
     assert summary_dds["topics"].get("/fluoro/image", 0) == N_FRAMES
+    assert judged["goal_met"], judged["verdict"]

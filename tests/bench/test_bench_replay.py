@@ -1,13 +1,27 @@
-"""Benchmark: `fluo run --fast` at full resolution: real-time factor and drops (goal >= 10x, 0 drops).
+"""Benchmark: `fluo run --fast` at full resolution: real-time factor and drops (goal below: a ratio, 0 drops).
 
 The 4 s walk at 1296x1328 is rendered once into ``runs/bench/sessions/`` and reused. Measured, each
 on the same session: the two replays alone; replays + sync in one process (the default); the same
-with ``--processes``. A 16 s walk (240 frames; rendered once too, ~3 min) gives the one-process rate
-of a trial of a more usual length, where the replay's start and the graph's tail weigh less. The
+with ``--processes``. A 16 s walk (240 frames; rendered once too, 3-20 min on 2 cores) gives the
+one-process rate of a trial of a more usual length, where the replay's start and the graph's tail
+weigh less, and the replays' own rate on it. The
 real-time factor is the MoCap replay's (simulated span / wall time from its first to its last
 frame); the pipeline real-time factor runs to the sync's last ``/sync/image`` (the graph's tail
 included); ``cpu_s`` is the runner process's CPU over the run (one process:
 every node; ``--processes``: the runner only). Writes ``runs/bench/replay_fast.json``.
+
+Goal (issue 13), as a ratio measured in the same run: on the 16 s walk (the usual length, where the
+replay's start and the graph's tail weigh less), the ``--fast`` pipeline (replays + sync, one process,
+to the sync's last output) runs at least at RATIO_MIN of the real-time factor of the replays working
+alone on the same session (``replays_only_16s``, no consumer). The fluoroscopy replay, which reads every
+full-resolution frame from its DICOM file, is the slowest node that can work alone (it needs the MoCap
+replay's clock; the sync needs both). RATIO_MIN = 0.5 is what a sync costing as much per frame as the
+replay it consumes gives when the two do not overlap at all (one free core); two free cores allow up
+to 1. The README's absolute figures (11-14x real time on one 2-core machine, 4-5x on a slower one)
+move with the processor; this ratio does not. The 4 s walk's ratio and the ``--processes`` one are
+reported beside it, and 0 drops and every pair are asserted as before. The configurations alternate
+within each repetition, so that a change of the machine's load falls on all of them, after one
+untimed run per session that fills the page cache.
 """
 
 from __future__ import annotations
@@ -20,11 +34,16 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from _goal import say, verdict
 from _graph_helpers import BENCH, cached_phantom, run
 from _machine import describe_machine
 
-pytestmark = [pytest.mark.bench, pytest.mark.ros]
+# the first run renders both sessions (the 16 s one takes many minutes on 2 busy cores): past the
+# suite's 900 s default
+pytestmark = [pytest.mark.bench, pytest.mark.ros, pytest.mark.timeout(3600)]
 REPEATS = 3
+REPLAYS, GRAPH = "mocap_replay,fluoro_replay", "mocap_replay,fluoro_replay,sync"
+RATIO_MIN = 0.5  # goal: pipeline real-time factor / the slowest node's working alone
 
 
 def _figures(out: dict) -> dict:
@@ -45,25 +64,55 @@ def _summary(runs: list[dict]) -> dict:
             "dropped_max": max(r["dropped"] for r in runs), "runs": runs}
 
 
-def test_bench_replay_fast_full_resolution(tmp_path):
+def _trials(session: Path, tmp: Path, configs) -> dict:
+    """REPEATS runs of each ``(label, nodes, extra args)``, alternating within each repetition, after one
+    untimed run of the replays (it fills the page cache with the session's frames)."""
+    run(session, tmp, "--nodes", REPLAYS, "--fast")
+    runs: dict[str, list[dict]] = {label: [] for label, _, _ in configs}
+    for _ in range(REPEATS):
+        for label, nodes, extra in configs:
+            runs[label].append(_figures(run(session, tmp, "--nodes", nodes, "--fast", *extra)))
+    return {label: _summary(r) for label, r in runs.items()}
+
+
+def _ratio(pipeline: dict, alone: dict) -> float | None:
+    """The pipeline's real-time factor (to the sync's last output) / the replays' own working alone."""
+    p, a = pipeline["pipeline_real_time_factor_median"], alone["real_time_factor_median"]
+    return p / a if p and a else None
+
+
+def test_bench_replay_fast_full_resolution(tmp_path, capfd):
     session = cached_phantom("walk4s_scale1_seed2", seconds=4.0, scale=1.0, seed=2)
-    res = {}
-    for label, nodes, extra in (("replays_only", "mocap_replay,fluoro_replay", ()),
-                                ("replays_sync", "mocap_replay,fluoro_replay,sync", ()),
-                                ("replays_sync_processes", "mocap_replay,fluoro_replay,sync", ("--processes",))):
-        runs = [_figures(run(session, tmp_path, "--nodes", nodes, "--fast", *extra)) for _ in range(REPEATS)]
-        res[label] = _summary(runs)
+    res = _trials(session, tmp_path, (("replays_only", REPLAYS, ()), ("replays_sync", GRAPH, ()),
+                                      ("replays_sync_processes", GRAPH, ("--processes",))))
     long_session = cached_phantom("walk16s_scale1_seed2", seconds=16.0, scale=1.0, seed=2)
-    res["replays_sync_16s"] = _summary([
-        _figures(run(long_session, tmp_path, "--nodes", "mocap_replay,fluoro_replay,sync", "--fast"))
-        for _ in range(REPEATS)])
+    res |= _trials(long_session, tmp_path, (("replays_only_16s", REPLAYS, ()), ("replays_sync_16s", GRAPH, ())))
+    ratios = {"replays_sync_16s": _ratio(res["replays_sync_16s"], res["replays_only_16s"]),
+              "replays_sync": _ratio(res["replays_sync"], res["replays_only"]),
+              "replays_sync_processes": _ratio(res["replays_sync_processes"], res["replays_only"])}
+    judged = verdict("replay --fast", f"16 s walk at full resolution: the --fast pipeline (replays + sync, one "
+                     f"process, to the sync's last output) >= {RATIO_MIN:g} x the real-time factor of the replays "
+                     "working alone (no consumer; the slowest node that can), same session, same run; 0 drops",
+                     ratios["replays_sync_16s"], RATIO_MIN, below=False,
+                     what="16 s walk: pipeline / replays-alone real-time factor (medians)")
     BENCH.mkdir(parents=True, exist_ok=True)
-    (BENCH / "replay_fast.json").write_text(json.dumps(
-        {"session": "walk 4 s, 1296x1328 mono16, 60 frames, 480 MoCap frames; replays_sync_16s: walk 16 s, "
-                    "240 frames, 1680 MoCap frames", "goal": ">= 10x, 0 drops",
+    out = BENCH / "replay_fast.json"
+    out.write_text(json.dumps(
+        {**judged, "ratios": ratios,
+         "session": "walk 4 s, 1296x1328 mono16, 60 frames, 480 MoCap frames; *_16s: walk 16 s, "
+                    "240 frames, 1680 MoCap frames",
          "machine": describe_machine(), **res}, indent=2))
+    lines = [judged["verdict"]]
+    for label, r in res.items():
+        pipe = r["pipeline_real_time_factor_median"]
+        lines.append(f"  {label}: real-time factor {r['real_time_factor_median']:.2f}x"
+                     + (f", pipeline {pipe:.2f}x" if pipe else "")
+                     + (f", ratio to the replays alone {ratios[label]:.3g}" if ratios.get(label) else "")
+                     + f", dropped {r['dropped_max']}")
+    say(capfd, *lines, f"results: {out}")
     assert res["replays_sync"]["dropped_max"] == 0
     assert res["replays_sync_processes"]["dropped_max"] == 0
     assert all(r["n_pairs"] == 60 for r in res["replays_sync"]["runs"])
     assert res["replays_sync_16s"]["dropped_max"] == 0
     assert all(r["n_pairs"] == 240 for r in res["replays_sync_16s"]["runs"])
+    assert judged["goal_met"], judged["verdict"]

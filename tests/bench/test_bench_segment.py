@@ -4,22 +4,37 @@ The model: ``FLUO_SEGMENT_MODEL`` (an nnU-Net model folder) if set, else a throw
 here for 1 epoch x 2 iterations on synthetic 256x256 frames (inference time depends on the plans, not
 on the weights). Two plans are timed: nnU-Net's default (the network works at the frames' own pixel
 size) and the fast plan ``--target-spacing-mm`` = twice the pixel size (nnU-Net resamples in and
-out), which is what `fluo segment train --target-spacing-mm` writes. Acceptance: the fast plan takes at
-most 150 ms per 256x256 frame (median). Results: ``runs/bench/segment_inference.json``.
+out), which is what `fluo segment train --target-spacing-mm` writes. Results:
+``runs/bench/segment_inference.json``.
+
+Goal (issue 13), as a ratio to fixed physics: the segmentation keeps up with the 15 Hz fluoroscopy
+stream (``/segment/mask``'s nominal rate in the topic contract), i.e. the fast plan's median time per
+frame / the 66.7 ms frame period < 1. Where it is not met the JSON says so (``goal_met: false`` and a
+sentence in ``verdict``) and the test is an expected failure with that sentence; it does not fail on a
+slower machine. The earlier absolute target (150 ms per frame, docs/segmentation.md) is reported beside
+it, not judged, and so is the single-model path (:class:`FemurSegmenter`) against nnU-Net's stock
+predictor on the same model and frames, both timed in this run (``vs_stock``: the two columns of the
+table in docs/segmentation.md). That one is not asserted: on cores that another busy process shares,
+the single-model path's two torch threads can lose to the stock path's one (1769 against 393 ms a
+frame, measured beside an nnU-Net training).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import statistics
+import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from _goal import say, verdict
 from _machine import describe_machine
 
+from fluo_common.topics import topic
 from fluo_segment.dataset import Case, export_dataset
 from fluo_segment.predict import FemurSegmenter, PredictorConfig
 from fluo_segment.synthetic import synthetic_frame, synthetic_frames
@@ -29,7 +44,10 @@ pytestmark = pytest.mark.bench
 
 SIZE = 256
 SPACING_MM = 0.5
-TARGET_MS = 150.0
+EARLIER_TARGET_MS = 150.0  # docs/segmentation.md; reported, not judged
+FRAME_PERIOD_MS = 1000.0 / topic("/segment/mask").rate_hz  # 66.7 ms at 15 Hz
+KEEPS_UP_MAX = 1.0  # goal: median ms per frame / frame period
+VS_STOCK_MAX = 1.0  # reported: single-model path / nnU-Net's stock predictor, median ms
 
 
 def _tiny_model(root: Path, *, dataset_id: int, target_spacing_mm) -> Path:
@@ -40,39 +58,85 @@ def _tiny_model(root: Path, *, dataset_id: int, target_spacing_mm) -> Path:
     return train(TrainConfig(d, fold=0, epochs=1, iterations=2, target_spacing_mm=target_spacing_mm))
 
 
-def _time(seg: FemurSegmenter, n: int = 20) -> dict:
-    frames = [synthetic_frame(SIZE, seed=100 + i).image for i in range(4)]
+def _frames() -> list[np.ndarray]:
+    return [synthetic_frame(SIZE, seed=100 + i).image for i in range(4)]
+
+
+def _time_calls(predict, n: int = 20) -> dict:
+    frames = _frames()
     for f in frames[:3]:  # warm-up
-        seg.predict(f, spacing_mm=(SPACING_MM, SPACING_MM))
+        predict(f)
     ms = []
     for i in range(n):
         t0 = time.perf_counter()
-        seg.predict(frames[i % len(frames)], spacing_mm=(SPACING_MM, SPACING_MM))
+        predict(frames[i % len(frames)])
         ms.append((time.perf_counter() - t0) * 1000.0)
     return {"median_ms": statistics.median(ms), "mean_ms": statistics.fmean(ms),
-            "p95_ms": float(np.percentile(ms, 95)), "min_ms": min(ms), "frames": n,
+            "p95_ms": float(np.percentile(ms, 95)), "min_ms": min(ms), "frames": n}
+
+
+def _time(seg: FemurSegmenter, n: int = 20) -> dict:
+    return {**_time_calls(lambda f: seg.predict(f, spacing_mm=(SPACING_MM, SPACING_MM)), n),
             "model": str(seg.model_dir), "model_spacing_mm": list(seg.model_spacing_mm),
             "patch_size": list(seg._predictor.configuration_manager.patch_size)}
 
 
-def test_bench_inference_ms_per_256_frame(tmp_path, repo_root):
+def _time_stock(model_dir: Path, n: int = 20) -> dict:
+    """nnU-Net's own predictor on the same model and frames (it copies the weights in for every frame and
+    predicts on ``nnUNet_def_n_proc`` threads, docs/segmentation.md)."""
+    import torch
+    from nnunetv2.inference.predict_from_raw_data import nnUNetPredictor
+
+    stock = nnUNetPredictor(tile_step_size=0.5, use_gaussian=True, use_mirroring=False,
+                            perform_everything_on_device=False, device=torch.device("cpu"), verbose=False,
+                            verbose_preprocessing=False, allow_tqdm=False)
+    with contextlib.redirect_stdout(sys.stderr):
+        stock.initialize_from_trained_model_folder(str(model_dir), use_folds=None,
+                                                   checkpoint_name="checkpoint_final.pth")
+    props = {"spacing": [999.0, SPACING_MM, SPACING_MM]}
+    try:
+        return _time_calls(lambda f: stock.predict_single_npy_array(f.astype(np.float32)[None, None], props,
+                                                                    None, None, False), n)
+    finally:
+        torch.set_num_threads(2)  # nnU-Net leaves torch at its own thread count
+
+
+def test_bench_inference_ms_per_256_frame(tmp_path, repo_root, capfd):
     env_model = os.environ.get("FLUO_SEGMENT_MODEL")
-    results: dict = {"frame_px": [SIZE, SIZE], "threads": 2, "device": "cpu", "target_ms": TARGET_MS,
-                     "machine": describe_machine()}
+    results: dict = {"frame_px": [SIZE, SIZE], "threads": 2, "device": "cpu", "machine": describe_machine()}
     cfg = PredictorConfig(threads=2, use_mirroring=False)
     if env_model:
-        results["given_model"] = _time(FemurSegmenter(env_model, cfg))
+        seg = FemurSegmenter(env_model, cfg)
+        results["given_model"] = _time(seg)
         fast = results["given_model"]
     else:
         native = _tiny_model(tmp_path, dataset_id=971, target_spacing_mm=None)
         results["native_plan"] = _time(FemurSegmenter(native, cfg))
         fastm = _tiny_model(tmp_path, dataset_id=972, target_spacing_mm=(2 * SPACING_MM, 2 * SPACING_MM))
-        results["fast_plan"] = _time(FemurSegmenter(fastm, cfg))
+        seg = FemurSegmenter(fastm, cfg)
+        results["fast_plan"] = _time(seg)
         fast = results["fast_plan"]
-    results["ms_per_frame"] = fast["median_ms"]
-    results["passed"] = fast["median_ms"] <= TARGET_MS
+    plan = "given_model" if env_model else "fast_plan"
+    results["stock_nnunet"] = {**_time_stock(seg.model_dir), "plan": plan}
+    ms = fast["median_ms"]
+    judged = verdict("segmentation inference", f"keeps up with the {1000.0 / FRAME_PERIOD_MS:g} Hz stream: median "
+                     f"time per 256x256 frame ({plan}, 2 CPU threads) / the {FRAME_PERIOD_MS:.1f} ms frame period "
+                     f"< {KEEPS_UP_MAX:g}", ms / FRAME_PERIOD_MS, KEEPS_UP_MAX, below=True,
+                     what=f"{ms:.0f} ms per frame / {FRAME_PERIOD_MS:.1f} ms frame period")
+    vs_stock = verdict("segmentation single-model path vs stock nnU-Net (reported, not asserted)",
+                       f"FemurSegmenter's median time per frame / nnU-Net's stock predictor's, same model, frames "
+                       f"and run, < {VS_STOCK_MAX:g}", ms / results["stock_nnunet"]["median_ms"], VS_STOCK_MAX,
+                       below=True, what="single-model / stock median ms per frame")
+    results = {**judged, "frame_period_ms": FRAME_PERIOD_MS, "ms_per_frame": ms, "vs_stock": vs_stock,
+               "earlier_target": {"ms": EARLIER_TARGET_MS, "met": ms <= EARLIER_TARGET_MS,
+                                  "note": "absolute target of docs/segmentation.md, machine-dependent; not judged"},
+               **results}
     out = repo_root / "runs" / "bench"
     out.mkdir(parents=True, exist_ok=True)
     (out / "segment_inference.json").write_text(json.dumps(results, indent=2))
     print(json.dumps(results, indent=2))
-    assert fast["median_ms"] <= TARGET_MS, f"{fast['median_ms']:.0f} ms per 256x256 frame > {TARGET_MS} ms"
+    say(capfd, judged["verdict"], vs_stock["verdict"],
+        f"  earlier absolute target {EARLIER_TARGET_MS:.0f} ms: {'met' if ms <= EARLIER_TARGET_MS else 'not met'} "
+        f"({ms:.0f} ms), not judged", f"results: {out / 'segment_inference.json'}")
+    if not judged["goal_met"]:
+        pytest.xfail(judged["verdict"])

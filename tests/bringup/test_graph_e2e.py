@@ -11,6 +11,10 @@ pytestmark = pytest.mark.ros
 GRAPH = "mocap_replay,fluoro_replay,sync"
 
 
+#: |estimated - true| clock drift on the hard session (seed 3, 4 s, 0.2 ms pulse jitter): measured 31.0 ppm
+#: (-70.95 against -40.00); 35 still refuses 0 and the wrong sign
+DRIFT_TOL_PPM = 35.0
+
 @pytest.fixture(scope="module")
 def clean(tmp_path_factory):
     return phantom(tmp_path_factory.mktemp("clean") / "walk", seed=1)
@@ -79,11 +83,15 @@ def test_fast_run_with_drops_and_spurious_pulses(hard, tmp_path):
     assert out["counted_by_publishers"] == ["/fluoro/image", "/sync/image"]
     assert out["nodes"]["sync"]["received"]["/fluoro/image"] == n_img
     assert 0 < out["pipeline_real_time_factor"] <= out["real_time_factor"] * 1.5
-    assert out["clock_drift_ppm"] == pytest.approx(-40.0, abs=150.0)
-    # exposure stamps are the detected pulse times (sub-ms from the true exposure instants)
+    # the fluoroscope clock runs (1 + d) times the MoCap clock; the pairing models MoCap time as
+    # (1 + drift) times fluoroscope time: drift = -d / (1 + d), about -40 ppm
     from fluo_common.truth import load_truth
 
     t = load_truth(hard)
+    d = t.clock_drift_ppm * 1e-6
+    expected_ppm = -d / (1 + d) * 1e6
+    assert out["clock_drift_ppm"] == pytest.approx(expected_ppm, abs=DRIFT_TOL_PPM)
+    # exposure stamps are the detected pulse times (sub-ms from the true exposure instants)
     true_ns = dict(zip(t.frame_indices.tolist(), t.exposure_times_ns.tolist(), strict=True))
     err_ms = [abs(p[2] - true_ns[p[0]]) / 1e6 for p in out["pairs"]]
     assert np.max(err_ms) < 2.0

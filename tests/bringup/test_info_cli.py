@@ -224,8 +224,7 @@ def test_bad_session_one_line(capsys, tmp_path):
 
 def test_console_script_subprocess(tmp_path):
     exe = shutil.which("fluo", path=str(Path(sys.executable).parent))
-    if exe is None:
-        pytest.skip("the fluo console script is not installed next to this interpreter")
+    assert exe is not None, "the fluo console script is not installed next to this interpreter"
     r = subprocess.run([exe, "info", str(FIX / "tiny_walk.c3d"), "--json", "--pulse-channel", "XRAY_SYNC"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr

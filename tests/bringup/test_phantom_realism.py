@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import shared_file
 
 from fluo_common.camera import Intrinsics
 from fluo_common.session import load_session
@@ -102,12 +103,19 @@ def test_without_the_shared_femur_it_falls_back_and_says_so(tmp_path, monkeypatc
 
 @pytest.fixture(scope="module")
 def realistic(tmp_path_factory, shared_data):
-    mesh = shared_data / "bone" / "femur_r_TLEM2.stl"
-    if not mesh.is_file():
-        pytest.skip(f"real femur mesh {mesh} not found")
-    out = tmp_path_factory.mktemp("real") / "walk"
-    gen.generate(PhantomConfig(kind="walk", seconds=1.0, scale=0.25, seed=4, progress=False,
-                             femur_mesh=str(mesh)), out, preview=True)
+    mesh = shared_file(shared_data, "bone/femur_r_TLEM2.stl")
+    import contextlib
+    import io
+
+    from fluo_calib.cli import main as calibrate_main
+    from fluo_mocap_bringup.cli.phantom import main as phantom_main
+
+    root = tmp_path_factory.mktemp("real")
+    out = root / "walk"
+    assert phantom_main([str(out), "--kind", "walk", "--seconds", "1", "--scale", "0.25", "--seed", "4",
+                         "--femur-mesh", str(mesh), "--with-calibration", "--preview", "--quiet"]) == 0
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert calibrate_main([str(root / "walk_box"), "--json"]) == 0
     return out, mesh
 
 
@@ -195,6 +203,7 @@ def test_eval_init_takes_the_sessions_bone_mesh(realistic, tmp_path, capsys):
     out, _ = realistic
     copy = tmp_path / "walk_mesh"
     shutil.copytree(out, copy)
+    shutil.copytree(out.parent / "walk_box", tmp_path / "walk_box")  # its calibration.yaml
     raw = yaml.safe_load((copy / "session.yaml").read_text())
     raw["files"]["bone"] = raw["files"]["bone_mesh"]
     (copy / "session.yaml").write_text(yaml.safe_dump(raw, sort_keys=False))

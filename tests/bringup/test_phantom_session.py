@@ -139,8 +139,7 @@ def test_deterministic_for_a_seed(tmp_path):
 
 # ------------------------------------------------------------------ the project's readers (issue 2)
 def test_project_c3d_reader_and_pulses(walk):
-    c3d = pytest.importorskip("fluo_common.io.c3d")
-    pulses = pytest.importorskip("fluo_common.io.pulses")
+    from fluo_common.io import c3d, pulses
     s = load_session(walk)
     t = load_truth(walk)
     trial = c3d.read_c3d(s.c3d_path)
@@ -157,7 +156,7 @@ def test_project_c3d_reader_and_pulses(walk):
 
 
 def test_project_dicom_reader(walk):
-    dicom = pytest.importorskip("fluo_common.io.dicom")
+    from fluo_common.io import dicom
     t = load_truth(walk)
     series = dicom.read_fluoro(load_session(walk).fluoro_path)
     assert series.n_frames == t.frame_indices.size
@@ -168,7 +167,7 @@ def test_project_dicom_reader(walk):
 
 
 def test_project_volume_reader(walk):
-    volume = pytest.importorskip("fluo_common.io.volume")
+    from fluo_common.io import volume
     from fluo_mocap_bringup.phantom.bone import epicondyle_landmarks
 
     t = load_truth(walk)
@@ -203,14 +202,16 @@ def test_cli_with_calibration_and_ideal_markers(tmp_path):
     assert t.info["extras"]["ideal_markers"] is True
     skin = t.markers_skin_mm["LKNE"]
     assert np.allclose(skin, t.markers_true_mm["LKNE"])  # no STA
-    # ideal KNE/KNM midpoint = landmark midpoint, in the bone frame
-    i = 0
-    T_bone_from_mocap = t.T_cam_from_bone_at(i).inverse() @ t.T_cam_from_mocap
-    k = int(np.argmin(np.abs(t.mocap_times_ns - t.exposure_times_ns[i])))
-    if t.mocap_times_ns[k] == t.exposure_times_ns[i]:
-        mid = 0.5 * (T_bone_from_mocap.apply(skin[k]) + T_bone_from_mocap.apply(t.markers_skin_mm["LKNM"][k]))
-        lm = t.extras["landmarks_bone_mm"]
-        np.testing.assert_allclose(mid, 0.5 * (np.array(lm["p_medial"]) + np.array(lm["p_lateral"])), atol=1e-6)
+    # ideal KNE/KNM midpoint = landmark midpoint, in the bone frame, at every exposure (the markers'
+    # positions at the exposure instants themselves, no interpolation)
+    lm = t.extras["landmarks_bone_mm"]
+    expected = 0.5 * (np.array(lm["p_medial"]) + np.array(lm["p_lateral"]))
+    kne, knm = t.marker_labels.index("LKNE"), t.marker_labels.index("LKNM")
+    for i in range(t.frame_indices.size):
+        T_bone_from_mocap = t.T_cam_from_bone_at(i).inverse() @ t.T_cam_from_mocap
+        mid = 0.5 * (T_bone_from_mocap.apply(t.exposure_skin_mm[i, kne]) + T_bone_from_mocap.apply(
+            t.exposure_skin_mm[i, knm]))
+        np.testing.assert_allclose(mid.reshape(3), expected, atol=1e-6)
     assert isinstance(t.T_cam_from_mocap, RigidTransform)
 
 

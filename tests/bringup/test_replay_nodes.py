@@ -231,10 +231,11 @@ def walk(tmp_path_factory):
 
 
 def _console_script(name: str, module: str) -> list[str]:
-    """The installed console script (beside this interpreter: the venv need not be on PATH), else
-    ``python -m module``. Both are the entry points the issue asks for."""
+    """The installed console script (beside this interpreter: the venv need not be on PATH); a missing
+    one is a broken install, not a reason to fall back (``module`` runs with ``python -m`` elsewhere)."""
     exe = shutil.which(name, path=str(Path(sys.executable).parent))
-    return [exe] if exe else [sys.executable, "-m", module]
+    assert exe is not None, f"console script {name} ({module}) is not installed next to {sys.executable}"
+    return [exe]
 
 
 @pytest.mark.ros

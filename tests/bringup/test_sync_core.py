@@ -18,8 +18,8 @@ from fluo_mocap_bringup.sync import (
 )
 
 PERIOD_NS = 66_666_667  # 15 Hz
-OFFSET_TOL_MS = 0.5  # clock offset estimate vs truth
-DRIFT_TOL_PPM = 30.0
+OFFSET_TOL_MS = 0.02  # clock offset estimate vs truth: measured 0.0042 ms (clean), <= 0.011 ms (seeds 0-5)
+DRIFT_TOL_PPM = 5.0  # clock drift vs truth (same convention, t_m = (1 + drift) t_f): measured 3.27 ppm (clean)
 
 
 def make_sequence(
@@ -80,6 +80,8 @@ def test_dropped_and_spurious_pulses_and_dropped_frames(seed):
     assert not paired_pulses & {u.pulse_index for u in res.unpaired_pulses}
     assert len(res.unpaired_pulses) == 6 + len(frames - drops)  # spurious + pulses of dropped frames
     assert res.clock.offset_ms == pytest.approx((-1.5 + seed) * 1000, abs=OFFSET_TOL_MS)
+    # 120 frames: measured 0.20, 0.07, 0.20, 0.99, 1.22, 0.72 ppm off (seeds 0-5)
+    assert res.clock.drift_ppm == pytest.approx(-100 + 40 * seed, abs=2.0)
 
 
 def test_exposure_stamp_is_the_pulse_time():
@@ -87,7 +89,7 @@ def test_exposure_stamp_is_the_pulse_time():
     res = pair_offline(idx, t_f, t_p)
     for p in res.pairs:
         assert p.exposure_ns == t_p[p.pulse_index]
-        assert abs(p.residual_ns) < 1_000_000
+        assert abs(p.residual_ns) < 200_000  # jitter 50 us SD: measured 97 us at most
 
 
 def _stream(idx, t_f, t_p, order, rng=None, config=None):
@@ -180,13 +182,19 @@ def test_no_pulses_streaming_is_bounded():
     assert all(isinstance(e, UnpairedImage) for e in ev)
 
 
-def test_only_spurious_pulses_never_pair_everything():
+# pairs made (all of them wrong) from 5 random pulses, as measured per seed
+SPURIOUS_PAIRS = {0: 5, 1: 2, 2: 4, 3: 3, 4: 3, 5: 3}
+
+
+@pytest.mark.parametrize("seed", sorted(SPURIOUS_PAIRS))
+def test_only_spurious_pulses_never_pair_everything(seed):
     idx, t_f, _, _ = make_sequence(40)
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(seed)
     t_p = np.sort(rng.uniform(0, 40 * PERIOD_NS, 5)).astype(np.int64)
     res = pair_offline(idx, t_f, t_p)
-    assert len(res.pairs) <= 5
+    assert len(res.pairs) <= SPURIOUS_PAIRS[seed]
     assert len(res.pairs) + len(res.unpaired_images) == 40
+    assert res.ambiguous  # measured for every seed: such pairs are flagged
 
 
 def test_first_pulse_dropped_is_flagged_ambiguous():

@@ -10,9 +10,10 @@ from fluo_calib.pnp import check_configuration, solve_pnp
 from fluo_calib.synthetic import box_markers, camera
 from fluo_common.camera import project_points
 
-POS_TOL_MM = 1.0
-ROT_TOL_DEG = 0.2
+POS_TOL_MM = 1.0  # deep box, 0.5 px noise: measured 0.786, 0.282, 0.496 mm (seeds 0, 1, 2)
+ROT_TOL_DEG = 0.1  # the same: measured 0.062, 0.020, 0.035 deg
 NOISE_PX = 0.5
+EXACT_MM = 1e-9  # noise-free solutions: measured <= 4.2e-11 mm
 
 
 def _obs(depth_mm, seed=0, n=12, noise=NOISE_PX, sid_mm=1300.0):
@@ -34,8 +35,8 @@ def test_noise_free_pnp_is_exact_and_in_thesis_frame():
     r = solve_pnp(P, p, intr, labels=labels)
     assert r.ok and r.T_cam_from_mocap.to_frame == "cam" and r.T_cam_from_mocap.from_frame == "mocap"
     pos, rot = _errors(r.T_cam_from_mocap, T)
-    assert pos < 1e-6 and rot < 1e-6
-    assert r.max_px < 1e-6 and set(r.per_marker()) == set(labels)
+    assert pos < EXACT_MM and rot < 1e-6  # measured 3.4e-13 mm, 0 deg (arccos resolves ~1e-6 deg)
+    assert r.max_px < 1e-9 and set(r.per_marker()) == set(labels)  # measured 1.5e-12 px
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -44,7 +45,7 @@ def test_deep_box_with_noisy_annotations_within_acceptance(seed):
     r = solve_pnp(P, p, intr, labels=labels)
     pos, rot = _errors(r.T_cam_from_mocap, T)
     assert pos < POS_TOL_MM and rot < ROT_TOL_DEG
-    assert 0.1 < r.mean_px < 1.5
+    assert 0.3 < r.mean_px < 1.0  # measured 0.504, 0.623, 0.637 px
 
 
 def test_shallow_box_is_worse_than_deep_box():
@@ -53,7 +54,7 @@ def test_shallow_box_is_worse_than_deep_box():
             (_obs(300.0, seed=s) for s in range(5))]
     shallow = [_errors(solve_pnp(P, p, intr).T_cam_from_mocap, T)[0] for intr, T, _, P, p in
                (_obs(50.0, seed=s) for s in range(5))]
-    assert np.mean(shallow) > 2 * np.mean(deep)
+    assert np.mean(shallow) > 4 * np.mean(deep)  # measured 2.29 vs 0.432 mm: 5.3 times
 
 
 def test_robust_pnp_survives_one_wrong_correspondence():
@@ -62,11 +63,11 @@ def test_robust_pnp_survives_one_wrong_correspondence():
     p[[4, 7]] = p[[7, 4]]  # two labels swapped = two wrong correspondences from one mistake
     plain = solve_pnp(P, p, intr, labels=labels)
     robust = solve_pnp(P, p, intr, labels=labels, robust=True)
-    assert _errors(plain.T_cam_from_mocap, T)[0] > 3 * POS_TOL_MM
+    assert _errors(plain.T_cam_from_mocap, T)[0] > 150.0  # measured 333 mm
     pos, rot = _errors(robust.T_cam_from_mocap, T)
-    assert pos < POS_TOL_MM and rot < ROT_TOL_DEG
+    assert pos < 1.0 and rot < 0.025  # measured 0.488 mm, 0.011 deg
     assert set(robust.rejected) == {labels[4], labels[7]}
-    assert robust.errors_px[4] > 10  # the per-marker error names the culprit
+    assert robust.errors_px[4] > 450 and robust.errors_px[7] > 450  # the culprits: measured 909, 911 px
 
 
 def test_robust_single_outlier():
@@ -75,7 +76,8 @@ def test_robust_single_outlier():
     p[2] += [35.0, -20.0]
     r = solve_pnp(P, p, intr, labels=labels, robust=True)
     assert r.rejected == [labels[2]]
-    assert _errors(r.T_cam_from_mocap, T)[0] < POS_TOL_MM
+    pos, rot = _errors(r.T_cam_from_mocap, T)
+    assert pos < 0.2 and rot < 0.02  # measured 0.106 mm, 0.0105 deg
 
 
 def test_bad_inputs_are_refused_with_reasons():
@@ -96,7 +98,7 @@ def test_four_and_five_points_work():
     intr, T, _labels, P, p = _obs(300.0, noise=0.0)
     for n in (4, 5):
         r = solve_pnp(P[:n], p[:n], intr)
-        assert r.ok and _errors(r.T_cam_from_mocap, T)[0] < 1e-3
+        assert r.ok and _errors(r.T_cam_from_mocap, T)[0] < EXACT_MM  # measured 1.3e-12, 5.7e-13 mm
 
 
 def test_planar_box_works():
@@ -104,7 +106,7 @@ def test_planar_box_works():
     m = box_markers(T, depth_mm=0.0, n=8)
     P = np.array(list(m.values()))
     r = solve_pnp(P, project_points(P, intr, T), intr)
-    assert r.ok and _errors(r.T_cam_from_mocap, T)[0] < 1e-3
+    assert r.ok and _errors(r.T_cam_from_mocap, T)[0] < EXACT_MM  # measured 4.2e-11 mm
 
 
 def test_focal_estimate_recovers_3_percent_sid_error_on_deep_box():
@@ -113,20 +115,21 @@ def test_focal_estimate_recovers_3_percent_sid_error_on_deep_box():
     nominal = intr.with_sid(sid_mm=true_sid * 1.03, pixel_spacing_mm=0.3)
     start = solve_pnp(P, p, nominal)
     # with the wrong focal length the source distance is off by about the focal error
-    assert _errors(start.T_cam_from_mocap, T)[0] > 10.0
+    assert _errors(start.T_cam_from_mocap, T)[0] > 15.0  # measured 22.0 mm
     fe = estimate_focal_length(P, p, nominal, start.T_cam_from_mocap)
     assert fe.ok, fe.reason
-    assert abs(fe.f_px / intr.fx_px - 1) < 0.005
-    assert abs(fe.sid_mm(0.3) - true_sid) / true_sid < 0.005
-    assert fe.relative_error == pytest.approx(0.03, abs=0.006)
-    assert _errors(fe.T_cam_from_mocap, T)[0] < 5.0
+    # measured: focal length and SID 0.28 % short, relative error 0.0329, source 2.47 mm off
+    assert abs(fe.f_px / intr.fx_px - 1) < 0.0045
+    assert abs(fe.sid_mm(0.3) - true_sid) / true_sid < 0.0045
+    assert fe.relative_error == pytest.approx(0.03, abs=0.0045)
+    assert _errors(fe.T_cam_from_mocap, T)[0] < 4.0
 
 
 def test_focal_estimate_refused_on_shallow_box():
     intr, _T, _labels, P, p = _obs(50.0, seed=5)
     nominal = intr.with_sid(sid_mm=1339.0, pixel_spacing_mm=0.3)
     fe = estimate_focal_length(P, p, nominal, solve_pnp(P, p, nominal).T_cam_from_mocap)
-    assert not fe.ok and "depth" in fe.reason and fe.f_std_px / fe.f_px > 0.003
+    assert not fe.ok and "depth" in fe.reason and fe.f_std_px / fe.f_px > 0.01  # measured 0.0162
 
 
 def test_sid_models_and_dicom_intrinsics():

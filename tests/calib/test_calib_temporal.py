@@ -19,7 +19,7 @@ from fluo_common.camera import project_points
 from fluo_common.markers import markers_at
 
 MS = 1_000_000
-OFFSET_TOL_MS = 0.3
+OFFSET_TOL_MS = 0.3  # exposure offset fit: measured 0.236 ms mean error, tau off by 0.230 ms (jitter 0.2 ms SD)
 
 
 def _pendulum(t_s):
@@ -59,9 +59,15 @@ def test_timing_statistics_match_the_construction():
     _mocap_t, _exp_t, pulses, fluoro_t, *_ = _session(jitter_ms=0.0, drift_ppm=100.0)
     pf = pair_frames_to_pulses(fluoro_t, pulses)
     st = timing_statistics(fluoro_t, pulses, pf)
-    # differences grow linearly with the drift: 100 ppm over 59/15 s = 0.39 ms at the end
-    assert st["timing_max_ms"] == pytest.approx(100e-6 * 59 / 15 * 1e3, abs=0.01)
-    assert st["pairs"] == pulses.size and st["timing_sd_ms"] >= 0
+    # differences grow linearly with the drift: 100 ppm over 59/15 s = 0.39 ms at the end; a ramp over
+    # k = 0..59 frames has mean 59/2 and SD sqrt(60 * 61 / 12) steps of 100 ppm / 15 s (measured to within
+    # 1e-8 ms; the stamps are integer ns)
+    step_ms = 100e-6 / 15 * 1e3
+    assert st["timing_max_ms"] == pytest.approx(step_ms * 59, abs=1e-5)
+    assert st["timing_mean_ms"] == pytest.approx(step_ms * 59 / 2, abs=1e-5)
+    assert st["timing_signed_mean_ms"] == pytest.approx(-step_ms * 59 / 2, abs=1e-5)
+    assert st["timing_sd_ms"] == pytest.approx(step_ms * np.sqrt(60 * 61 / 12), abs=1e-5)
+    assert st["pairs"] == pulses.size
     with pytest.raises(ValueError, match="two frames"):
         timing_statistics(fluoro_t, pulses, -np.ones(pulses.size, int))
 
@@ -72,8 +78,8 @@ def test_cross_correlation_peaks_at_the_true_lag():
         # images taken shift_ms after their pulses
         h = _pendulum((exp_t + int(shift_ms * MS) - mocap_t[0]) / 1e9)[:, 2] * 2.0 + 5.0
         xc = cross_correlate(exp_t, h, mocap_t, z_mocap[:, 2])
-        assert xc.peak_lag_ms == pytest.approx(shift_ms, abs=1.0)
-        assert xc.peak_r > 0.99 and xc.lags_ms.min() == -50 and xc.lags_ms.max() == 50
+        assert xc.peak_lag_ms == pytest.approx(shift_ms, abs=0.03)  # measured within 0.015 ms
+        assert xc.peak_r > 0.999999 and xc.lags_ms.min() == -50 and xc.lags_ms.max() == 50  # measured 1 - 4e-8
     assert np.allclose(normalise(np.array([2.0, 4.0, 3.0])), [0, 1, 0.5])
 
 
@@ -95,16 +101,16 @@ def test_track_marker_and_projection_check_on_rendered_frames():
     frames = [render_beads(p[None], intr, T, seed=i) for i, p in enumerate(path)]
     tr = track_marker(frames, min_radius_px=6, max_radius_px=40)
     uv = project_points(path, intr, T)
-    assert tr.found.all() and np.max(np.linalg.norm(tr.centres_px - uv, axis=1)) < 0.3
+    assert tr.found.all() and np.max(np.linalg.norm(tr.centres_px - uv, axis=1)) < 0.04  # measured 0.020
     assert np.allclose(tr.heights_px, -tr.centres_px[:, 1])
     # projection check: MoCap at 100 Hz, frames at their exposure instants
     mt = np.round(np.arange(0, 0.6, 0.01) * 1e9).astype(np.int64)
     traj = aim + (_pendulum(mt / 1e9) - [0.0, 0.0, 500.0]) * 0.2
     et = np.round(t * 1e9).astype(np.int64)
-    assert np.allclose(markers_at(mt, traj[:, None], et)[:, 0], path, atol=0.05)
+    assert np.allclose(markers_at(mt, traj[:, None], et)[:, 0], path, atol=0.008)  # measured 0.0036 mm
     rep = projection_check(lambda i: frames[i], range(8), range(8), et, mt, {"PEND": traj}, intr, T,
                            pixel_spacing_mm=0.3, sid_mm=1300.0)
     s = rep.summary()
-    assert s["frames"] == 8 and s["error_px_mean"] < 0.3
+    assert s["frames"] == 8 and s["error_px_mean"] < 0.025 and s["error_px_max"] < 0.04  # measured 0.0124, 0.0223
     assert s["error_mm_mean"] == pytest.approx(0.3 * s["error_px_mean"])
     assert s["error_mm_object_mean"] < s["error_mm_mean"]

@@ -11,10 +11,13 @@ from fluo_calib.synthetic import camera, tube_cluster
 from fluo_calib.tube import cluster_positions, tube_update, update_camera
 from fluo_common.transforms import RigidTransform, matrix_from_euler_zyx
 
-RIGID_TOL_MM = 1e-6
+RIGID_TOL_MM = 1e-9  # exact clusters and camera updates: measured <= 5.8e-13 mm
 
 
-def _moved(T_cam_from_mocap, shift=(60.0, -25.0, 10.0), euler=(0.03, -0.02, 0.01)):
+MOVE_EULER = (0.03, -0.02, 0.01)
+
+
+def _moved(T_cam_from_mocap, shift=(60.0, -25.0, 10.0), euler=MOVE_EULER):
     """Move the C-arm: T_cam_from_mocap of the same source after a rigid move in the MoCap frame."""
     M = RigidTransform(matrix_from_euler_zyx(*euler), shift, "mocap", "mocap")
     return (M @ T_cam_from_mocap.inverse()).inverse()
@@ -24,10 +27,13 @@ def test_update_moves_the_camera_with_the_cluster():
     _intr, T0 = camera()
     T1 = _moved(T0)
     upd = tube_update(tube_cluster(T0), tube_cluster(T1))
-    assert upd.ok and upd.rms_mm < RIGID_TOL_MM and upd.moved_deg > 1.0
+    assert upd.ok and upd.rms_mm < RIGID_TOL_MM
+    # the cluster moved by the C-arm move itself (measured 2.148 deg)
+    R = matrix_from_euler_zyx(*MOVE_EULER)
+    assert upd.moved_deg == pytest.approx(np.degrees(np.arccos((np.trace(R) - 1) / 2)), abs=1e-6)
     T_new = update_camera(T0, upd.T_cc)
     dt, dr = T_new.distance_to(T1)
-    assert dt < 1e-6 and dr < 1e-6
+    assert dt < RIGID_TOL_MM and dr < 1e-6  # measured 5e-13 mm, 0 deg (arccos resolves ~1e-6 deg)
     # thesis formula written out: T_mc_new = (T_cc @ T_mc^-1)^-1
     M = np.linalg.inv(upd.T_cc.as_matrix() @ np.linalg.inv(T0.as_matrix()))
     assert np.allclose(M, T_new.as_matrix())
@@ -39,7 +45,7 @@ def test_noisy_cluster_reports_residual():
     rng = np.random.default_rng(0)
     trial = {k: v + rng.normal(0, 0.3, 3) for k, v in tube_cluster(T1).items()}
     upd = tube_update(tube_cluster(T0), trial)
-    assert upd.ok and 0.05 < upd.rms_mm < 0.6 and set(upd.residuals_mm) == set(trial)
+    assert upd.ok and 0.2 < upd.rms_mm < 0.5 and set(upd.residuals_mm) == set(trial)  # measured 0.334 mm
 
 
 def test_missing_marker_and_poor_fit_are_refused():
@@ -114,13 +120,13 @@ def test_tracker_publishes_on_move_and_keeps_last_good():
     cal = _calibration(T0, tube_cluster(T0))
     tr = CameraTracker(cal, config=TrackerConfig(window=1, move_threshold_mm=0.5))
     ev = tr.update(tube_cluster(T0))
-    assert ev.publish and ev.T_cam_from_mocap.distance_to(T0)[0] < 1e-6
+    assert ev.publish and ev.T_cam_from_mocap.distance_to(T0)[0] < RIGID_TOL_MM
     assert not tr.update(tube_cluster(T0)).publish  # did not move: nothing new
     T1 = _moved(T0)
     ev = tr.update(tube_cluster(T1))
-    assert ev.publish and ev.T_cam_from_mocap.distance_to(T1)[0] < 1e-6
+    assert ev.publish and ev.T_cam_from_mocap.distance_to(T1)[0] < RIGID_TOL_MM
     partial = tube_cluster(_moved(T0, shift=(0.0, 90.0, 0.0)))
     del partial["XR_TUBE4"]
     ev = tr.update(partial)
     assert not ev.publish and "XR_TUBE4" in ev.refused and "last good" in ev.refused
-    assert tr.current.distance_to(T1)[0] < 1e-6 and tr.refusals == 1
+    assert tr.current.distance_to(T1)[0] < RIGID_TOL_MM and tr.refusals == 1

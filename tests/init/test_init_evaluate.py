@@ -10,6 +10,11 @@ import pytest
 
 from fluo_init.evaluate import main, pose_errors
 
+#: Ideal markers with the calibrated camera (0.12 mm / 0.030 deg off the true one): measured up to
+#: 0.162 mm and 0.088 deg per frame (seed 5).
+MAX_IDEAL_MM = 0.2
+MAX_IDEAL_DEG = 0.11
+
 
 def test_pose_errors_axes_and_wrapping():
     true6 = np.array([[np.radians(179.0), 0.1, np.radians(90.0), 10.0, 1000.0, -5.0]])
@@ -30,38 +35,90 @@ def test_help_teaches(capsys):
 
 @pytest.fixture(scope="module")
 def ideal_session(tmp_path_factory):
-    G = pytest.importorskip("fluo_mocap_bringup.phantom.generator")
+    """An easy walk with ideal markers and its calibration trials, calibrated as a lab would
+    (`fluo calibrate` on the box); exposure pulses without latency or jitter, so the paired pulse is the
+    exposure instant."""
+    import contextlib
+    import io
+
+    from fluo_calib.cli import main as calibrate_main
+    from fluo_mocap_bringup.cli.phantom import main as phantom_main
+
+    root = tmp_path_factory.mktemp("walk_ideal")
+    walk = root / "walk"
+    assert phantom_main([str(walk), "--kind", "walk", "--difficulty", "easy", "--ideal-markers", "--with-calibration",
+                         "--seconds", "1", "--scale", "0.25", "--seed", "5", "--pulse-latency-ms", "0",
+                         "--pulse-jitter-ms", "0", "--quiet"]) == 0
+    with contextlib.redirect_stdout(io.StringIO()):
+        assert calibrate_main([str(root / "walk_box"), "--json"]) == 0
+    return walk
+
+
+def test_without_calibration_it_refuses_naming_the_field(tmp_path, capsys):
+    from fluo_mocap_bringup.cli import run_subcommand
     from fluo_mocap_bringup.phantom.config import PhantomConfig
+    from fluo_mocap_bringup.phantom.generator import generate
 
-    out = tmp_path_factory.mktemp("walk_ideal")
-    G.generate(PhantomConfig(kind="walk", difficulty="easy", seconds=1.0, scale=0.1, seed=5, ideal_markers=True,
-                             progress=False), out)
-    return out
+    generate(PhantomConfig(kind="walk", difficulty="easy", seconds=0.5, scale=0.05, seed=2, progress=False),
+             tmp_path / "w")
+    assert run_subcommand("fluo eval init", "fluo_init.evaluate", [str(tmp_path / "w"), "--json"]) == 2
+    assert "calibration.file" in capsys.readouterr().err
+    with pytest.raises(ValueError, match=r"--calibration .*no such file"):
+        main([str(tmp_path / "w"), "--calibration", str(tmp_path / "none.yaml")])
 
 
-def test_ideal_markers_phantom_within_a_tenth(ideal_session, tmp_path, capsys):
+def test_ideal_markers_with_the_calibrated_camera(ideal_session, tmp_path, capsys):
     assert main([str(ideal_session), "--json", "--plots", str(tmp_path / "plots")]) == 0
     r = json.loads(capsys.readouterr().out)
-    assert r["camera"]["source"] == "truth" and r["frames"] >= 10
+    assert r["camera"]["source"] == "calibration" and r["camera"]["file"].endswith("calibration.yaml")
+    assert r["frames"] >= 10 and r["frames_estimated"] == r["frames"] and r["unused_frames"] == []
+    assert r["timing"].startswith("markers at the paired exposure pulse")
     for m in ("AD_AP", "THI"):
         s = r["methods"][m]
         assert s["frames"] == r["frames"] and s["frames_refused"] == 0
-        # what is left with ideal (noise-free) markers is the chord error of the linear marker rule
-        # (fluo_common.markers) at 100 Hz: 0.132 mm measured at the largest (was < 0.1 with a local cubic)
-        assert max(s["max_abs_translation_error_mm"].values()) <= 0.14
-        assert max(s["max_abs_rotation_error_deg"].values()) <= 0.1
+        # what is left with ideal markers: the calibration's error and the chord error of the linear
+        # marker rule (fluo_common.markers) at 100 Hz
+        assert max(s["max_abs_translation_error_mm"].values()) <= MAX_IDEAL_MM
+        assert max(s["max_abs_rotation_error_deg"].values()) <= MAX_IDEAL_DEG
         assert set(s["translation_error_mm"]) == {"x", "y", "z"} == set(s["rotation_error_deg"])
     assert r["method_difference"]["translation_mm"] < 0.01
-    assert set(r["bias_corrected"]["translation_error_mm"]) == {"x", "y", "z"}
+    assert r["bias_corrected"] is None and "no registered poses" in r["bias_corrected_note"]
     assert (tmp_path / "plots" / "init_errors.png").is_file()
 
 
-def test_thesis_construction_on_the_phantom_is_half_the_width_deep(ideal_session, capsys):
-    assert main([str(ideal_session), "--json", "--construction", "thesis", "--bone-axis", "ras_superior"]) == 0
+def _registered_from_truth(session, path, n):
+    """A stand-in for poses registered by hand on the first ``n`` frames (a lab's input file)."""
+    from fluo_common.truth import load_truth
+
+    t = load_truth(session)
+    frames = [{"acquisition_index": int(k), "T_cam_from_bone": t.T_cam_from_bone[i].tolist()}
+              for i, k in enumerate(t.frame_indices[:n])]
+    path.write_text(json.dumps({"frames": frames}))
+    return path
+
+
+def test_thesis_construction_on_the_phantom_is_half_the_width_deep(ideal_session, tmp_path, capsys):
+    poses = _registered_from_truth(ideal_session, tmp_path / "registered.json", 3)
+    assert main([str(ideal_session), "--json", "--construction", "thesis", "--bone-axis", "ras_superior",
+                 "--registered", str(poses)]) == 0
     r = json.loads(capsys.readouterr().out)
     s = r["methods"]["AD_AP"]
     half = r["config"]["epicondylar_width_mm"] / 2
     # lateral view: the epicondylar axis is close to the beam, so the offset is mostly depth (y)
     assert abs(s["signed_translation_error_mm"]["y"]) == pytest.approx(half, rel=0.15)
-    # after bias correction the depth offset is gone
-    assert r["bias_corrected"]["translation_error_mm"]["y"] < 1.0
+    # after bias correction against the registered frames the depth offset is gone
+    bc = r["bias_corrected"]
+    assert bc["registered_pose"].startswith("registered poses from") and bc["frames"] >= r["frames"] - 4
+    assert bc["translation_error_mm"]["y"] < 1.0
+
+
+def test_registered_poses_file_is_checked(tmp_path):
+    from fluo_init.evaluate import load_registered_poses
+
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"frames": [{"acquisition_index": 0, "T_cam_from_bone": [[1, 0], [0, 1]]}]}))
+    with pytest.raises(ValueError, match=r"bad\.json: frames\[0\]\.T_cam_from_bone must be 4x4"):
+        load_registered_poses(bad)
+    (tmp_path / "empty.json").write_text("{}")
+    with pytest.raises(ValueError, match="not a registered-poses file"):
+        load_registered_poses(tmp_path / "empty.json")

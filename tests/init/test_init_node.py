@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+import fluo_common.io.volume
 import fluo_common.ros  # noqa: F401  (AMENT_PREFIX_PATH)
 
 rclpy = pytest.importorskip("rclpy")
 nib = pytest.importorskip("nibabel")
-pytest.importorskip("fluo_common.io.volume")
 
 from _ros import spin_until  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402

@@ -14,7 +14,9 @@ Examples::
 JSON keys (stable): ``error_px_mean``, ``error_px_min``, ``error_px_max``, ``error_mm_mean``
 (detector mm = px x pixel spacing, as the thesis reports), ``frames``; also ``error_px_sd``,
 ``error_mm_object_mean`` (at the marker's depth), ``matches``, ``tube_rms_mm``, ``tube_moved_mm``,
-``sid_used_mm``, ``per_frame``.
+``sid_used_mm``, ``per_frame``. With phantom truth also the camera's errors against the true camera
+(``camera_position_error_mm``, ``camera_rotation_error_deg``, ``sid_error_percent``): read in
+``_truth_for_comparison`` only, after the check is made; nothing else here reads truth/.
 """
 
 from __future__ import annotations
@@ -73,10 +75,16 @@ def run_check(session, *, calibration: str | None = None, offset_ms: float = 0.0
         "notes": cam.notes,
     })
     if session.has_truth:
-        from fluo_calib.cli import truth_errors
-
-        out.update(truth_errors(session.root, cam.T_cam_from_mocap, sid_mm=cam.sid_mm))
+        out.update(_truth_for_comparison(session, cam))
     return out, rep, series
+
+
+def _truth_for_comparison(session, cam) -> dict:
+    """The answer key: the calibrated camera's position / rotation / SID errors against the phantom's
+    true camera. The only function that reads truth."""
+    from fluo_calib.cli import truth_errors
+
+    return truth_errors(session.root, cam.T_cam_from_mocap, sid_mm=cam.sid_mm)
 
 
 def main(argv: list[str] | None = None) -> int:

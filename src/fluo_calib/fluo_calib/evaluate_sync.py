@@ -4,7 +4,8 @@ Finds the pendulum marker in every fluoroscopy frame (Hough circles), pairs fram
 pulses of the C3D analog channel, reports pulse-vs-frame timing statistics, cross-correlates the
 normalised vertical trajectories within +-50 ms, and estimates the exposure instant of every frame
 (pulse time + a fitted common offset). With phantom truth it also reports the error of those
-exposure instants.
+exposure instants: the true exposure instants are read in ``_truth_for_comparison`` only, after every
+estimate is made, and only compared with.
 
 Examples::
 
@@ -136,23 +137,29 @@ def assess_session(session, *, marker: str | None = None, max_lag_ms: float = 50
         "notes": notes,
     }
     if session.has_truth:
-        from fluo_common.truth import load_truth
-
-        truth = load_truth(session.root)
-        ok = paired & (np.arange(series.n_frames) < truth.exposure_times_ns.size)
-        te = truth.exposure_times_ns[np.flatnonzero(ok)]
-        err = (exposure[ok] - te) / NS_PER_MS
-        err0 = (ts[ok] - te) / NS_PER_MS
-        rep.update({
-            "exposure_time_error_ms_mean": float(np.mean(np.abs(err))),
-            "exposure_time_error_ms_max": float(np.max(np.abs(err))),
-            "exposure_time_error_ms_signed_mean": float(np.mean(err)),
-            "pulse_only_error_ms_mean": float(np.mean(np.abs(err0))),
-            "truth_pulse_latency_ms": truth.info.get("pulse_latency_ms"),
-        })
+        rep.update(_truth_for_comparison(session, paired, exposure, ts))
     sa = SyncAssessment(timing, xc, tau_ms, exposure, pf, track,
                         {"pulses": pulses, "sample_times_ns": ts, "heights": h})
     return rep, sa
+
+
+def _truth_for_comparison(session, paired: np.ndarray, exposure: np.ndarray, ts: np.ndarray) -> dict:
+    """The answer key: errors of the estimated exposure instants (and of the bare pulse times) against
+    the phantom's true exposure instants, frame by frame. The only function that reads truth."""
+    from fluo_common.truth import load_truth
+
+    truth = load_truth(session.root)
+    ok = paired & (np.arange(paired.size) < truth.exposure_times_ns.size)
+    te = truth.exposure_times_ns[np.flatnonzero(ok)]
+    err = (exposure[ok] - te) / NS_PER_MS
+    err0 = (ts[ok] - te) / NS_PER_MS
+    return {
+        "exposure_time_error_ms_mean": float(np.mean(np.abs(err))),
+        "exposure_time_error_ms_max": float(np.max(np.abs(err))),
+        "exposure_time_error_ms_signed_mean": float(np.mean(err)),
+        "pulse_only_error_ms_mean": float(np.mean(np.abs(err0))),
+        "truth_pulse_latency_ms": truth.info.get("pulse_latency_ms"),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,8 +1,16 @@
 """``fluo eval init SESSION``: MoCap-based initial femur poses against phantom truth (thesis 3.2).
 
-For every fluoroscopy frame of a phantom walk session the markers of the C3D are interpolated to the
-true exposure instant (:func:`fluo_common.markers.markers_at`, the rule the sync node uses), the
-initial pose is estimated with both shaft definitions (AD_AP, THI) and compared with the true ``T_cam_from_bone``:
+What it estimates uses only what a lab has: the session's calibration (``calibration.file``, or
+``--calibration``; none is an error, never a fallback), the C3D markers and exposure pulses, the DICOM
+frames and the bone model. Each frame is paired with its exposure pulse
+(:func:`fluo_calib.temporal.pair_frames_to_pulses`, as ``fluo eval projection`` does); the markers are
+taken at the paired pulse time (:func:`fluo_common.markers.markers_at`, the sync node's rule) and the
+initial pose is estimated with both shaft definitions (AD_AP, THI). Frames it cannot use (no pulse, a
+marker missing) are listed with the reason (``unused_frames``).
+
+What it reads from truth/, and only to compare (``_truth_for_comparison`` and the error sums): the true
+``T_cam_from_bone`` of each frame (matched by acquisition index) and the true camera pose (to report the
+calibration's error):
 
 * per method, signed and mean-absolute errors per DoF (the analogue of the thesis' Table 3.2):
   translations along the camera axes (x in-plane horizontal, y out-of-plane, z in-plane vertical) of
@@ -10,18 +18,19 @@ initial pose is estimated with both shaft definitions (AD_AP, THI) and compared 
   Euler angles (x = gamma, y = beta, z = alpha, about the bone's RAS axes), wrapped to [-180, 180);
 * the difference between the two methods (Table 3.1 analogue: mean Euclidean translation
   difference, mean absolute Euler differences);
-* the same errors after depth-bias correction (:mod:`fluo_init.bias`) of the AD_AP poses, using the
-  true pose of earlier frames as the "registered" pose (a perfect registration: the best case).
-
-Camera: the session's calibration (``fluo calibrate``, via :func:`fluo_calib.session_camera.
-camera_for_session`) when the session references one that exists, else the phantom truth's
-``T_cam_from_mocap``; the JSON says which (``camera.source``).
+* with ``--registered POSES.json`` (poses registered by hand or by the registration node), the AD_AP
+  poses after depth-bias correction (:mod:`fluo_init.bias`) against those registered poses; without
+  it there is no corrected figure (``bias_corrected`` is null).
 
 Examples::
 
     fluo eval init bags/sessions/walk --json
-    fluo eval init runs/walk_ideal --json --plots runs/walk_ideal/plots
+    fluo eval init runs/walk --calibration runs/walk_box/calibration.yaml --plots runs/walk/plots
     fluo eval init runs/walk --construction thesis --bone-axis ras_superior   # the thesis as written
+    fluo eval init runs/walk --registered runs/walk/registered.json          # bias-corrected figure too
+
+``POSES.json``: ``{"frames": [{"acquisition_index": 12, "T_cam_from_bone": [[...4x4...]]}, ...]}``
+(mm, the session's bone frame).
 """
 
 from __future__ import annotations
@@ -150,36 +159,72 @@ def _load_truth(session: Session) -> _Truth:
     return _Truth(idx, exp, T_list, pose6, T_cm)
 
 
-def _camera(session: Session, trial, truth: _Truth, choice: str) -> tuple[RigidTransform, dict]:
-    if choice not in ("auto", "calibration", "truth"):
-        raise ValueError(f"--camera must be auto, calibration or truth; got {choice!r}")
-    if choice == "truth":
-        return truth.T_cam_from_mocap, {"source": "truth", "note": "requested"}
-    have = session.calibration_file is not None and session.calibration_file.is_file()
-    if not have:
-        if choice == "calibration":
-            raise ValueError(f"{session.root / 'session.yaml'}: field 'calibration.file' "
-                             f"({session.calibration_file}) does not exist; run `fluo calibrate` first")
-        return truth.T_cam_from_mocap, {
-            "source": "truth",
-            "note": "session has no calibration file"
-            + (f" ({session.calibration_file} missing)" if session.calibration_file else "")}
+def _camera(session: Session, trial, calibration: str | Path | None) -> tuple[RigidTransform, dict, object]:
+    """The calibrated camera of the session (``--calibration`` or ``calibration.file``); never the truth."""
     from fluo_calib.calibration_file import load_calibration
     from fluo_calib.session_camera import camera_for_session
 
-    cam = camera_for_session(session, trial, calibration=load_calibration(session.calibration_file))
-    T = cam.T_cam_from_mocap
-    dt, dr = T.distance_to(truth.T_cam_from_mocap)
-    return T, {"source": "calibration", "file": str(session.calibration_file),
-               "notes": list(cam.notes), "error_vs_truth_mm": dt, "error_vs_truth_deg": dr}
+    if calibration is not None:
+        path = Path(calibration)
+        if not path.is_file():
+            raise ValueError(f"--calibration {path}: no such file")
+    else:
+        path = session.calibration_file
+        if path is None:
+            raise ValueError(f"{session.root / 'session.yaml'}: field 'calibration.file' is missing: `fluo eval "
+                             "init` needs the calibrated camera (run `fluo calibrate BOX_SESSION`, or pass "
+                             "--calibration)")
+        if not path.is_file():
+            raise ValueError(f"{session.root / 'session.yaml'}: field 'calibration.file' ({path}) does not exist; "
+                             "run `fluo calibrate` on the box session first, or pass --calibration")
+    cam = camera_for_session(session, trial, calibration=load_calibration(path))
+    return cam.T_cam_from_mocap, {"source": "calibration", "file": str(path), "notes": list(cam.notes)}, cam
+
+
+def _paired_instants(session: Session, trial) -> tuple[np.ndarray, np.ndarray, list[dict]]:
+    """Acquisition index and paired pulse time (MoCap clock, ns) of every DICOM frame; -1 where none."""
+    from fluo_calib.temporal import pair_frames_to_pulses
+    from fluo_common.io.dicom import read_fluoro
+    from fluo_common.io.pulses import pulse_times_from_c3d
+
+    series = read_fluoro(session.fluoro_path)
+    pulses = pulse_times_from_c3d(trial, session.pulse_channel)
+    pf = pair_frames_to_pulses(np.asarray(series.frame_times_ns, np.int64), pulses)
+    acq = np.asarray(series.acquisition_indices, dtype=int)
+    t = np.array([pulses[j] if j >= 0 else -1 for j in pf], dtype=np.int64)
+    unused = [{"acquisition_index": int(acq[i]), "reason": "no exposure pulse paired with the frame"}
+              for i in range(acq.size) if pf[i] < 0]
+    return acq, t, unused
+
+
+def load_registered_poses(path: str | Path) -> dict[int, RigidTransform]:
+    """Registered ``T_cam_from_bone`` per acquisition index from a POSES.json (module docstring)."""
+    path = Path(path)
+    try:
+        raw = json.loads(path.read_text())
+        frames = raw["frames"]
+        out = {}
+        for k, f in enumerate(frames):
+            M = np.asarray(f["T_cam_from_bone"], float)
+            if M.shape != (4, 4):
+                raise ValueError(f"frames[{k}].T_cam_from_bone must be 4x4, got shape {M.shape}")
+            out[int(f["acquisition_index"])] = RigidTransform.from_matrix(M, to_frame=CAM, from_frame="bone")
+    except (OSError, KeyError, TypeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{path}: not a registered-poses file ({exc.__class__.__name__}: {exc})") from None
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None
+    if not out:
+        raise ValueError(f"{path}: no registered poses in 'frames'")
+    return out
 
 
 def evaluate_session(
     session_path: str | Path,
     *,
-    camera: str = "auto",
+    calibration: str | Path | None = None,
     construction: str = "midpoint",
     bone_axis: str = "auto",
+    registered: str | Path | None = None,
     bias_mode: str = "camera",
     bias_reference: str = "running",
     bias_frames: int = 1,
@@ -189,15 +234,19 @@ def evaluate_session(
 
     Parameters
     ----------
-    camera : {"auto", "calibration", "truth"}
+    calibration : path, optional
+        Calibration file to use instead of the session's ``calibration.file``.
     construction, bone_axis
         See :class:`fluo_init.pose.InitConfig`.
+    registered : path, optional
+        POSES.json of registered poses (module docstring): enables ``bias_corrected``.
     bias_mode : {"camera", "rigid"}
         Correction model of the ``bias_corrected`` section (both are listed under
         ``bias_corrected_variants``).
     bias_reference : {"running", "first"}
-        ``running``: each frame is corrected with the offset of all frames before it; ``first``: the
-        first ``bias_frames`` frames are the reference set and are left out of the errors.
+        ``running``: each frame is corrected with the offset of all registered frames before it;
+        ``first``: the first ``bias_frames`` registered frames are the reference set and are left out
+        of the errors.
     bias_frames : int
         Size of the reference set for ``first``.
     smooth_sigma_s : float
@@ -216,34 +265,48 @@ def evaluate_session(
     from fluo_common.io.c3d import read_c3d
     from fluo_common.io.volume import read_volume
 
-    truth = _load_truth(session)
+    if not session.has_truth:
+        raise ValueError(f"{session.root}: no truth/ folder; `fluo eval init` compares with a phantom's truth "
+                         "(fluo phantom OUT --kind walk)")
     trial = read_c3d(session.c3d_path)
-    T_cam_from_mocap, cam_info = _camera(session, trial, truth, camera)
+    T_cam_from_mocap, cam_info, _ = _camera(session, trial, calibration)
     cfg = InitConfig(leg=session.leg, construction=construction, bone_axis=bone_axis)
     if session.bone_path is None:
         raise ValueError(f"{session.root / 'session.yaml'}: field 'files.bone' is missing: "
                          "`fluo eval init` needs the segmented femur")
     bone = BoneModel.from_volume(read_volume(session.bone_path), cfg, source=session.bone_path)
     init = Initializer(bone, cfg)
+    reg = load_registered_poses(registered) if registered is not None else None
 
+    # ---- the estimates: only the lab's inputs
+    acq, t_pulse, unused = _paired_instants(session, trial)
+    paired = t_pulse >= 0
     wanted = tuple(sorted({m for s in SHAFT_METHODS for m in required_markers(s, cfg.prefix)}))
-    markers = marker_dicts(markers_at(trial.frame_times_ns(), trial.points_mm, truth.exposure_ns),
+    markers = marker_dicts(markers_at(trial.frame_times_ns(), trial.points_mm, t_pulse[paired]),
                            list(trial.labels), wanted=wanted)
+    acq_p = acq[paired]
+    results: dict[str, list] = {m: [init.estimate(mk, T_cam_from_mocap, shaft_method=m) for mk in markers]
+                                for m in SHAFT_METHODS}
+    for k, r in zip(acq_p, results["AD_AP"], strict=True):
+        if not r.ok:
+            unused.append({"acquisition_index": int(k), "reason": r.reason})
+    unused.sort(key=lambda u: u["acquisition_index"])
 
+    # ---- the comparison: the only place truth is read
+    true6, cam_err = _truth_for_comparison(session, acq_p, T_cam_from_mocap)
+    cam_info = cam_info | cam_err
     per_method: dict[str, dict] = {}
-    results: dict[str, list] = {}
     for method in SHAFT_METHODS:
-        res = [init.estimate(m, T_cam_from_mocap, shaft_method=method) for m in markers]
-        results[method] = res
-        ok = np.array([r.ok for r in res])
+        res = results[method]
+        ok = np.array([r.ok for r in res], dtype=bool)
         est6 = np.array([r.pose6.as_array() for r in res if r.ok]).reshape(-1, 6)
-        dtr, drot = pose_errors(est6, truth.pose6[ok])
+        dtr, drot = pose_errors(est6, true6[ok])
         s = _summary(dtr, drot)
         s["frames_refused"] = int((~ok).sum())
         s["refusals"] = sorted({r.reason for r in res if not r.ok})[:5]
         per_method[method] = s | {"_ok": ok, "_dtr": dtr, "_drot": drot}
 
-    both = np.array([a.ok and b.ok for a, b in zip(results["AD_AP"], results["THI"], strict=True)])
+    both = np.array([a.ok and b.ok for a, b in zip(results["AD_AP"], results["THI"], strict=True)], dtype=bool)
     if both.any():
         a6 = np.array([r.pose6.as_array() for r, k in zip(results["AD_AP"], both, strict=True) if k])
         b6 = np.array([r.pose6.as_array() for r, k in zip(results["THI"], both, strict=True) if k])
@@ -254,41 +317,48 @@ def evaluate_session(
     else:
         diff = {"frames": 0, "translation_mm": float("nan"), "rotation_deg": _xyz([np.nan] * 3)}
 
-    # ---- bias correction of AD_AP, with the true pose standing in for the registered one
+    # ---- bias correction of AD_AP against registered poses (a lab's: by hand or /register/pose)
     ok_idx = np.flatnonzero(per_method["AD_AP"]["_ok"])
     ad = results["AD_AP"]
     variants: dict[str, dict] = {}
     series: dict[str, tuple] = {}
-    for mode in BIAS_MODES:
-        for ref in ("running", "first"):
-            corr = DepthBiasCorrector(mode=mode, max_pairs=bias_frames if ref == "first" else None,
-                                      keep="first")
-            rows, rows_true, used = [], [], []
-            for n, i in enumerate(ok_idx):
-                if ref == "first" and n < bias_frames:
-                    corr.add_pair(ad[i].T_cam_from_bone, truth.T_cam_from_bone[i])
-                    continue
-                if corr.estimate is not None:
-                    T = corr.correct(ad[i].T_cam_from_bone)
-                    rows.append(Pose6.from_T_cam_from_bone(T).as_array())
-                    rows_true.append(truth.pose6[i])
-                    used.append(i)
-                if ref == "running":
-                    corr.add_pair(ad[i].T_cam_from_bone, truth.T_cam_from_bone[i])
-            dtr, drot = pose_errors(np.array(rows).reshape(-1, 6), np.array(rows_true).reshape(-1, 6))
-            s = _summary(dtr, drot)
-            est = corr.estimate
-            s["offset_cam_mm"] = _xyz(est.offset_cam_mm) if est is not None else None
-            s["reference_frames"] = int(corr.n_pairs) if ref == "first" else "all earlier frames"
-            variants[f"{mode}/{ref}"] = s
-            series[f"{mode}/{ref}"] = (np.array(used, dtype=int), dtr, drot)
-    key = f"{bias_mode}/{bias_reference}"
-    bias_corrected = {"method": "AD_AP", "mode": bias_mode, "reference": bias_reference,
-                      "registered_pose": "phantom truth (a perfect registration)"} | variants[key]
+    bias_corrected = None
+    if reg is not None:
+        for mode in BIAS_MODES:
+            for ref in ("running", "first"):
+                corr = DepthBiasCorrector(mode=mode, max_pairs=bias_frames if ref == "first" else None,
+                                          keep="first")
+                rows, rows_true, used = [], [], []
+                for i in ok_idx:
+                    reg_T = reg.get(int(acq_p[i]))
+                    if ref == "first" and reg_T is not None and corr.n_pairs < bias_frames:
+                        corr.add_pair(ad[i].T_cam_from_bone, reg_T)
+                        continue
+                    if corr.estimate is not None:
+                        T = corr.correct(ad[i].T_cam_from_bone)
+                        rows.append(Pose6.from_T_cam_from_bone(T).as_array())
+                        rows_true.append(true6[i])
+                        used.append(i)
+                    if ref == "running" and reg_T is not None:
+                        corr.add_pair(ad[i].T_cam_from_bone, reg_T)
+                dtr, drot = pose_errors(np.array(rows).reshape(-1, 6), np.array(rows_true).reshape(-1, 6))
+                s = _summary(dtr, drot)
+                est = corr.estimate
+                s["offset_cam_mm"] = _xyz(est.offset_cam_mm) if est is not None else None
+                s["reference_frames"] = int(corr.n_pairs) if ref == "first" else "all earlier registered frames"
+                variants[f"{mode}/{ref}"] = s
+                series[f"{mode}/{ref}"] = (np.array(used, dtype=int), dtr, drot)
+        key = f"{bias_mode}/{bias_reference}"
+        bias_corrected = {"method": "AD_AP", "mode": bias_mode, "reference": bias_reference,
+                          "registered_pose": f"registered poses from {registered} ({len(reg)} frames)"} \
+            | variants[key]
 
     report = {
         "session": str(session.root),
-        "frames": len(markers),
+        "frames": acq.size,
+        "frames_estimated": len(markers),
+        "unused_frames": unused,
+        "timing": "markers at the paired exposure pulse (MoCap clock)",
         "leg": session.leg,
         "view": session.view,
         "camera": cam_info,
@@ -302,17 +372,34 @@ def evaluate_session(
         "bias_corrected_variants": variants,
         "thesis": {"table_3_2_signed_mean": THESIS_TABLE_3_2, "table_3_1_difference": THESIS_TABLE_3_1},
     }
+    if bias_corrected is None:
+        report["bias_corrected_note"] = ("no registered poses (--registered POSES.json): no bias-corrected "
+                                         "figure")
     if smooth_sigma_s > 0 and ok_idx.size:
-        t_ns = truth.exposure_ns[ok_idx]
+        t_ns = t_pulse[paired][ok_idx]
         order = np.argsort(t_ns, kind="stable")
         sm = smooth_poses(t_ns[order], [ad[i].T_cam_from_bone for i in ok_idx[order]], sigma_s=smooth_sigma_s)
         est6 = np.array([Pose6.from_T_cam_from_bone(T).as_array() for T in sm])
-        dtr, drot = pose_errors(est6, truth.pose6[ok_idx[order]])
+        dtr, drot = pose_errors(est6, true6[ok_idx[order]])
         report["smoothed"] = {"method": "AD_AP", "sigma_s": smooth_sigma_s} | _summary(dtr, drot)
-    per_frame = {"frame_indices": truth.frame_indices,
+    per_frame = {"frame_indices": acq_p,
                  "methods": {m: (np.flatnonzero(s["_ok"]), s["_dtr"], s["_drot"]) for m, s in per_method.items()},
-                 "bias": series[key]}
+                 "bias": series.get(f"{bias_mode}/{bias_reference}")}
     return report, per_frame
+
+
+def _truth_for_comparison(session: Session, acq: np.ndarray, T_cam_from_mocap: RigidTransform
+                          ) -> tuple[np.ndarray, dict]:
+    """The answer key: the true pose6 of the frames ``acq`` (acquisition indices, shape (N, 6)) and the
+    calibrated camera's error against the true camera. The only function that reads truth."""
+    truth = _load_truth(session)
+    pos = {int(k): i for i, k in enumerate(truth.frame_indices)}
+    missing = [int(k) for k in acq if int(k) not in pos]
+    if missing:
+        raise ValueError(f"{session.root}: truth has no pose for acquisition indices {missing[:5]}")
+    sel = [pos[int(k)] for k in acq]
+    dt, dr = T_cam_from_mocap.distance_to(truth.T_cam_from_mocap)
+    return truth.pose6[sel].reshape(-1, 6), {"error_vs_truth_mm": dt, "error_vs_truth_deg": dr}
 
 
 def write_plots(per_frame: dict, out_dir: str | Path) -> list[Path]:
@@ -325,7 +412,9 @@ def write_plots(per_frame: dict, out_dir: str | Path) -> list[Path]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     idx = per_frame["frame_indices"]
-    rows = [*per_frame["methods"].items(), ("AD_AP bias-corrected", per_frame["bias"])]
+    rows = list(per_frame["methods"].items())
+    if per_frame.get("bias") is not None:
+        rows.append(("AD_AP bias-corrected (registered poses)", per_frame["bias"]))
     fig, axes = plt.subplots(len(rows), 2, figsize=(11, 2.6 * len(rows)), sharex=True, squeeze=False)
     for r, (name, (sel, dtr, drot)) in enumerate(rows):
         x = idx[sel] if len(sel) else sel
@@ -349,7 +438,9 @@ def write_plots(per_frame: dict, out_dir: str | Path) -> list[Path]:
 
 
 def _table(report: dict) -> str:
-    lines = [f"session {report['session']}: {report['frames']} frames, camera from {report['camera']['source']}",
+    lines = [f"session {report['session']}: {report['frames']} frames ({report['frames_estimated']} paired), "
+             f"camera from {report['camera']['source']} {report['camera']['file']}",
+             *(f"  frame {u['acquisition_index']} not used: {u['reason']}" for u in report["unused_frames"][:10]),
              f"{'':24}{'x_tr':>8}{'y_tr':>8}{'z_tr':>8}{'x_rt':>8}{'y_rt':>8}{'z_rt':>8}   (signed mean; mm, deg)"]
 
     def row(name, s):
@@ -360,7 +451,10 @@ def _table(report: dict) -> str:
 
     for m, s in report["methods"].items():
         lines.append(row(m, s))
-    lines.append(row("AD_AP bias-corrected", report["bias_corrected"]))
+    if report["bias_corrected"] is not None:
+        lines.append(row("AD_AP bias-corr. (reg.)", report["bias_corrected"]))
+    else:
+        lines.append(report["bias_corrected_note"])
     th = report["thesis"]["table_3_2_signed_mean"]
     lines.append(f"{'thesis Table 3.2':<24}" + "".join(
         f"{v:8.2f}" for v in [*th["translation_mm"].values(), *th["rotation_deg"].values()]))
@@ -387,8 +481,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", action="store_true", help="print the report as JSON (default: a table)")
     p.add_argument("--out", type=Path, help="also write the JSON report to this file")
     p.add_argument("--plots", type=Path, metavar="DIR", help="write per-frame error plots into DIR")
-    p.add_argument("--camera", default="auto", choices=("auto", "calibration", "truth"),
-                   help="camera pose: the session's calibration if present (auto, default) or the truth")
+    p.add_argument("--calibration", type=Path, metavar="FILE",
+                   help="calibration file (fluo calibrate) instead of the session's calibration.file")
+    p.add_argument("--registered", type=Path, metavar="POSES.json",
+                   help="registered poses (by hand or /register/pose) for the bias-corrected figure")
     p.add_argument("--construction", default="midpoint", choices=CONSTRUCTIONS,
                    help="cube anchors: midpoint for both (default) or the thesis' p1 / midpoint mix")
     p.add_argument("--bone-axis", default="auto", choices=BONE_AXES,
@@ -404,7 +500,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="also report AD_AP after centred Gaussian smoothing of sigma S seconds (default off)")
     a = p.parse_args(argv)
     report, per_frame = evaluate_session(
-        a.session, camera=a.camera, construction=a.construction, bone_axis=a.bone_axis,
+        a.session, calibration=a.calibration, construction=a.construction, bone_axis=a.bone_axis,
+        registered=a.registered,
         bias_mode=a.bias_mode, bias_reference=a.bias_reference, bias_frames=a.bias_frames,
         smooth_sigma_s=a.smooth_sigma_s)
     if a.plots:
