@@ -21,7 +21,7 @@ REPO = Path(__file__).resolve().parents[1]
 ALLOWED: dict[str, frozenset[str]] = {
     "fluo_common": frozenset(),
     "fluo_calib": frozenset({"fluo_common"}),
-    "fluo_segment": frozenset({"fluo_common"}),
+    "fluo_segment": frozenset({"fluo_common", "fluo_calib"}),
     "fluo_init": frozenset({"fluo_common", "fluo_calib"}),
     "fluo_register": frozenset({"fluo_common", "fluo_calib", "fluo_init"}),
     "fluo_mocap_bringup": frozenset({"fluo_common", "fluo_calib", "fluo_init", "fluo_segment", "fluo_register"}),

@@ -7,6 +7,7 @@
   <maintainer email="maintainers@fluo-mocap.invalid">fluo-mocap maintainers</maintainer>
   <license>Apache-2.0</license>
   <exec_depend>fluo_common</exec_depend>
+  <exec_depend>fluo_calib</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>

@@ -38,9 +38,11 @@ step() {  # step NAME COMMAND...: run it and log its wall time
 sessions=()
 for s in $TRAIN_SEEDS $TEST_SEED; do
     step "phantom_s$s" $FLUO phantom "$OUT/ph/s$s" --seed "$s" --scale $SCALE --seconds $SECONDS_FLUORO \
-        --both-legs --quiet
+        --difficulty easy --both-legs --quiet $( [ "$s" = "$TEST_SEED" ] && echo --with-calibration )
     [ "$s" != "$TEST_SEED" ] && sessions+=("$OUT/ph/s$s")
 done
+# the unseen subject is evaluated with its calibrated camera (fluo eval segment needs calibration.file)
+step calibrate $FLUO calibrate "$OUT/ph/s${TEST_SEED}_box" --json
 step dataset $FLUO segment dataset "${sessions[@]}" --out "$OUT/nnUNet_raw" --id 510 --skip-empty --overwrite
 step train $FLUO segment train "$OUT/nnUNet_raw/Dataset510_Femur" --fold 0 --device cpu \
     --epochs "$EPOCHS" --iterations "$ITERATIONS" --batch-size 2

@@ -2,9 +2,11 @@
 
 The model is trained once per test session (module fixture) with nnU-Net's own planning,
 preprocessing and trainer (``nnUNetTrainerFluoCPU``, subprocess) on frames of three phantom subjects
-(both legs in view, skin-marker beads), then evaluated on a fourth subject. Acceptance (issue 6):
-Dice >= 0.9 on the unseen subject. About 4 minutes on 2 idle cores (plan 30 s, 400 iterations of
-0.4 s, evaluation 15 s); 10-15 minutes when the cores are shared, hence ``slow``.
+(both legs in view, skin-marker beads), then evaluated on a fourth subject, every frame of it, the
+knee projected with its session's calibration (written with ``--with-calibration`` and ``fluo
+calibrate``, issue 13). Acceptance (issue 6): Dice >= 0.9 on the unseen subject. About 4 minutes on
+2 idle cores (plan 30 s, 400 iterations of 0.4 s, evaluation 15 s); 10-15 minutes when the cores are
+shared, hence ``slow``.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ import json
 import time
 
 import pytest
-from _segment_helpers import make_phantoms
+from _segment_helpers import make_calibrated_phantoms, make_phantoms
 
 pytestmark = pytest.mark.slow
 
@@ -34,8 +36,10 @@ def trained(tmp_path_factory):
     root = tmp_path_factory.mktemp("segment_train")
     t0 = time.monotonic()
     jobs = [(root / "ph" / f"s{s}", {"seed": s, "scale": SCALE, "seconds": SECONDS, "both_legs": True})
-            for s in (*TRAIN_SEEDS, TEST_SEED)]
-    sessions = make_phantoms(jobs)
+            for s in TRAIN_SEEDS]
+    # the unseen subject is evaluated with its session's calibration (issue 13): written with it
+    test_argv = ["--seed", str(TEST_SEED), "--scale", str(SCALE), "--seconds", str(SECONDS), "--both-legs"]
+    sessions = make_phantoms(jobs) + make_calibrated_phantoms([(root / "ph" / f"s{TEST_SEED}", test_argv)])
     cases = []
     for s in sessions[:-1]:
         cases += cases_from_session(s, max_frames=FRAMES_PER_SUBJECT, skip_empty=True)
@@ -65,7 +69,8 @@ def test_unseen_phantom_subject_dice_at_least_0_9(trained, capsys):
     summary = {k: v for k, v in res.items() if k != "per_frame"}
     with capsys.disabled():
         print("\nunseen subject:", json.dumps(summary, default=float), f"(train {trained['train_s']:.0f} s)")
-    assert res["frames"] >= 10
+    assert res["frames"] >= 10 and res["scored_frames"] == res["frames"]
+    assert res["calibration_file"].endswith("calibration.yaml")
     assert res["dice_mean"] >= 0.9
     assert res["dice_mean"] >= res["baseline_dice_mean"]
     for key in ("dice_mean", "dice_min", "hd95_px_mean", "frames", "ms_per_frame"):
