@@ -48,7 +48,7 @@ def test_mesh_path_lengths_of_a_sphere_are_its_chords():
     chord = 2 * np.sqrt(np.maximum(disc, 0))
     inner = disc > 30.0 ** 2 * 0.1  # away from the grazing rim, where facets matter
     err = np.abs(L[rows, cols] - chord)[inner]
-    assert err.max() < 0.12  # measured 0.07 mm (facets of a subdivision-5 icosphere)
+    assert err.max() < 0.06  # measured 0.042 mm (facets of a subdivision-5 icosphere)
     assert L.max() == pytest.approx(60.0, abs=0.1)
 
 
@@ -64,7 +64,7 @@ def test_voxelize_is_exact_in_volume():
     s = trimesh.creation.icosphere(subdivisions=4, radius=20.0)
     f = voxelize(s.vertices, s.faces, origin_mm=np.full(3, -22.0), voxel_mm=0.8, shape=(56, 56, 56))
     assert f.min() >= 0 and f.max() <= 1
-    assert f.sum() * 0.8 ** 3 == pytest.approx(s.volume, rel=2e-3)  # measured 1e-5
+    assert f.sum() * 0.8 ** 3 == pytest.approx(s.volume, rel=2e-4)  # measured 1.4e-4 (2 x 2 columns per voxel)
 
 
 def test_the_phantom_imports_no_stage_package():
