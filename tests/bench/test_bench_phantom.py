@@ -83,7 +83,7 @@ def test_bench_phantom_presets_initial_pose_error(tmp_path):
                                                                "ras_superior"))):
                 m = _eval(s, *extra)
                 rows[name].append([m["translation_error_mm"][k] for k in "xyz"]
-                                  + [m["rotation_error_deg"][k] for k in "xyz"])
+                                  + [m["rotation_error_deg"][k] for k in ("alpha", "beta", "gamma")])
         out[d] = {name: {"per_seed": v, "mean_abs": np.mean(v, axis=0).round(2).tolist()}
                   for name, v in rows.items()}
     BENCH.mkdir(parents=True, exist_ok=True)

@@ -216,6 +216,6 @@ def test_eval_init_takes_the_sessions_bone_mesh(realistic, tmp_path, capsys):
     assert res["mesh"]["frames_refused"] == res["nifti"]["frames_refused"]
     # the re-voxelised marching-cubes surface ends half a voxel differently at the cut, which moves the
     # shaft-axis estimate a little: measured up to 2.6 deg and 3.0 mm apart (seed 4)
-    for k in "xyz":
+    for k, a in zip("xyz", ("alpha", "beta", "gamma"), strict=True):
         assert res["mesh"]["translation_error_mm"][k] == pytest.approx(res["nifti"]["translation_error_mm"][k], abs=3.5)
-        assert res["mesh"]["rotation_error_deg"][k] == pytest.approx(res["nifti"]["rotation_error_deg"][k], abs=3.0)
+        assert res["mesh"]["rotation_error_deg"][a] == pytest.approx(res["nifti"]["rotation_error_deg"][a], abs=3.0)

@@ -15,10 +15,14 @@ from fluo_common.camera import (
 )
 from fluo_common.frames import join_frame_id, split_frame_id
 from fluo_common.transforms import (
+    DEFAULT_EULER_ORDER,
+    EULER_ORDERS,
     Pose6,
     RigidTransform,
+    euler_from_matrix,
     euler_zyx_from_matrix,
     kabsch,
+    matrix_from_euler,
     matrix_from_euler_zyx,
 )
 
@@ -109,6 +113,60 @@ def test_euler_zyx_is_rz_ry_rx_and_round_trips():
     assert np.allclose(euler_zyx_from_matrix(R), [a, b, g], atol=TOL_RAD)
 
 
+def _axis_matrices(a, b, g):
+    Rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    Rx = np.array([[1, 0, 0], [0, np.cos(b), -np.sin(b)], [0, np.sin(b), np.cos(b)]])
+    Ry = np.array([[np.cos(g), 0, np.sin(g)], [0, 1, 0], [-np.sin(g), 0, np.cos(g)]])
+    return Rz, Rx, Ry
+
+
+def test_euler_zxy_is_rz_rx_ry_the_default_and_round_trips():
+    a, b, g = 0.3, -0.4, 1.1
+    Rz, Rx, Ry = _axis_matrices(a, b, g)
+    assert DEFAULT_EULER_ORDER == "ZXY" and set(EULER_ORDERS) == {"ZXY", "ZYX"}
+    R = matrix_from_euler((a, b, g))
+    assert np.allclose(R, Rz @ Rx @ Ry, atol=1e-12)
+    assert np.allclose(euler_from_matrix(R), [a, b, g], atol=TOL_RAD)
+    assert np.allclose(matrix_from_euler((a, b, g), "ZYX"), matrix_from_euler_zyx(a, b, g), atol=1e-12)
+    with pytest.raises(ValueError, match="ZXY, ZYX"):
+        matrix_from_euler((a, b, g), "XYZ")
+
+
+def test_pose6_order_is_named_and_converts():
+    rng = np.random.default_rng(11)
+    T = _random_T(rng, "cam", "bone")
+    zxy = Pose6.from_T_cam_from_bone(T)
+    zyx = Pose6.from_T_cam_from_bone(T, order="ZYX")
+    assert zxy.order == "ZXY" and zyx.order == "ZYX"
+    assert not np.allclose(zxy.rotation_rad, zyx.rotation_rad)
+    for p in (zxy, zyx, zxy.with_order("ZYX"), zyx.with_order("ZXY")):
+        assert np.allclose(p.T_cam_from_bone().as_matrix(), T.as_matrix(), atol=1e-9)
+    assert np.allclose(zxy.with_order("ZYX").rotation_rad, zyx.rotation_rad, atol=TOL_RAD)
+    back = Pose6.from_array(zyx.as_array(), order="ZYX")
+    assert np.allclose(back.T_cam_from_bone().as_matrix(), T.as_matrix(), atol=1e-9)
+
+
+def test_thesis_table_3_1_pattern_is_zxy():
+    """Thesis Table 3.1, lateral trials: (96.3, -1.1, 14.7), (93.0, -3.3, -23.0), (91.3, -3.2, -18.2)
+    deg. Read as ZXY, the three poses differ by a rotation about the beam (camera y: the thigh's
+    in-plane tilt, which swings with gait) equal to the third angle, and the bone's long axis stays in
+    the image plane; read as ZYX, the same numbers tilt the long axis out of the plane."""
+    rows = np.radians([[96.29, -1.07, 14.73], [93.03, -3.32, -22.96], [91.30, -3.19, -18.18]])
+    for order in ("ZXY", "ZYX"):
+        long_axes = []
+        for r in rows:
+            R_bone_from_cam = matrix_from_euler(r, order)
+            long_axes.append(R_bone_from_cam.T @ np.array([0.0, 0.0, 1.0]))  # bone S axis in cam
+        beam = np.array([abs(a[1]) for a in long_axes])
+        if order == "ZXY":
+            assert beam.max() < 0.07       # long axis within 4 deg of the image plane (measured 0.058)
+            tilt = np.degrees([np.arctan2(a[0], a[2]) for a in long_axes])
+            # the in-plane tilt of the long axis is -gamma (measured to 0.01 deg on all three rows)
+            assert np.allclose(tilt, -np.degrees(rows[:, 2]), atol=0.1)
+        else:
+            assert beam.min() > 0.2        # z-y-x tilts it 15-23 deg out of the plane (measured 0.254)
+
+
 def test_pose6_follows_thesis_t_used():
     """Thesis 2.2.4: T_bone_from_cam = [R | t], t_used = -R^T t = bone origin in the camera frame."""
     rng = np.random.default_rng(5)
@@ -120,9 +178,10 @@ def test_pose6_follows_thesis_t_used():
     assert np.allclose(R, T_cam_from_bone.R.T, atol=1e-12)
     back = Pose6.from_array(p.as_array()).T_cam_from_bone()
     assert np.allclose(back.as_matrix(), T_cam_from_bone.as_matrix(), atol=1e-9)
-    rot, trans = p.diffdrr_convert_args()
+    rot, trans, convention = p.diffdrr_convert_args()
+    assert convention == p.order == "ZXY"
     # DiffDRR's convert builds [R | R x]; with x = -t_used that is T_bone_from_cam
-    assert np.allclose(matrix_from_euler_zyx(*rot) @ trans, p.T_bone_from_cam().t_mm, atol=TOL_MM)
+    assert np.allclose(matrix_from_euler(rot, convention) @ trans, p.T_bone_from_cam().t_mm, atol=TOL_MM)
     with pytest.raises(ValueError, match="expected T_bone_from_cam"):
         Pose6.from_T_bone_from_cam(T_cam_from_bone)
 

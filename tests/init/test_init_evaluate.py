@@ -18,11 +18,11 @@ MAX_IDEAL_DEG = 0.11
 
 def test_pose_errors_axes_and_wrapping():
     true6 = np.array([[np.radians(179.0), 0.1, np.radians(90.0), 10.0, 1000.0, -5.0]])
-    est6 = np.array([[np.radians(-179.0), 0.1, np.radians(92.0), 12.0, 960.0, -4.0]])
+    est6 = np.array([[np.radians(-179.0), 0.1, np.radians(93.0), 12.0, 960.0, -4.0]])
     dtr, drot = pose_errors(est6, true6)
     np.testing.assert_allclose(dtr, [[2.0, -40.0, 1.0]])
-    # rotation errors about bone x (gamma), y (beta), z (alpha, wrapped across +-180)
-    np.testing.assert_allclose(drot, [[2.0, 0.0, 2.0]], atol=1e-9)
+    # (alpha, beta, gamma) in their own order (ZXY: the thesis's x_rt, y_rt, z_rt), alpha wrapped
+    np.testing.assert_allclose(drot, [[2.0, 0.0, 3.0]], atol=1e-9)
 
 
 def test_help_teaches(capsys):
@@ -80,7 +80,8 @@ def test_ideal_markers_with_the_calibrated_camera(ideal_session, tmp_path, capsy
         # marker rule (fluo_common.markers) at 100 Hz
         assert max(s["max_abs_translation_error_mm"].values()) <= MAX_IDEAL_MM
         assert max(s["max_abs_rotation_error_deg"].values()) <= MAX_IDEAL_DEG
-        assert set(s["translation_error_mm"]) == {"x", "y", "z"} == set(s["rotation_error_deg"])
+        assert set(s["translation_error_mm"]) == {"x", "y", "z"}
+        assert set(s["rotation_error_deg"]) == {"alpha", "beta", "gamma"}
     assert r["method_difference"]["translation_mm"] < 0.01
     assert r["bias_corrected"] is None and "no registered poses" in r["bias_corrected_note"]
     assert (tmp_path / "plots" / "init_errors.png").is_file()

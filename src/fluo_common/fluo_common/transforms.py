@@ -9,13 +9,25 @@ Conventions
   ``T_a_from_c = T_a_from_b @ T_b_from_c``; a mismatch raises ``ValueError``.
 * Lengths are millimetres in every core module (``t_mm``); metres appear only on the wire
   (:mod:`fluo_common.ros.messages`).
-* Euler angles follow the thesis (section 2.2.4): intrinsic z-y-x, ``R = Rz(alpha) @ Ry(beta) @ Rx(gamma)``,
-  which is also what DiffDRR's ``convert(..., parameterization="euler_angles", convention="ZYX")``
-  builds (it composes the per-axis matrices left to right, as pytorch3d does). Angles are radians in
-  code; reports convert to degrees.
+* Euler angles are a *named* part of a pose (:data:`EULER_ORDERS`); both are intrinsic and compose the
+  per-axis matrices left to right, as DiffDRR's ``convert(..., parameterization="euler_angles",
+  convention=...)`` (pytorch3d) and scipy's upper-case sequences do:
+
+  - ``"ZXY"``: ``R = Rz(alpha) @ Rx(beta) @ Ry(gamma)``, the default (:data:`DEFAULT_EULER_ORDER`).
+    The thesis's text (2.2.4) says z-y-x, but its numbers follow ZXY: in Table 3.1 the lateral trials
+    read (96.3, -1.1, 14.7), (93.0, -3.3, -23.0), (91.3, -3.2, -18.2) deg; the *third* angle swings
+    with the gait phase (the thigh's tilt in the image plane, a rotation about the beam, camera y) and
+    the middle one stays near constant. Under ZXY with the bone's long axis near the image vertical in
+    a lateral view, gamma (about y, applied first to the bone) is that in-plane tilt; under z-y-x the
+    in-plane tilt would be the *middle* angle. So ZXY is used for thesis comparisons and for DiffDRR.
+  - ``"ZYX"``: ``R = Rz(alpha) @ Ry(beta) @ Rx(gamma)``, the thesis's sentence, kept by name.
+
+  Angles are radians in code; reports convert to degrees. The thesis's tables label the three angles
+  "x, y, z (bone)": they are (alpha, beta, gamma) in the order DiffDRR takes them.
 * The DiffDRR-convention 6-DoF pose (thesis 2.2.1 and 2.2.4): with the camera pose in the bone frame
-  ``T_bone_from_cam = [R | t]``, the six parameters are ``(alpha, beta, gamma)`` = z-y-x Euler angles of
-  ``R`` and ``t_used = -R.T @ t``, the position of the bone origin in the camera frame, in mm.
+  ``T_bone_from_cam = [R | t]``, the six parameters are ``(alpha, beta, gamma)`` = Euler angles of
+  ``R`` in the pose's order and ``t_used = -R.T @ t``, the position of the bone origin in the camera
+  frame, in mm.
 """
 
 from __future__ import annotations
@@ -26,11 +38,15 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 __all__ = [
+    "DEFAULT_EULER_ORDER",
+    "EULER_ORDERS",
     "AlignmentResult",
     "Pose6",
     "RigidTransform",
+    "euler_from_matrix",
     "euler_zyx_from_matrix",
     "kabsch",
+    "matrix_from_euler",
     "matrix_from_euler_zyx",
 ]
 
@@ -272,15 +288,40 @@ def kabsch(
     return AlignmentResult(True, T, s, res, float(np.sqrt(np.mean(res**2))))
 
 
+#: Euler orders a :class:`Pose6` may use (intrinsic, scipy / DiffDRR upper-case names; module docstring).
+EULER_ORDERS = ("ZXY", "ZYX")
+#: The order of the thesis's numbers and of DiffDRR's ``convention=`` (module docstring).
+DEFAULT_EULER_ORDER = "ZXY"
+
+
+def _check_order(order: str) -> str:
+    if order not in EULER_ORDERS:
+        raise ValueError(f"Euler order must be one of {', '.join(EULER_ORDERS)}; got {order!r}")
+    return order
+
+
+def matrix_from_euler(angles_rad, order: str = DEFAULT_EULER_ORDER) -> np.ndarray:
+    """Rotation matrix of intrinsic Euler angles ``(alpha, beta, gamma)`` (radians) in ``order``:
+    ``"ZXY"`` gives ``Rz(alpha) @ Rx(beta) @ Ry(gamma)``, ``"ZYX"`` ``Rz(alpha) @ Ry(beta) @ Rx(gamma)``."""
+    return Rotation.from_euler(_check_order(order), np.asarray(angles_rad, float).reshape(3)).as_matrix()
+
+
+def euler_from_matrix(R: np.ndarray, order: str = DEFAULT_EULER_ORDER) -> np.ndarray:
+    """Inverse of :func:`matrix_from_euler`: ``(alpha, beta, gamma)`` in radians, the middle angle in
+    [-pi/2, pi/2], the others in (-pi, pi]."""
+    return Rotation.from_matrix(_as_rotation(R)).as_euler(_check_order(order))
+
+
 def matrix_from_euler_zyx(alpha: float, beta: float, gamma: float) -> np.ndarray:
-    """Rotation ``Rz(alpha) @ Ry(beta) @ Rx(gamma)`` (intrinsic z-y-x, radians; thesis 2.2.4)."""
-    return Rotation.from_euler("ZYX", [alpha, beta, gamma]).as_matrix()
+    """Rotation ``Rz(alpha) @ Ry(beta) @ Rx(gamma)`` (intrinsic z-y-x, radians; the thesis's sentence in
+    2.2.4; :func:`matrix_from_euler` with ``"ZYX"``)."""
+    return matrix_from_euler((alpha, beta, gamma), "ZYX")
 
 
 def euler_zyx_from_matrix(R: np.ndarray) -> np.ndarray:
     """Inverse of :func:`matrix_from_euler_zyx`: ``(alpha, beta, gamma)`` in radians, beta in
     [-pi/2, pi/2]."""
-    return Rotation.from_matrix(_as_rotation(R)).as_euler("ZYX")
+    return euler_from_matrix(R, "ZYX")
 
 
 @dataclass(frozen=True)
@@ -290,51 +331,60 @@ class Pose6:
     Attributes
     ----------
     rotation_rad : ndarray, shape (3,)
-        ``(alpha, beta, gamma)``, z-y-x Euler angles of ``R`` where ``T_bone_from_cam = [R | t]``.
+        ``(alpha, beta, gamma)``, Euler angles in ``order`` of ``R`` where ``T_bone_from_cam = [R | t]``.
     translation_mm : ndarray, shape (3,)
         ``t_used = -R^T t``: the bone origin in the camera frame (thesis axes: x in-plane horizontal,
         y out-of-plane along the beam, z in-plane vertical).
+    order : {"ZXY", "ZYX"}
+        The Euler order (:data:`EULER_ORDERS`); ``"ZXY"`` (default) is DiffDRR's and the thesis
+        tables'. :meth:`with_order` converts.
     """
 
     rotation_rad: np.ndarray
     translation_mm: np.ndarray
+    order: str = DEFAULT_EULER_ORDER
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "rotation_rad", np.asarray(self.rotation_rad, float).reshape(3))
         object.__setattr__(self, "translation_mm", np.asarray(self.translation_mm, float).reshape(3))
+        _check_order(self.order)
 
     @classmethod
-    def from_T_bone_from_cam(cls, T_bone_from_cam: RigidTransform) -> Pose6:
+    def from_T_bone_from_cam(cls, T_bone_from_cam: RigidTransform, *, order: str = DEFAULT_EULER_ORDER) -> Pose6:
         _check_frames(T_bone_from_cam, "bone", "cam")
         R = T_bone_from_cam.R
-        return cls(euler_zyx_from_matrix(R), -R.T @ T_bone_from_cam.t_mm)
+        return cls(euler_from_matrix(R, order), -R.T @ T_bone_from_cam.t_mm, order)
 
     @classmethod
-    def from_T_cam_from_bone(cls, T_cam_from_bone: RigidTransform) -> Pose6:
-        return cls.from_T_bone_from_cam(T_cam_from_bone.inverse())
+    def from_T_cam_from_bone(cls, T_cam_from_bone: RigidTransform, *, order: str = DEFAULT_EULER_ORDER) -> Pose6:
+        return cls.from_T_bone_from_cam(T_cam_from_bone.inverse(), order=order)
 
     def T_bone_from_cam(self) -> RigidTransform:
-        R = matrix_from_euler_zyx(*self.rotation_rad)
+        R = matrix_from_euler(self.rotation_rad, self.order)
         return RigidTransform(R, -R @ self.translation_mm, "bone", "cam")
 
     def T_cam_from_bone(self) -> RigidTransform:
         """The pose of the bone in the camera frame, ``p_cam = R^T p_bone + t_used``."""
         return self.T_bone_from_cam().inverse()
 
+    def with_order(self, order: str) -> Pose6:
+        """The same pose with its angles in another Euler order."""
+        return Pose6.from_T_bone_from_cam(self.T_bone_from_cam(), order=order)
+
     def as_array(self) -> np.ndarray:
-        """``[alpha, beta, gamma (rad), tx, ty, tz (mm)]``, shape (6,)."""
+        """``[alpha, beta, gamma (rad), tx, ty, tz (mm)]``, shape (6,) (the order is not included)."""
         return np.concatenate([self.rotation_rad, self.translation_mm])
 
     @classmethod
-    def from_array(cls, a) -> Pose6:
+    def from_array(cls, a, *, order: str = DEFAULT_EULER_ORDER) -> Pose6:
         a = np.asarray(a, float).reshape(6)
-        return cls(a[:3], a[3:])
+        return cls(a[:3], a[3:], order)
 
-    def diffdrr_convert_args(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(rotation, translation)`` for DiffDRR's ``convert(rotation, translation,
-        parameterization="euler_angles", convention="ZYX")``, which builds ``[R | R x]``:
+    def diffdrr_convert_args(self) -> tuple[np.ndarray, np.ndarray, str]:
+        """``(rotation, translation, convention)`` for DiffDRR's ``convert(rotation, translation,
+        parameterization="euler_angles", convention=convention)``, which builds ``[R | R x]``:
         the translation argument that yields ``T_bone_from_cam`` is ``x = R^T t = -t_used``."""
-        return self.rotation_rad.copy(), -self.translation_mm
+        return self.rotation_rad.copy(), -self.translation_mm, self.order
 
 
 def _check_frames(T: RigidTransform, to_frame: str, from_frame: str) -> None:

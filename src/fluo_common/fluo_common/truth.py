@@ -10,7 +10,9 @@ Files (formats documented in ``bags/README.md``):
   order, as the readers return them): ``exposure_times_ns`` (F,) int64 true exposure instant on the
   MoCap clock, ``frame_indices`` (F,) acquisition indices, ``fluoro_times_ns`` (F,) the fluoroscope
   clock stamps written to DICOM, ``pulse_for_frame`` (F,) index into the C3D pulse list (-1: pulse
-  dropped), ``T_cam_from_bone`` (F, 4, 4), ``pose6`` (F, 6) (Pose6.as_array: rad, mm); and for all
+  dropped), ``T_cam_from_bone`` (F, 4, 4), ``pose6`` (F, 6) (Pose6.as_array: rad, mm;
+  Euler order in ``info['pose6_euler_order']``, ZXY since issue 14, z-y-x before: compare with
+  ``T_cam_from_bone``, which has no order); and for all
   acquired exposures ``all_exposure_times_ns`` (K,), ``all_pulse_for_exposure`` (K,); the pulse list
   ``pulse_times_ns`` (P,) (true 50 % rising edges) and ``spurious_pulses`` (indices into it).
 * ``truth/markers.npz``: ``labels`` (N,) prefix-free, ``mocap_times_ns`` (M,), ``true_mm`` (M, N, 3)

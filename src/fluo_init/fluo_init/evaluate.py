@@ -14,8 +14,11 @@ calibration's error):
 
 * per method, signed and mean-absolute errors per DoF (the analogue of the thesis' Table 3.2):
   translations along the camera axes (x in-plane horizontal, y out-of-plane, z in-plane vertical) of
-  the bone origin in the camera frame (DiffDRR ``t_used``), rotations as differences of the z-y-x
-  Euler angles (x = gamma, y = beta, z = alpha, about the bone's RAS axes), wrapped to [-180, 180);
+  the bone origin in the camera frame (DiffDRR ``t_used``), rotations as differences of the DiffDRR
+  "ZXY" Euler angles ``alpha, beta, gamma`` (``R = Rz Rx Ry``, :mod:`fluo_common.transforms`), wrapped
+  to [-180, 180). These are the thesis tables' rotation columns (labelled there "x, y, z (bone)"; its
+  numbers follow ZXY, not the z-y-x of its text): alpha = x_rt, beta = y_rt, gamma = z_rt; in a
+  lateral view gamma is the thigh's tilt in the image plane;
 * the difference between the two methods (Table 3.1 analogue: mean Euclidean translation
   difference, mean absolute Euler differences);
 * with ``--registered POSES.json`` (poses registered by hand or by the registration node), the AD_AP
@@ -62,12 +65,16 @@ __all__ = [
 ]
 
 #: Thesis Table 3.2 means (AD_AP vs manual registration): signed errors.
+#: Rotation keys: the ZXY angles, the thesis's columns x_rt, y_rt, z_rt (module docstring).
 THESIS_TABLE_3_2 = {"translation_mm": {"x": -1.93, "y": -36.4, "z": 7.5},
-                    "rotation_deg": {"x": 12.1, "y": -3.8, "z": -5.9}}
+                    "rotation_deg": {"alpha": 12.1, "beta": -3.8, "gamma": -5.9}}
 #: Thesis 3.2.1: mean AD_AP vs THI differences.
-THESIS_TABLE_3_1 = {"translation_mm": 0.39, "rotation_deg": {"x": 0.32, "y": 0.61, "z": 2.16}}
+THESIS_TABLE_3_1 = {"translation_mm": 0.39, "rotation_deg": {"alpha": 0.32, "beta": 0.61, "gamma": 2.16}}
 
 _AXES = ("x", "y", "z")
+#: The Euler order of every figure (DiffDRR's, the thesis tables').
+EULER_ORDER = "ZXY"
+_ANGLES = ("alpha", "beta", "gamma")
 
 
 def _wrap_deg(a: np.ndarray) -> np.ndarray:
@@ -82,12 +89,13 @@ def pose_errors(est6: np.ndarray, true6: np.ndarray) -> tuple[np.ndarray, np.nda
     translation_mm : ndarray, shape (F, 3)
         ``t_used`` differences along camera x, y, z.
     rotation_deg : ndarray, shape (F, 3)
-        Euler-angle differences about bone x (gamma), y (beta), z (alpha), wrapped.
+        Differences of the Euler angles ``(alpha, beta, gamma)`` in the rows' order (ZXY for every
+        figure here: the thesis's x_rt, y_rt, z_rt), wrapped to [-180, 180).
     """
     e = np.atleast_2d(np.asarray(est6, float))
     t = np.atleast_2d(np.asarray(true6, float))
     dtr = e[:, 3:] - t[:, 3:]
-    drot = _wrap_deg(np.degrees(e[:, :3] - t[:, :3]))[:, ::-1]
+    drot = _wrap_deg(np.degrees(e[:, :3] - t[:, :3]))
     return dtr, drot
 
 
@@ -95,20 +103,23 @@ def _xyz(v) -> dict[str, float]:
     return {k: float(x) for k, x in zip(_AXES, np.asarray(v, float), strict=True)}
 
 
+def _abg(v) -> dict[str, float]:
+    return {k: float(x) for k, x in zip(_ANGLES, np.asarray(v, float), strict=True)}
+
+
 def _summary(dtr: np.ndarray, drot: np.ndarray) -> dict:
     if dtr.shape[0] == 0:
-        nan = _xyz([np.nan] * 3)
-        return {"frames": 0, "translation_error_mm": nan, "rotation_error_deg": nan}
+        return {"frames": 0, "translation_error_mm": _xyz([np.nan] * 3), "rotation_error_deg": _abg([np.nan] * 3)}
     return {
         "frames": int(dtr.shape[0]),
         "translation_error_mm": _xyz(np.mean(np.abs(dtr), axis=0)),
-        "rotation_error_deg": _xyz(np.mean(np.abs(drot), axis=0)),
+        "rotation_error_deg": _abg(np.mean(np.abs(drot), axis=0)),
         "signed_translation_error_mm": _xyz(np.mean(dtr, axis=0)),
-        "signed_rotation_error_deg": _xyz(np.mean(drot, axis=0)),
+        "signed_rotation_error_deg": _abg(np.mean(drot, axis=0)),
         "sd_translation_error_mm": _xyz(np.std(dtr, axis=0)),
-        "sd_rotation_error_deg": _xyz(np.std(drot, axis=0)),
+        "sd_rotation_error_deg": _abg(np.std(drot, axis=0)),
         "max_abs_translation_error_mm": _xyz(np.max(np.abs(dtr), axis=0)),
-        "max_abs_rotation_error_deg": _xyz(np.max(np.abs(drot), axis=0)),
+        "max_abs_rotation_error_deg": _abg(np.max(np.abs(drot), axis=0)),
         "mean_translation_error_norm_mm": float(np.mean(np.linalg.norm(dtr, axis=1))),
     }
 
@@ -152,7 +163,7 @@ def _load_truth(session: Session) -> _Truth:
     if exp.shape[0] != Ts.shape[0]:  # exposures listed by acquisition index, poses per written frame
         exp = exp[idx]
     T_list = [RigidTransform.from_matrix(M, to_frame=CAM, from_frame="bone") for M in Ts]
-    pose6 = np.array([Pose6.from_T_cam_from_bone(T).as_array() for T in T_list])
+    pose6 = np.array([Pose6.from_T_cam_from_bone(T, order=EULER_ORDER).as_array() for T in T_list])
     T_cm = tr.T_cam_from_mocap
     if not isinstance(T_cm, RigidTransform):
         T_cm = RigidTransform.from_matrix(np.asarray(T_cm), to_frame=CAM, from_frame=MOCAP)
@@ -313,9 +324,9 @@ def evaluate_session(
         dtr, drot = pose_errors(a6, b6)
         diff = {"frames": int(both.sum()), "translation_mm": float(np.mean(np.linalg.norm(dtr, axis=1))),
                 "translation_sd_mm": float(np.std(np.linalg.norm(dtr, axis=1))),
-                "rotation_deg": _xyz(np.mean(np.abs(drot), axis=0))}
+                "rotation_deg": _abg(np.mean(np.abs(drot), axis=0))}
     else:
-        diff = {"frames": 0, "translation_mm": float("nan"), "rotation_deg": _xyz([np.nan] * 3)}
+        diff = {"frames": 0, "translation_mm": float("nan"), "rotation_deg": _abg([np.nan] * 3)}
 
     # ---- bias correction of AD_AP against registered poses (a lab's: by hand or /register/pose)
     ok_idx = np.flatnonzero(per_method["AD_AP"]["_ok"])
@@ -336,7 +347,7 @@ def evaluate_session(
                         continue
                     if corr.estimate is not None:
                         T = corr.correct(ad[i].T_cam_from_bone)
-                        rows.append(Pose6.from_T_cam_from_bone(T).as_array())
+                        rows.append(Pose6.from_T_cam_from_bone(T, order=EULER_ORDER).as_array())
                         rows_true.append(true6[i])
                         used.append(i)
                     if ref == "running" and reg_T is not None:
@@ -362,7 +373,7 @@ def evaluate_session(
         "leg": session.leg,
         "view": session.view,
         "camera": cam_info,
-        "config": {"construction": construction, "bone_axis": bone_axis,
+        "config": {"construction": construction, "bone_axis": bone_axis, "euler_order": EULER_ORDER,
                    "bone_axis_used": bone.shaft.method, "bone_axis_reason": bone.shaft.reason,
                    "bone_axis_tilt_deg": bone.shaft.tilt_deg,
                    "epicondylar_width_mm": bone.cube.length_mm},
@@ -379,7 +390,7 @@ def evaluate_session(
         t_ns = t_pulse[paired][ok_idx]
         order = np.argsort(t_ns, kind="stable")
         sm = smooth_poses(t_ns[order], [ad[i].T_cam_from_bone for i in ok_idx[order]], sigma_s=smooth_sigma_s)
-        est6 = np.array([Pose6.from_T_cam_from_bone(T).as_array() for T in sm])
+        est6 = np.array([Pose6.from_T_cam_from_bone(T, order=EULER_ORDER).as_array() for T in sm])
         dtr, drot = pose_errors(est6, true6[ok_idx[order]])
         report["smoothed"] = {"method": "AD_AP", "sigma_s": smooth_sigma_s} | _summary(dtr, drot)
     per_frame = {"frame_indices": acq_p,
@@ -399,6 +410,7 @@ def _truth_for_comparison(session: Session, acq: np.ndarray, T_cam_from_mocap: R
         raise ValueError(f"{session.root}: truth has no pose for acquisition indices {missing[:5]}")
     sel = [pos[int(k)] for k in acq]
     dt, dr = T_cam_from_mocap.distance_to(truth.T_cam_from_mocap)
+    # _Truth.pose6 is computed from the true transforms in this evaluation's Euler order
     return truth.pose6[sel].reshape(-1, 6), {"error_vs_truth_mm": dt, "error_vs_truth_deg": dr}
 
 
@@ -420,7 +432,7 @@ def write_plots(per_frame: dict, out_dir: str | Path) -> list[Path]:
         x = idx[sel] if len(sel) else sel
         for c, (vals, unit) in enumerate(((dtr, "mm"), (drot, "deg"))):
             ax = axes[r, c]
-            for k, lab in enumerate(_AXES):
+            for k, lab in enumerate(_AXES if c == 0 else _ANGLES):
                 ax.plot(x, vals[:, k] if len(vals) else [], ".-", ms=3, lw=0.8, label=lab)
             ax.axhline(0.0, color="k", lw=0.5)
             ax.set_ylabel(f"{name}\n{'translation' if c == 0 else 'rotation'} error ({unit})")
@@ -429,7 +441,8 @@ def write_plots(per_frame: dict, out_dir: str | Path) -> list[Path]:
                 ax.legend(ncol=3, fontsize=8)
     for ax in axes[-1]:
         ax.set_xlabel("fluoroscopy frame (acquisition index)")
-    fig.suptitle("MoCap-based initial pose minus truth (camera axes: y = out-of-plane)")
+    fig.suptitle("MoCap-based initial pose minus truth (camera axes: y = out-of-plane; ZXY angles = "
+                 "thesis x_rt, y_rt, z_rt)")
     fig.tight_layout()
     p = out / "init_errors.png"
     fig.savefig(p, dpi=110)
@@ -441,12 +454,13 @@ def _table(report: dict) -> str:
     lines = [f"session {report['session']}: {report['frames']} frames ({report['frames_estimated']} paired), "
              f"camera from {report['camera']['source']} {report['camera']['file']}",
              *(f"  frame {u['acquisition_index']} not used: {u['reason']}" for u in report["unused_frames"][:10]),
-             f"{'':24}{'x_tr':>8}{'y_tr':>8}{'z_tr':>8}{'x_rt':>8}{'y_rt':>8}{'z_rt':>8}   (signed mean; mm, deg)"]
+             f"{'':24}{'x_tr':>8}{'y_tr':>8}{'z_tr':>8}{'alpha':>8}{'beta':>8}{'gamma':>8}   (signed mean; mm, deg; "
+             "ZXY angles = thesis x_rt, y_rt, z_rt)"]
 
     def row(name, s):
         t = s.get("signed_translation_error_mm") or s["translation_error_mm"]
         r = s.get("signed_rotation_error_deg") or s["rotation_error_deg"]
-        vals = [t[a] for a in _AXES] + [r[a] for a in _AXES]
+        vals = [t[a] for a in _AXES] + [r[a] for a in _ANGLES]
         return f"{name:<24}" + "".join(f"{v:8.2f}" for v in vals) + f"   n={s['frames']}"
 
     for m, s in report["methods"].items():
@@ -460,7 +474,7 @@ def _table(report: dict) -> str:
         f"{v:8.2f}" for v in [*th["translation_mm"].values(), *th["rotation_deg"].values()]))
     d = report["method_difference"]
     lines.append(f"AD_AP vs THI: {d['translation_mm']:.2f} mm, rotation "
-                 + ", ".join(f"{a} {d['rotation_deg'][a]:.2f}" for a in _AXES) + " deg "
+                 + ", ".join(f"{a} {d['rotation_deg'][a]:.2f}" for a in _ANGLES) + " deg "
                  "(thesis 0.39 mm; 0.32, 0.61, 2.16 deg)")
     return "\n".join(lines)
 

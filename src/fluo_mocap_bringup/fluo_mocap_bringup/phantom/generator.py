@@ -529,6 +529,7 @@ def generate(cfg: PhantomConfig, out: str | Path, *, T_cam_from_mocap: RigidTran
         "sid_true_mm": sid_true, "sid_nominal_mm": sid_nom, "sid_error_pct": cfg.sid_error_pct,
         "source_to_aim_mm": src_to_patient, "aim_mocap_mm": scene.aim_mocap_mm,
         "T_cam_from_mocap": T_cam_from_mocap.as_matrix(),
+        "pose6_euler_order": Pose6.from_array(np.zeros(6)).order,
         "clock_offset_ms": cfg.clock_offset_ms, "clock_drift_ppm": cfg.clock_drift_ppm,
         "clock_model": "t_fluoro_ns = fluoro_t0_ns + (1 + drift_ppm 1e-6) t_mocap_ns + offset_ms 1e6",
         "fluoro_t0_ns": SESSION_EPOCH_NS + int(cfg.seed % 50) * 60_000_000_000,
