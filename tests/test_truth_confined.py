@@ -15,6 +15,7 @@ MODULES = [
     "fluo_init/fluo_init/evaluate.py",
     "fluo_calib/fluo_calib/evaluate_sync.py",
     "fluo_calib/fluo_calib/evaluate_projection.py",
+    "fluo_register/fluo_register/evaluate.py",
 ]
 #: Names that read truth when called or used.
 READERS = {"load_truth", "_load_truth", "truth_errors", "_mesh_bone_shift"}

@@ -6,6 +6,9 @@
   <description>2D-3D registration: DRR rendering, similarity metrics, bounded two-stage Powell.</description>
   <maintainer email="maintainers@fluo-mocap.invalid">fluo-mocap maintainers</maintainer>
   <license>Apache-2.0</license>
+  <exec_depend>fluo_common</exec_depend>
+  <exec_depend>fluo_calib</exec_depend>
+  <exec_depend>fluo_init</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>geometry_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>

@@ -6,18 +6,21 @@ PACKAGE = "fluo_register"
 
 # Console scripts of this package; each is a ``module:main`` with ``--help``.
 CONSOLE_SCRIPTS = [
+    "registration_node = fluo_register.nodes.registration_node:main",
 ]
 
 # What this package plugs into the application (fluo_common.plugins): graph roles, `fluo` verbs and
-# `fluo eval` stages, each an entry point naming a spec in a light module (nothing registered yet; e.g.
-#   "fluo.roles": ["registration = fluo_register.plugin:REGISTRATION_ROLE"],
-#   "fluo.verbs": ["register = fluo_register.plugin:REGISTER_VERB"],
-#   "fluo.eval": ["register = fluo_register.plugin:REGISTER_EVAL"],
-# with fluo_register/plugin.py holding RoleSpec / CommandSpec objects). Bringup needs no edit.
+# `fluo eval` stages, each naming a spec in the light module fluo_register/plugin.py.
 PLUGINS: dict[str, list[str]] = {
-    "fluo.roles": [],
-    "fluo.verbs": [],
-    "fluo.eval": [],
+    "fluo.roles": [
+        "registration = fluo_register.plugin:REGISTRATION_ROLE",
+    ],
+    "fluo.verbs": [
+        "register = fluo_register.plugin:REGISTER_VERB",
+    ],
+    "fluo.eval": [
+        "register = fluo_register.plugin:REGISTER_EVAL",
+    ],
 }
 
 setup(

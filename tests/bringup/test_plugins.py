@@ -97,23 +97,25 @@ def dummy(tmp_path, monkeypatch) -> Path:
 # ---------------------------------------------------------------- the real packages
 def test_the_real_packages_plug_in():
     found = roles()
-    for role in (MOCAP_REPLAY, FLUORO_REPLAY, SYNC, "calibration", "initializer", "segmentation", RECORDER):
+    for role in (MOCAP_REPLAY, FLUORO_REPLAY, SYNC, "calibration", "initializer", "segmentation", "registration",
+                 RECORDER):
         assert role in found and found[role].available, (role, found.get(role))
     order = list(found)
     # start order: replays, sync, calibration, initializer, segmentation, ..., recorder last
     assert order.index(MOCAP_REPLAY) < order.index(FLUORO_REPLAY) < order.index(SYNC) < order.index(
-        "calibration") < order.index("initializer") < order.index("segmentation") < order.index(RECORDER)
+        "calibration") < order.index("initializer") < order.index("segmentation") < order.index(
+        "registration") < order.index(RECORDER)
     assert [r for r in order if found[r].available][-1] == RECORDER
     assert found[RECORDER].spec.optional and found[SYNC].spec.reads_mocap
     assert found["segmentation"].spec.params["queue_size"] >= 25
     v = verbs()
-    for verb in ("info", "phantom", "run", "bag", "calibrate", "segment", "eval", "demo"):
+    for verb in ("info", "phantom", "run", "bag", "calibrate", "segment", "register", "eval", "demo"):
         assert verb in v and v[verb].available, verb
     assert v["calibrate"].spec.module == "fluo_calib.cli" and v["calibrate"].distribution == "fluo_calib"
     s = eval_stages()
-    for stage in ("sync", "projection", "init", "segment"):
+    for stage in ("sync", "projection", "init", "segment", "register"):
         assert stage in s and s[stage].available, stage
-    assert "register" not in s  # fluo_register has no evaluation yet, so it registers none
+    assert found["registration"].spec.params["queue_size"] >= 64
 
 
 def test_listing_imports_no_heavy_module():

@@ -17,7 +17,8 @@ import time
 import pytest
 from _segment_helpers import make_calibrated_phantoms, make_phantoms
 
-pytestmark = pytest.mark.slow
+# the module fixture trains for ~4 min on idle cores, 15-25 min on shared ones (pytest-timeout 900 s)
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(2400)]
 
 SCALE = 0.12          # 156x159 px frames at 2.7 mm
 SECONDS = 3.0

@@ -59,7 +59,9 @@ from fluo_init.smoothing import smooth_poses
 __all__ = [
     "THESIS_TABLE_3_1",
     "THESIS_TABLE_3_2",
+    "LabInitialPoses",
     "evaluate_session",
+    "lab_initial_poses",
     "main",
     "pose_errors",
 ]
@@ -206,6 +208,60 @@ def _paired_instants(session: Session, trial) -> tuple[np.ndarray, np.ndarray, l
     unused = [{"acquisition_index": int(acq[i]), "reason": "no exposure pulse paired with the frame"}
               for i in range(acq.size) if pf[i] < 0]
     return acq, t, unused
+
+
+@dataclass(frozen=True)
+class LabInitialPoses:
+    """The AD_AP initial poses of a walk session from what a lab has (for other stages' evaluations).
+
+    Attributes
+    ----------
+    acquisition_indices : ndarray, shape (N,)
+        Frames paired with an exposure pulse.
+    pulse_times_ns : ndarray, shape (N,)
+        Their paired pulse instants (MoCap clock).
+    estimates : list of InitialPose
+        One per paired frame (``ok`` False, with the reason, where markers are missing).
+    unused : list of dict
+        Frames without a pulse, with the reason.
+    intrinsics : Intrinsics
+        The calibrated intrinsics.
+    T_cam_from_mocap : RigidTransform
+    camera : dict
+        Where the camera came from (``source``, ``file``, ``notes``).
+    """
+
+    acquisition_indices: np.ndarray
+    pulse_times_ns: np.ndarray
+    estimates: list
+    unused: list
+    intrinsics: object
+    T_cam_from_mocap: RigidTransform
+    camera: dict
+
+
+def lab_initial_poses(session: Session, *, calibration: str | Path | None = None,
+                      config: InitConfig | None = None) -> LabInitialPoses:
+    """Initial poses of every paired frame as the graph makes them: the session's calibration (or
+    ``calibration``; none is an error naming ``calibration.file``), the sync pairing, markers at the
+    paired pulse time, the AD_AP reference cubes. Reads no truth."""
+    from fluo_common.io.c3d import read_c3d
+    from fluo_common.io.volume import read_volume
+
+    trial = read_c3d(session.c3d_path)
+    T_cam_from_mocap, cam_info, cam = _camera(session, trial, calibration)
+    cfg = config or InitConfig(leg=session.leg)
+    if session.bone_path is None:
+        raise ValueError(f"{session.root / 'session.yaml'}: field 'files.bone' is missing: the initial pose "
+                         "needs the segmented femur")
+    init = Initializer(BoneModel.from_volume(read_volume(session.bone_path), cfg, source=session.bone_path), cfg)
+    acq, t_pulse, unused = _paired_instants(session, trial)
+    paired = t_pulse >= 0
+    wanted = required_markers(cfg.shaft_method, cfg.prefix)
+    markers = marker_dicts(markers_at(trial.frame_times_ns(), trial.points_mm, t_pulse[paired]),
+                           list(trial.labels), wanted=wanted)
+    est = [init.estimate(mk, T_cam_from_mocap) for mk in markers]
+    return LabInitialPoses(acq[paired], t_pulse[paired], est, unused, cam.intrinsics, T_cam_from_mocap, cam_info)
 
 
 def load_registered_poses(path: str | Path) -> dict[int, RigidTransform]:

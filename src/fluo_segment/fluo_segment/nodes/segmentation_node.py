@@ -292,6 +292,10 @@ class SegmentationNode(Node):
         """Frames received but not yet segmented (queued)."""
         return self._queue.pending()
 
+    def idle(self) -> bool:
+        """No frame waits and none is in work (the runner waits for this before it ends a run)."""
+        return self._queue.idle()
+
     def summary(self) -> dict:
         q = self._queue.stats
         with self._lock:

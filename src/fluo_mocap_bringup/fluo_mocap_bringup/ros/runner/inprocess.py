@@ -63,7 +63,9 @@ def run_in_process(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: li
             nodes[role] = node
             spinners.add(node)
         freeze_heap()
-        wait_for_end(monitor, roles, config, t0)
+        # a node with work in hand (``idle()`` false: segmentation, registration) keeps the run going
+        wait_for_end(monitor, roles, config, t0, busy=lambda: any(
+            not n.idle() for n in list(nodes.values()) if callable(getattr(n, "idle", None))))
     except KeyboardInterrupt:
         print("fluo run: interrupted, stopping", file=sys.stderr)
     finally:

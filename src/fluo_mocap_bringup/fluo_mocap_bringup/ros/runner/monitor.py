@@ -90,12 +90,16 @@ def make_monitor(context, roles: Iterable[str], *, skip: frozenset[str] = frozen
     return RunMonitor()
 
 
-def finished(monitor, roles: Iterable[str], drain_s: float) -> bool:
+def finished(monitor, roles: Iterable[str], drain_s: float, busy: Callable[[], bool] | None = None) -> bool:
     """Whether the run is over: every ending role of the run (:data:`ENDING_ROLES`) reported ``done``
-    or ``stopped`` and no topic moved for ``drain_s`` seconds. A run without such roles never ends by
-    itself (Ctrl-C, ``--timeout``)."""
+    or ``stopped``, no topic moved for ``drain_s`` seconds and ``busy()`` (a node still working on
+    frames it has, e.g. a registration of ~1 s per frame that publishes nothing meanwhile) is false.
+    A run without such roles never ends by itself (Ctrl-C, ``--timeout``)."""
     waits = [r for r in roles if r in ENDING_ROLES]
     if not waits:
+        return False
+    if busy is not None and busy():
+        monitor.last_change = time.monotonic()  # its results still to come count as movement
         return False
     for r in waits:
         peer = monitor.progress.peer(r)
@@ -105,12 +109,12 @@ def finished(monitor, roles: Iterable[str], drain_s: float) -> bool:
 
 
 def wait_for_end(monitor, roles: Iterable[str], config: RunConfig, t0: float,
-                 check: Callable[[], None] | None = None) -> None:
+                 check: Callable[[], None] | None = None, busy: Callable[[], bool] | None = None) -> None:
     """Poll until the run is over (:func:`finished`) or ``--timeout``; ``check()`` may raise."""
     roles = list(roles)
     while True:
         time.sleep(0.05)
-        if finished(monitor, roles, config.drain_s):
+        if finished(monitor, roles, config.drain_s, busy):
             return
         if check is not None:
             check()

@@ -1,0 +1,384 @@
+"""``fluo eval register SESSION``: 2D-3D registration against phantom truth (thesis 3.2.3, Fig. 3.6 / 3.7).
+
+What it estimates uses only what a lab has: the session's calibration (``calibration.file`` or
+``--calibration``; none is an error), the sync pairing and the markers at the paired pulse time (the
+initializer's AD_AP poses, :func:`fluo_init.evaluate.lab_initial_poses`), the DICOM frames, the bone
+model (``files.bone``) and, for the ``sm`` metric, segmentation masks (``--masks DIR`` of
+``<DICOM stem>_mask.png`` files, as ``fluo segment predict`` writes them; without it ``sm`` is not
+evaluated, and says so).
+
+Strategies (thesis 2.2.5; ``tracking`` is ours):
+
+* ``reference``: ``--reference-starts`` (10) starts per frame, each DoF uniform in +-6.2 mm / +-4.2 deg
+  about the TRUE pose (the thesis's protocol: perturbed manual registrations), Normal bounds;
+* ``mocap_normal`` / ``mocap_large``: from the MoCap-based initial pose, Table 2.2's bounds;
+* ``tracking``: the first frame from its initial pose, every next one from the previous registered
+  pose moved by the MoCap motion between the two exposures (:func:`fluo_register.optimise.tracking_start`),
+  falling back to the initial pose after a "poor" or failed frame; Normal bounds.
+
+What it reads from truth/, and only in ``_truth_for_comparison``: the true ``T_cam_from_bone`` of each
+frame (matched by acquisition index), (1) to compare and (2) as the centre of the Reference starts (that
+strategy is *defined* by the truth; the others never see it).
+
+Errors, per frame and DoF (signed; JSON reports mean absolute, SD, success rates):
+
+* ``knee``: the result as a perturbation of the truth (:func:`fluo_register.optimise.perturbation_of`):
+  translation of the model's rotation centre (near the knee) along the camera axes x (in-plane
+  horizontal), y (out-of-plane), z (in-plane vertical) in mm, and the rotation vector about the bone
+  axes in degrees. Success (issue 14): in-plane (x, z) <= 1 mm, out-of-plane <= 5 mm, each rotation
+  <= 2 deg.
+* ``pose6``: the thesis's own parameters, DiffDRR ``t_used`` (the bone-volume origin in the camera
+  frame) and the ZXY Euler angles (alpha, beta, gamma = the thesis's x_rt, y_rt, z_rt), for
+  comparison with its figures.
+
+Examples::
+
+    fluo eval register runs/walk --frames 10 --json
+    fluo eval register runs/walk --strategies mocap_normal,tracking --metrics sm --masks runs/pred
+    fluo eval register runs/walk --frames 20 --plots runs/walk/plots
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fluo_common.session import Session, load_session
+from fluo_common.transforms import Pose6, RigidTransform
+from fluo_register.metrics import METRICS, parse_metric
+from fluo_register.optimise import RegisterConfig, Registrar, perturb, perturbation_of, tracking_start
+from fluo_register.render import RenderModel
+
+__all__ = ["STRATEGIES", "SUCCESS", "THESIS", "evaluate_session", "main", "write_plots"]
+
+#: Start strategies.
+STRATEGIES = ("reference", "mocap_normal", "mocap_large", "tracking")
+#: Success thresholds (issue 14): in-plane mm, out-of-plane mm, rotation deg.
+SUCCESS = {"in_plane_mm": 1.0, "out_of_plane_mm": 5.0, "rotation_deg": 2.0}
+#: Reference start range (thesis 2.2.5): uniform per DoF.
+REFERENCE_RANGE = {"translation_mm": 6.2, "rotation_deg": 4.2}
+#: What the thesis and the paper it cites report (Figure 3.7's bars are given only as a figure).
+THESIS = {
+    "figure_3_7": "means and SDs per DoF are given only graphically; the text says: in-plane x, z similar for "
+                  "MoCap-Normal and Reference; out-of-plane y and the three rotations larger errors and "
+                  "variability for the MoCap conditions; Reference low SDs on every DoF",
+    "tsai_2010_wems": {"in_plane_mm": 0.77, "out_of_plane_mm": 3.06, "rotation_deg": 1.13},
+}
+_DOF = ("x", "y", "z", "rx", "ry", "rz")
+
+
+def _load_masks(session: Session, masks_dir: Path) -> dict[int, np.ndarray]:
+    """``<DICOM stem>_mask.png`` of ``masks_dir`` by acquisition index (frames without one are left out)."""
+    from PIL import Image
+
+    from fluo_common.io.dicom import read_fluoro
+
+    series = read_fluoro(session.fluoro_path)
+    if not masks_dir.is_dir():
+        raise ValueError(f"--masks {masks_dir}: no such folder")
+    out = {}
+    for k, f in enumerate(series.files):
+        p = masks_dir / f"{Path(f).stem}_mask.png"
+        if p.is_file():
+            out[int(series.acquisition_indices[k])] = np.asarray(Image.open(p)) > 0
+    if not out:
+        raise ValueError(f"--masks {masks_dir}: no <DICOM stem>_mask.png file for the session's frames")
+    return out
+
+
+def _truth_for_comparison(session: Session, acq: list[int]) -> dict[int, RigidTransform]:
+    """The answer key: true ``T_cam_from_bone`` of frames ``acq`` (acquisition indices), in the frame of
+    ``files.bone``. The only function that reads truth."""
+    from fluo_common.truth import load_truth
+
+    if not session.has_truth:
+        raise ValueError(f"{session.root}: no truth/ folder; `fluo eval register` compares with a phantom's "
+                         "truth (fluo phantom OUT --kind walk)")
+    truth = load_truth(session.root)
+    if session.bone_path is not None and session.bone_path.name.lower().endswith((".stl", ".ply", ".obj")):
+        raise ValueError(f"{session.root / 'session.yaml'}: files.bone is a mesh; evaluate with the volume "
+                         "(files.bone: bone/femur.nii.gz)")
+    pos = {int(k): i for i, k in enumerate(truth.frame_indices)}
+    missing = [k for k in acq if k not in pos]
+    if missing:
+        raise ValueError(f"{session.root}: truth has no pose for acquisition indices {missing[:5]}")
+    return {k: truth.T_cam_from_bone_at(pos[k]) for k in acq}
+
+
+def _errors(T: RigidTransform, T_true: RigidTransform, centre_mm: np.ndarray) -> dict[str, np.ndarray]:
+    knee = perturbation_of(T, T_true, centre_mm)
+    a = Pose6.from_T_cam_from_bone(T).as_array()
+    b = Pose6.from_T_cam_from_bone(T_true).as_array()
+    rot = (np.degrees(a[:3] - b[:3]) + 180.0) % 360.0 - 180.0
+    return {"knee": knee, "pose6": np.concatenate([a[3:] - b[3:], rot])}
+
+
+def _success(knee: np.ndarray) -> bool:
+    return bool(max(abs(knee[0]), abs(knee[2])) <= SUCCESS["in_plane_mm"]
+                and abs(knee[1]) <= SUCCESS["out_of_plane_mm"]
+                and np.max(np.abs(knee[3:])) <= SUCCESS["rotation_deg"])
+
+
+def _cell_summary(rows: list[dict]) -> dict:
+    if not rows:
+        return {"registrations": 0}
+    knee = np.array([r["error_knee"] for r in rows])
+    p6 = np.array([r["error_pose6"] for r in rows])
+    ok = np.array([r["success"] for r in rows])
+    frames = sorted({r["index"] for r in rows})
+    per_frame_ok = [np.mean([r["success"] for r in rows if r["index"] == f]) for f in frames]
+    return {
+        "registrations": len(rows), "frames": len(frames),
+        "mean_abs_error_knee": dict(zip(_DOF, np.round(np.mean(np.abs(knee), 0), 3).tolist(), strict=True)),
+        "sd_error_knee": dict(zip(_DOF, np.round(np.std(knee, 0), 3).tolist(), strict=True)),
+        "mean_abs_error_pose6": dict(zip(("tx", "ty", "tz", "alpha", "beta", "gamma"),
+                                         np.round(np.mean(np.abs(p6), 0), 3).tolist(), strict=True)),
+        "success_rate": round(float(ok.mean()), 4),
+        "frames_all_starts_succeeded": round(float(np.mean([v == 1.0 for v in per_frame_ok])), 4),
+        "s_per_registration": round(float(np.mean([r["time_s"] for r in rows])), 3),
+        "evals_per_registration": round(float(np.mean([r["n_evals"] for r in rows])), 1),
+        "quality": {q: int(sum(r["quality"] == q for r in rows)) for q in ("good", "check", "poor", "failed")},
+        "on_bound": int(sum(bool(r["on_bound"]) for r in rows)),
+    }
+
+
+def evaluate_session(session_path: str | Path, *, calibration: str | Path | None = None,
+                     strategies: tuple[str, ...] = STRATEGIES, metrics: tuple[str, ...] = ("wems", "ned", "ncc"),
+                     frames: int | None = 10, masks: str | Path | None = None, reference_starts: int = 10,
+                     seed: int = 0, progress: bool = True) -> tuple[dict, list[dict]]:
+    """Run the evaluation; returns ``(report, rows)`` (rows: one per registration, for the plots).
+
+    Parameters
+    ----------
+    session_path : path
+        A phantom walk session with a calibration.
+    calibration : path, optional
+        Instead of the session's ``calibration.file``.
+    strategies, metrics : tuple of str
+        Subsets of :data:`STRATEGIES` and :data:`fluo_register.metrics.METRICS`.
+    frames : int or None
+        The first N frames with an initial pose (consecutive, so tracking tracks); None = all.
+    masks : path, optional
+        Segmentation masks for ``sm`` (module docstring).
+    reference_starts : int
+        Starts per frame of the Reference strategy.
+    seed : int
+        Random seed of the Reference starts.
+    """
+    from fluo_common.io.dicom import read_fluoro
+    from fluo_common.io.volume import read_volume
+    from fluo_init.evaluate import lab_initial_poses
+
+    for s in strategies:
+        if s not in STRATEGIES:
+            raise ValueError(f"--strategies: {s!r} is not one of {', '.join(STRATEGIES)}")
+    for m in metrics:
+        parse_metric(m)
+    session = load_session(session_path)
+    if session.kind != "walk":
+        raise ValueError(f"{session.root / 'session.yaml'}: field 'kind' is {session.kind!r}; "
+                         "`fluo eval register` needs a walk session")
+    notes = []
+    metrics = tuple(metrics)
+    mask_by_index = _load_masks(session, Path(masks)) if masks is not None else {}
+    if any("sm" in parse_metric(m) for m in metrics) and not mask_by_index:
+        metrics = tuple(m for m in metrics if "sm" not in parse_metric(m))
+        notes.append("sm not evaluated: it needs segmentation masks (--masks DIR of <DICOM stem>_mask.png)")
+    lab = lab_initial_poses(session, calibration=calibration)
+    series = read_fluoro(session.fluoro_path)
+    pos = {int(k): i for i, k in enumerate(series.acquisition_indices)}
+    usable = [(int(k), e) for k, e in zip(lab.acquisition_indices, lab.estimates, strict=True) if e.ok]
+    unused = list(lab.unused) + [{"acquisition_index": int(k), "reason": e.reason}
+                                 for k, e in zip(lab.acquisition_indices, lab.estimates, strict=True) if not e.ok]
+    if frames is not None:
+        usable = usable[: int(frames)]
+    if not usable:
+        raise ValueError(f"{session.root}: no frame has an initial pose (see unused_frames)")
+    model = RenderModel.from_volume(read_volume(session.bone_path))
+    K = lab.intrinsics
+    img0 = series.frame(pos[usable[0][0]])
+    if (K.height_px, K.width_px) != img0.shape:
+        K = K.scaled(img0.shape[1] / K.width_px)
+    # the answer key: compared with, and the centre of the Reference starts (module docstring)
+    answer_key = _truth_for_comparison(session, [k for k, _ in usable])
+    rng = np.random.default_rng(seed)
+    registrars = {}
+    rows: list[dict] = []
+    t_start = time.perf_counter()
+    total = len(usable) * sum(reference_starts if s == "reference" else 1 for s in strategies) * len(metrics)
+    done = 0
+    prev: dict[str, tuple] = {}
+    for k, est in usable:
+        image = series.frame(pos[k])
+        mask = mask_by_index.get(k)
+        for metric in metrics:
+            if "sm" in parse_metric(metric) and mask is None:
+                continue
+            for strategy in strategies:
+                bounds = "large" if strategy == "mocap_large" else "normal"
+                key = (metric, bounds)
+                if key not in registrars:
+                    registrars[key] = Registrar(model, K, RegisterConfig(metric=metric, bounds=bounds))
+                reg = registrars[key]
+                fixed = reg.prepare(image, mask=mask)
+                if strategy == "reference":
+                    starts = []
+                    for _ in range(reference_starts):
+                        x0 = np.concatenate([rng.uniform(-1, 1, 3) * REFERENCE_RANGE["translation_mm"],
+                                             rng.uniform(-1, 1, 3) * REFERENCE_RANGE["rotation_deg"]])
+                        starts.append(perturb(answer_key[k], x0, model.centre_mm))
+                elif strategy == "tracking" and metric in prev and prev[metric][2].ok \
+                        and prev[metric][2].quality in ("good", "check"):
+                    _, p_init, p_res = prev[metric]
+                    starts = [tracking_start(p_res.T_cam_from_bone, p_init, est.T_cam_from_bone)]
+                else:
+                    starts = [est.T_cam_from_bone]
+                for T0 in starts:
+                    res = reg.register(image, T0, mask=mask, fixed=fixed)
+                    done += 1
+                    row = {"index": k, "strategy": strategy, "metric": metric, "ok": res.ok,
+                           "quality": res.quality, "time_s": res.time_s, "n_evals": res.n_evals,
+                           "on_bound": list(res.on_bound), "score": res.score,
+                           "depth_halfwidth_mm": res.quality_basis.get("depth_halfwidth_mm")}
+                    start_err = _errors(T0, answer_key[k], model.centre_mm)["knee"]
+                    row["start_error_knee"] = start_err.round(3).tolist()
+                    if res.ok:
+                        e = _errors(res.T_cam_from_bone, answer_key[k], model.centre_mm)
+                        row |= {"error_knee": e["knee"].round(4).tolist(), "error_pose6": e["pose6"].round(4).tolist(),
+                                "success": _success(e["knee"])}
+                    rows.append(row)
+                    if strategy == "tracking":
+                        prev[metric] = (k, est.T_cam_from_bone, res)
+                    if progress:
+                        print(f"\r[{done}/{total}] frame {k} {metric} {strategy}: "
+                              f"{'ok' if res.ok and row['success'] else 'miss'} {res.time_s:.2f} s",
+                              end="", file=sys.stderr, flush=True)
+    if progress:
+        print(file=sys.stderr)
+    cells = {s: {m: _cell_summary([r for r in rows if r["strategy"] == s and r["metric"] == m and r["ok"]])
+                 for m in metrics} for s in strategies}
+    failed = [r for r in rows if not r["ok"]]
+    report = {
+        "session": str(session.root), "frames": len(usable), "frame_indices": [k for k, _ in usable],
+        "unused_frames": unused, "camera": lab.camera, "strategies": list(strategies), "metrics": list(metrics),
+        "success_thresholds": SUCCESS, "reference_range": REFERENCE_RANGE, "table": cells,
+        "failed_registrations": len(failed), "notes": notes, "thesis": THESIS,
+        "wall_s": round(time.perf_counter() - t_start, 1), "euler_order": "ZXY",
+    }
+    return report, rows
+
+
+def write_plots(report: dict, rows: list[dict], out_dir: str | Path) -> list[Path]:
+    """Figure 3.6 analogue (per-frame signed errors per DoF, one panel per DoF, each strategy x metric)
+    and Figure 3.7 analogue (mean +- SD of the absolute errors per DoF per condition)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    conds = [(s, m) for s in report["strategies"] for m in report["metrics"]]
+    units = ["mm"] * 3 + ["deg"] * 3
+    names = ["x in-plane", "y out-of-plane", "z in-plane", "rot x (bone)", "rot y (bone)", "rot z (bone)"]
+    fig, axes = plt.subplots(2, 3, figsize=(15, 8))
+    for d, ax in enumerate(axes.ravel()):
+        for c, (s, m) in enumerate(conds):
+            v = [r["error_knee"][d] for r in rows if r["ok"] and r["strategy"] == s and r["metric"] == m]
+            ax.scatter(np.full(len(v), c) + np.random.default_rng(c).uniform(-0.2, 0.2, len(v)), v, s=6)
+        lim = SUCCESS["out_of_plane_mm"] if d == 1 else SUCCESS["in_plane_mm"] if d < 3 else SUCCESS["rotation_deg"]
+        ax.axhspan(-lim, lim, color="g", alpha=0.1)
+        ax.set_xticks(range(len(conds)), [f"{s}\n{m}" for s, m in conds], fontsize=6, rotation=90)
+        ax.set_title(f"{names[d]} ({units[d]})")
+        ax.grid(alpha=0.3)
+    fig.suptitle("Registration errors per frame (cf. thesis Fig. 3.6); green: success band")
+    fig.tight_layout()
+    p1 = out / "register_errors.png"
+    fig.savefig(p1, dpi=100)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(14, 5))
+    width = 0.8 / max(len(conds), 1)
+    for c, (s, m) in enumerate(conds):
+        cell = report["table"][s][m]
+        if not cell.get("registrations"):
+            continue
+        mean = [cell["mean_abs_error_knee"][k] for k in _DOF]
+        sd = [cell["sd_error_knee"][k] for k in _DOF]
+        ax.bar(np.arange(6) + c * width, mean, width, yerr=sd, label=f"{s} / {m}", capsize=2)
+    t = THESIS["tsai_2010_wems"]
+    ax.plot([-0.2, 0.8, 1.8, 2.8], [t["in_plane_mm"], t["out_of_plane_mm"], t["in_plane_mm"], t["rotation_deg"]],
+            "k*", ms=10, label="Tsai 2010 (WEMS, cadaver): 0.77 mm, 3.06 mm, 1.13 deg")
+    ax.set_xticks(np.arange(6) + 0.4 - width / 2, [f"{n} ({u})" for n, u in zip(names, units, strict=True)])
+    ax.set_ylabel("mean |error| +- SD")
+    ax.legend(fontsize=7, ncol=3)
+    ax.set_title("Registration errors by condition (cf. thesis Fig. 3.7, whose bars are given only graphically)")
+    ax.grid(alpha=0.3, axis="y")
+    fig.tight_layout()
+    p2 = out / "register_summary.png"
+    fig.savefig(p2, dpi=100)
+    plt.close(fig)
+    return [p1, p2]
+
+
+def _table(report: dict) -> str:
+    lines = [f"session {report['session']}: {report['frames']} frames, camera from {report['camera']['file']}",
+             f"{'strategy':<14}{'metric':<7}{'n':>4}{'x':>7}{'y':>7}{'z':>7}{'rx':>7}{'ry':>7}{'rz':>7}"
+             f"{'succ':>7}{'s/reg':>7}{'evals':>7}   (mean |error| at the knee: mm, deg)"]
+    for s, by in report["table"].items():
+        for m, c in by.items():
+            if not c.get("registrations"):
+                lines.append(f"{s:<14}{m:<7}   0")
+                continue
+            e = c["mean_abs_error_knee"]
+            lines.append(f"{s:<14}{m:<7}{c['registrations']:>4}" + "".join(f"{e[k]:7.2f}" for k in _DOF)
+                         + f"{c['success_rate']:7.2f}{c['s_per_registration']:7.2f}{c['evals_per_registration']:7.0f}")
+    t = THESIS["tsai_2010_wems"]
+    lines.append(f"Tsai 2010 (WEMS): in-plane {t['in_plane_mm']} mm, out-of-plane {t['out_of_plane_mm']} mm, "
+                 f"{t['rotation_deg']} deg")
+    lines += report["notes"]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(
+        prog="fluo eval register", description=__doc__.split("\n\n")[0],
+        epilog=__doc__[__doc__.index("Examples::"):].replace("Examples::", "examples:"),
+        formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("session", help="phantom walk session (with truth/ and a calibration)")
+    p.add_argument("--calibration", help="calibration file instead of the session's calibration.file")
+    p.add_argument("--strategies", default=",".join(STRATEGIES),
+                   help=f"comma-separated, of {', '.join(STRATEGIES)} (default all)")
+    p.add_argument("--metrics", default="wems,ned,ncc",
+                   help=f"comma-separated, of {', '.join(METRICS)} (default wems,ned,ncc; sm needs --masks)")
+    p.add_argument("--frames", type=int, default=10,
+                   help="the first N frames with an initial pose (default 10; 0 = all)")
+    p.add_argument("--masks", help="folder of <DICOM stem>_mask.png segmentation masks (for sm)")
+    p.add_argument("--reference-starts", type=int, default=10, help="starts per frame of Reference (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the Reference starts (default 0)")
+    p.add_argument("--json", action="store_true", help="print the JSON report instead of the table")
+    p.add_argument("--out", help="also write the JSON report (with every registration) to this file")
+    p.add_argument("--plots", help="write register_errors.png and register_summary.png to this folder")
+    a = p.parse_args(argv)
+    try:
+        report, rows = evaluate_session(
+            a.session, calibration=a.calibration, strategies=tuple(s for s in a.strategies.split(",") if s),
+            metrics=tuple(m for m in a.metrics.split(",") if m), frames=a.frames or None, masks=a.masks,
+            reference_starts=a.reference_starts, seed=a.seed, progress=not a.json)
+    except ValueError as exc:
+        print(f"fluo eval register: error: {exc}", file=sys.stderr)
+        return 2
+    if a.plots:
+        report["plots"] = [str(x) for x in write_plots(report, rows, a.plots)]
+    if a.out:
+        Path(a.out).write_text(json.dumps(report | {"registrations": rows}, indent=2, default=float))
+    print(json.dumps(report, indent=2, default=float) if a.json else _table(report))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

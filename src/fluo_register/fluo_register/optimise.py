@@ -1,0 +1,443 @@
+"""Bounded two-stage Powell registration of a bone model to one fluoroscopy frame (thesis 2.2.5).
+
+The thesis refined the MoCap-based initial pose by maximising a similarity between the fluoroscopy
+frame and a DRR with Powell's method, first over the translations, then over all six DoF, each DoF
+bounded by ``max_error`` about the start (Table 2.2). We keep that structure and add what it lacked:
+
+Search parameters
+-----------------
+A local perturbation ``x = (tx, ty, tz, rx, ry, rz)`` of the start pose ``T0 = T_cam_from_bone``:
+translations in mm along the *camera* axes (x in-plane horizontal, y out-of-plane along the beam,
+z in-plane vertical), rotations in degrees about the *bone* axes (RAS) through the model's rotation
+centre ``c`` near the knee (:attr:`fluo_register.render.RenderModel.centre_mm`)::
+
+    R(x) = R0 @ Rot(rx, ry, rz)                 (a rotation vector about the bone axes, degrees)
+    t(x) = t0 + R0 c - R(x) c + (tx, ty, tz)
+
+so ``x = 0`` is the start, the bone's knee stays put when it turns, and Table 2.2's bounds mean what
+they say (the volume centre, arbitrary for a real CT and ~60 mm proximal in the phantom, is not the
+pivot). A rotation vector has no wrap-around; Euler angles appear only at the interfaces
+(:class:`fluo_common.transforms.Pose6`). Powell works on ``x / bound`` in [-1, 1] per DoF.
+
+Stages
+------
+1. Translations only, at the coarse pyramid scale, from a few depth starts (``depth_starts_mm``, each
+   within the y bound): single-plane fluoroscopy determines depth only through the silhouette's scale,
+   so a line search along y from one start often stops in the wrong basin.
+2. All six DoF at the coarse scale from the best stage-1 result.
+3. All six DoF at the fine scale (a narrower box: ``fine_fraction`` of each bound about the stage-2
+   result, still clipped to the overall bounds).
+
+Quality
+-------
+Every result carries its evaluations, iterations, score and time, the DoFs that ended on a bound, the
+costs of the other metrics at the start and at the result (do they agree that it improved?) and the
+out-of-plane uncertainty from the cost's curvature along y (half-width of the parabola at which the
+cost rises by ``curvature_rise``). ``quality`` is "good" with no bound hit, metrics agreeing and a
+depth half-width below ``depth_halfwidth_ok_mm``; "check" with one issue; "poor" otherwise.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from scipy.optimize import minimize
+from scipy.spatial.transform import Rotation
+
+from fluo_common.camera import Intrinsics
+from fluo_common.transforms import Pose6, RigidTransform
+from fluo_register.metrics import METRICS, FixedImage, cost, parse_metric
+from fluo_register.render import RenderModel, explainable_mask, project_bounds, render
+
+__all__ = [
+    "BOUNDS",
+    "DOF",
+    "Bounds",
+    "RegisterConfig",
+    "Registrar",
+    "RegistrationResult",
+    "perturb",
+    "perturbation_of",
+    "tracking_start",
+]
+
+#: Names of the search parameters, in order.
+DOF = ("tx", "ty", "tz", "rx", "ry", "rz")
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """Search range about the start pose (thesis Table 2.2, ``max_error``).
+
+    Attributes
+    ----------
+    name : str
+    translation_mm : (float, float, float)
+        Along the camera axes x (in-plane horizontal), y (out-of-plane, along the beam), z (in-plane
+        vertical), mm.
+    rotation_deg : (float, float, float)
+        About the bone axes x, y, z (RAS) at the model's rotation centre, degrees.
+    """
+
+    name: str
+    translation_mm: tuple[float, float, float]
+    rotation_deg: tuple[float, float, float]
+
+    def as_array(self) -> np.ndarray:
+        """``(tx, ty, tz, rx, ry, rz)`` half-widths, mm and degrees, shape (6,)."""
+        return np.array([*self.translation_mm, *self.rotation_deg], dtype=float)
+
+
+#: Table 2.2 of the thesis.
+BOUNDS = {
+    "normal": Bounds("normal", (10.0, 40.0, 10.0), (20.0, 10.0, 10.0)),
+    "large": Bounds("large", (15.0, 50.0, 15.0), (30.0, 15.0, 15.0)),
+}
+
+
+@dataclass(frozen=True)
+class RegisterConfig:
+    """Every default of a registration (ROS parameters and CLI flags fill it).
+
+    Attributes
+    ----------
+    metric : {"wems", "ned", "sm", "ncc"} or a sum such as "sm+ned"
+        The similarity driving the search (``sm`` needs a segmentation mask;
+        :func:`fluo_register.metrics.parse_metric`).
+    bounds : {"normal", "large"}
+        Table 2.2's ``max_error`` setting.
+    coarse_scale, fine_scale : float
+        Image scales of the pyramid (1 = the full image).
+    depth_starts_mm : tuple of float
+        Depth (camera y) offsets of the stage-1 starts, clipped to the y bound.
+    fine_fraction : float
+        Stage 3 searches this fraction of each bound about the stage-2 result.
+    xtol, xtol_coarse, ftol : float
+        Powell's tolerances: ``xtol`` (fine stage) and ``xtol_coarse`` (stages 1-2) in bound-normalised
+        units (0.02 of Normal's bounds = 0.2 mm in-plane, 0.8 mm in depth, 0.2-0.4 deg), ``ftol``
+        relative.
+    max_evals_stage : int
+        Cost evaluations allowed per coarse Powell run.
+    max_evals_fine : int
+        Cost evaluations allowed for the fine stage (full-resolution renders are ~5x dearer).
+    max_cell_px : float
+        Model pyramid level of each scale: the coarsest whose cells are at most this many pixels wide
+        (:meth:`fluo_register.render.RenderModel.level_for_scale`).
+    max_px_per_voxel : float
+        Cells wider than this are split (:func:`fluo_register.render.render`). With 2 / 2.5 a full-
+        resolution phantom frame (324 x 332) renders from level 1 in 6.4 ms, NCC 0.99997 against level 0
+        (19 ms split, 25 ms level 0; 2-core development machine).
+    curvature_rise : float
+        Cost rise defining the depth half-width (quality).
+    depth_halfwidth_ok_mm : float
+        Depth half-width above which the result is flagged.
+    """
+
+    metric: str = "ned"
+    bounds: str = "normal"
+    coarse_scale: float = 0.5
+    fine_scale: float = 1.0
+    depth_starts_mm: tuple[float, ...] = (-15.0, 0.0, 15.0)
+    fine_fraction: float = 0.15
+    xtol: float = 5e-3
+    xtol_coarse: float = 0.02
+    ftol: float = 1e-4
+    max_evals_stage: int = 200
+    max_evals_fine: int = 150
+    max_cell_px: float = 2.0
+    max_px_per_voxel: float = 2.5
+    curvature_rise: float = 0.002
+    depth_halfwidth_ok_mm: float = 10.0
+
+    def __post_init__(self) -> None:
+        try:
+            parse_metric(self.metric)
+        except ValueError:
+            raise ValueError(f"RegisterConfig.metric must be one of {', '.join(METRICS)} or a sum such as "
+                             f"sm+ned; got {self.metric!r}") from None
+        if self.bounds not in BOUNDS:
+            raise ValueError(f"RegisterConfig.bounds must be one of {', '.join(BOUNDS)}; got {self.bounds!r}")
+        for name in ("coarse_scale", "fine_scale"):
+            v = getattr(self, name)
+            if not 0 < v <= 1:
+                raise ValueError(f"RegisterConfig.{name} must be in (0, 1], got {v}")
+        if not 0 < self.fine_fraction <= 1:
+            raise ValueError(f"RegisterConfig.fine_fraction must be in (0, 1], got {self.fine_fraction}")
+        for name in ("max_evals_stage", "max_evals_fine"):
+            if getattr(self, name) < 10:
+                raise ValueError(f"RegisterConfig.{name} must be >= 10, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class RegistrationResult:
+    """The outcome of one frame's registration; ``ok`` False carries the reason.
+
+    Attributes
+    ----------
+    ok : bool
+    reason : str
+    T_cam_from_bone : RigidTransform or None
+    pose6 : Pose6 or None
+        The result as DiffDRR-convention 6-DoF (ZXY Euler angles).
+    T_start : RigidTransform
+    x : ndarray, shape (6,)
+        The result as a perturbation of the start (mm, degrees; :data:`DOF`).
+    score : float
+        Final cost (lower is better) of the metric used, at the fine scale.
+    n_evals, n_iterations : int
+    time_s : float
+    on_bound : tuple of str
+        The DoF names (``tx ty tz rx ry rz``) that ended within 2 % of their bound.
+    quality : {"good", "check", "poor", "failed"}
+    quality_basis : dict
+        What the flag is based on: ``score``, ``start_score``, ``on_bound``, ``metrics_agree`` (every
+        other metric's cost went down from start to result), ``other_metrics`` (their costs at start
+        and result), ``depth_halfwidth_mm`` (out-of-plane uncertainty from the cost curvature).
+    metric : str
+    """
+
+    ok: bool
+    reason: str = ""
+    T_cam_from_bone: RigidTransform | None = None
+    pose6: Pose6 | None = None
+    T_start: RigidTransform | None = None
+    x: np.ndarray = field(default_factory=lambda: np.full(6, np.nan))
+    score: float = float("nan")
+    n_evals: int = 0
+    n_iterations: int = 0
+    time_s: float = 0.0
+    on_bound: tuple[str, ...] = ()
+    quality: str = "failed"
+    quality_basis: dict = field(default_factory=dict)
+    metric: str = ""
+
+    def __bool__(self) -> bool:
+        return self.ok
+
+    def as_dict(self) -> dict:
+        """JSON-ready summary (4x4 matrices in mm, the 6-DoF in degrees and mm)."""
+        d = {"ok": self.ok, "reason": self.reason, "metric": self.metric, "score": self.score,
+             "n_evals": self.n_evals, "n_iterations": self.n_iterations, "time_s": round(self.time_s, 4),
+             "on_bound": list(self.on_bound), "quality": self.quality, "quality_basis": self.quality_basis,
+             "x_mm_deg": dict(zip(DOF, np.round(self.x, 4).tolist(), strict=True))}
+        if self.T_cam_from_bone is not None:
+            d["T_cam_from_bone"] = self.T_cam_from_bone.as_matrix().tolist()
+        if self.pose6 is not None:
+            d["pose6"] = {"order": self.pose6.order,
+                          "rotation_deg": np.degrees(self.pose6.rotation_rad).tolist(),
+                          "translation_mm": self.pose6.translation_mm.tolist()}
+        if self.T_start is not None:
+            d["T_start"] = self.T_start.as_matrix().tolist()
+        return d
+
+
+def perturb(T0: RigidTransform, x: np.ndarray, centre_mm: np.ndarray) -> RigidTransform:
+    """The start pose ``T0`` (``T_cam_from_bone``) moved by ``x = (tx, ty, tz, rx, ry, rz)``.
+
+    Parameters
+    ----------
+    T0 : RigidTransform
+        ``T_cam_from_bone``.
+    x : ndarray, shape (6,)
+        Translations (mm) along the camera axes, rotation vector (degrees) about the bone axes.
+    centre_mm : ndarray, shape (3,)
+        Pivot of the rotation, bone frame (mm).
+
+    Returns
+    -------
+    RigidTransform
+        ``R = R0 Rot(r)``, ``t = t0 + R0 c - R c + (tx, ty, tz)`` (module docstring).
+    """
+    x = np.asarray(x, float).reshape(6)
+    c = np.asarray(centre_mm, float).reshape(3)
+    Rd = Rotation.from_rotvec(np.radians(x[3:])).as_matrix()
+    R = T0.R @ Rd
+    t = T0.t_mm + T0.R @ c - R @ c + x[:3]
+    return RigidTransform(R, t, T0.to_frame, T0.from_frame)
+
+
+def perturbation_of(T: RigidTransform, T0: RigidTransform, centre_mm: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`perturb`: the ``x`` (shape (6,), mm and degrees) with ``perturb(T0, x) = T``."""
+    c = np.asarray(centre_mm, float).reshape(3)
+    Rd = T0.R.T @ T.R
+    r = np.degrees(Rotation.from_matrix(Rd).as_rotvec())
+    dt = T.t_mm - (T0.t_mm + T0.R @ c - T.R @ c)
+    return np.concatenate([dt, r])
+
+
+def tracking_start(T_registered_prev: RigidTransform, T_init_prev: RigidTransform,
+                   T_init_cur: RigidTransform) -> RigidTransform:
+    """Start pose for frame k from frame k-1's registered pose, moved by the MoCap motion between the
+    two exposures: ``T_start = T_init_k T_init_{k-1}^-1 T_reg_{k-1}`` (all ``T_cam_from_bone``)."""
+    motion = T_init_cur @ T_init_prev.inverse()  # cam <- cam
+    return motion @ T_registered_prev
+
+
+class _Counter:
+    def __init__(self):
+        self.n = 0
+
+
+class Registrar:
+    """Registers one model in one camera, frame after frame (prepared once, reused).
+
+    Parameters
+    ----------
+    model : RenderModel
+    intrinsics : Intrinsics
+        Calibrated intrinsics of the full-resolution image.
+    config : RegisterConfig
+
+    Notes
+    -----
+    Thesis 2.2.5 (two-stage bounded Powell), with the coarse-to-fine pyramid, depth starts and quality
+    flags of the module docstring.
+    """
+
+    def __init__(self, model: RenderModel, intrinsics: Intrinsics, config: RegisterConfig = RegisterConfig()):
+        self.model = model
+        self.intrinsics = intrinsics
+        self.config = config
+        self.bounds = BOUNDS[config.bounds].as_array()
+
+    # ------------------------------------------------------------------ helpers
+    def _level(self, K: Intrinsics, T: RigidTransform) -> int:
+        depth = float((T.R @ self.model.centre_mm + T.t_mm)[1])
+        px_mm = depth / K.fx_px
+        return self.model.level_for_scale(1.0, pixel_mm_at_bone=px_mm, max_cell_px=self.config.max_cell_px)
+
+    def _objective(self, T0, fixed, K, metric, counter, lo, hi, level, free):
+        """f(z): z are the free DoFs in bound-normalised units (x = z * bound)."""
+        centre = self.model.centre_mm
+        base = np.zeros(6)
+
+        def f(z):
+            counter.n += 1
+            xs = base.copy()
+            xs[free] = np.clip(z, lo[free], hi[free]) * self.bounds[free]
+            T = perturb(T0, xs, centre)
+            return self._cost_at(T, fixed, K, metric, level)
+        return f
+
+    def _cost_at(self, T, fixed, K, metric, level):
+        box = project_bounds(self.model, T, K, margin_px=3)
+        r = None if box is None else render(self.model, T, K, level=level, box=box,
+                                             max_px_per_voxel=self.config.max_px_per_voxel)
+        ex = None if r is None else explainable_mask(self.model, T, K, box)
+        return float(cost(metric, r, fixed, explainable=ex))
+
+    def _powell(self, f, z0, lo, hi, counter, maxfev=None, xtol=None):
+        res = minimize(f, z0, method="Powell", bounds=list(zip(lo, hi, strict=True)),
+                       options={"xtol": xtol or self.config.xtol_coarse, "ftol": self.config.ftol,
+                                "maxfev": maxfev or self.config.max_evals_stage})
+        return np.clip(res.x, lo, hi), float(res.fun), int(res.nit)
+
+    # ------------------------------------------------------------------ the search
+    def register(self, image: np.ndarray, T_start: RigidTransform, *, mask: np.ndarray | None = None,
+                 fixed: dict[float, FixedImage] | None = None) -> RegistrationResult:
+        """Register ``image`` from ``T_start``.
+
+        Parameters
+        ----------
+        image : ndarray, shape (H, W)
+            The fluoroscopy frame at the intrinsics' size (bone darker than soft tissue).
+        T_start : RigidTransform
+            ``T_cam_from_bone`` to start from (initializer, tracking or a hand registration).
+        mask : ndarray, shape (H, W), optional
+            Femur segmentation (``/segment/mask``), needed by the ``sm`` metric.
+        fixed : dict, optional
+            Prepared :class:`FixedImage` per scale (from :meth:`prepare`), to share between several
+            registrations of the same frame.
+
+        Returns
+        -------
+        RegistrationResult
+            ``ok`` False (with the reason) for an image of the wrong size, a missing mask for ``sm``,
+            or a start pose that puts the bone outside the image.
+        """
+        t0 = time.perf_counter()
+        cfg = self.config
+        K = self.intrinsics
+        img = np.asarray(image)
+        if img.shape != (K.height_px, K.width_px):
+            return RegistrationResult(False, f"image is {img.shape[1]}x{img.shape[0]} px, the camera "
+                                      f"{K.width_px}x{K.height_px}", T_start=T_start, metric=cfg.metric)
+        if "sm" in parse_metric(cfg.metric) and mask is None:
+            return RegistrationResult(False, "metric 'sm' needs the segmentation mask (/segment/mask)",
+                                      T_start=T_start, metric=cfg.metric)
+        if project_bounds(self.model, T_start, K) is None:
+            return RegistrationResult(False, "the start pose puts the bone outside the image or behind "
+                                      "the source", T_start=T_start, metric=cfg.metric)
+        fixed = fixed or self.prepare(img, mask=mask)
+        scales = (cfg.coarse_scale, cfg.fine_scale)
+        Kc, Kf = K.scaled(scales[0]), K.scaled(scales[1])
+        lev_c, lev_f = self._level(Kc, T_start), self._level(Kf, T_start)
+        counter = _Counter()
+        iters = 0
+        one = np.ones(6)
+        # stage 1: translations, a few depth starts
+        free_t = np.array([True, True, True, False, False, False])
+        f1 = self._objective(T_start, fixed[scales[0]], Kc, cfg.metric, counter, -one, one, lev_c, free_t)
+        best = None
+        for dy in cfg.depth_starts_mm:
+            z0 = np.array([0.0, np.clip(dy / self.bounds[1], -0.95, 0.95), 0.0])
+            z, fz, nit = self._powell(f1, z0, -one[:3], one[:3], counter)
+            iters += nit
+            if best is None or fz < best[1]:
+                best = (z, fz)
+        z6 = np.concatenate([best[0], np.zeros(3)])
+        # stage 2: six DoF, coarse
+        free6 = np.ones(6, dtype=bool)
+        f2 = self._objective(T_start, fixed[scales[0]], Kc, cfg.metric, counter, -one, one, lev_c, free6)
+        z6, _, nit = self._powell(f2, z6, -one, one, counter)
+        iters += nit
+        # stage 3: six DoF, fine, a narrower box about the stage-2 result
+        lo = np.maximum(z6 - cfg.fine_fraction, -1.0)
+        hi = np.minimum(z6 + cfg.fine_fraction, 1.0)
+        f3 = self._objective(T_start, fixed[scales[1]], Kf, cfg.metric, counter, lo, hi, lev_f, free6)
+        z6, score, nit = self._powell(f3, z6, lo, hi, counter, self.config.max_evals_fine, self.config.xtol)
+        iters += nit
+        x = z6 * self.bounds
+        T = perturb(T_start, x, self.model.centre_mm)
+        n_search = counter.n
+        basis = self._quality_basis(T, T_start, x, score, fixed[scales[1]], Kf, lev_f, counter)
+        on_bound = tuple(d for d, v in zip(DOF, np.abs(z6), strict=True) if v >= 0.98)
+        issues = int(bool(on_bound)) + int(not basis["metrics_agree"]) + int(
+            not basis["depth_halfwidth_mm"] <= cfg.depth_halfwidth_ok_mm)
+        quality = ("good", "check")[issues] if issues < 2 else "poor"
+        basis["on_bound"] = list(on_bound)
+        basis["search_evals"] = n_search
+        return RegistrationResult(
+            True, "", T, Pose6.from_T_cam_from_bone(T), T_start, x, score, counter.n, iters,
+            time.perf_counter() - t0, on_bound, quality, basis, cfg.metric)
+
+    def prepare(self, image: np.ndarray, *, mask: np.ndarray | None = None) -> dict[float, FixedImage]:
+        """The fixed image at both pyramid scales (shared by several registrations of one frame)."""
+        cfg = self.config
+        return {s: FixedImage.from_image(image, scale=s, mask=mask) for s in (cfg.coarse_scale, cfg.fine_scale)}
+
+    def _quality_basis(self, T, T_start, x, score, fixed, K, level, counter) -> dict:
+        cfg = self.config
+        others = {}
+        agree = True
+        for m in METRICS:
+            if m in parse_metric(cfg.metric) or (m == "sm" and not fixed.has_mask):
+                continue
+            a = self._cost_at(T_start, fixed, K, m, level)
+            b = self._cost_at(T, fixed, K, m, level)
+            counter.n += 2
+            others[m] = {"start": round(a, 5), "result": round(b, 5)}
+            agree = agree and b <= a
+        start_score = self._cost_at(T_start, fixed, K, cfg.metric, level)
+        # out-of-plane uncertainty: parabola through the cost at y -h, 0, +h
+        h = 5.0
+        fm = self._cost_at(perturb(T, [0, -h, 0, 0, 0, 0], self.model.centre_mm), fixed, K, cfg.metric, level)
+        fp = self._cost_at(perturb(T, [0, h, 0, 0, 0, 0], self.model.centre_mm), fixed, K, cfg.metric, level)
+        counter.n += 3
+        a = (fp + fm - 2.0 * score) / (2.0 * h * h)
+        halfwidth = float(np.sqrt(cfg.curvature_rise / a)) if a > 1e-12 else float("inf")
+        return {"score": round(score, 5), "start_score": round(start_score, 5), "metrics_agree": bool(agree),
+                "other_metrics": others, "depth_halfwidth_mm": round(halfwidth, 2),
+                "config": asdict(cfg)}

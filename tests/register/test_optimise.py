@@ -1,0 +1,119 @@
+"""The bounded two-stage Powell search (fluo_register.optimise): its parametrisation, bounds, tracking
+start, quality flags and convergence on a synthetic bone whose image is its own rendering."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from _register_helpers import femur_like_volume
+
+from fluo_common.camera import Intrinsics
+from fluo_common.transforms import RigidTransform
+from fluo_register.optimise import (
+    BOUNDS,
+    DOF,
+    RegisterConfig,
+    Registrar,
+    perturb,
+    perturbation_of,
+    tracking_start,
+)
+from fluo_register.render import RenderModel, render
+
+K = Intrinsics.from_sid(sid_mm=1400.0, pixel_spacing_mm=1.28, width_px=200, height_px=200)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    model = RenderModel.from_volume(femur_like_volume())
+    # lateral view: bone x (R) along the beam, S up; 1100 mm from the source
+    R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    T_true = RigidTransform(R, np.array([5.0, 1100.0, 30.0]), "cam", "bone")
+    r = render(model, T_true, K)
+    path = r.full()
+    noise = np.random.default_rng(0).normal(0.0, 15.0, path.shape)
+    # bone darker, as MONOCHROME2 fluoroscopy, with quantum-like noise
+    image = np.clip(3700.0 - 40.0 * path + noise, 0, 4095).astype(np.uint16)
+    mask = path > 0.05  # the bone outline
+    return model, T_true, image, mask
+
+
+def test_perturb_round_trips_and_pivots_at_the_centre():
+    rng = np.random.default_rng(3)
+    T0 = RigidTransform.from_rotvec(rng.normal(0, 1, 3), [10.0, 1000.0, -20.0], to_frame="cam", from_frame="bone")
+    c = np.array([1.0, 2.0, -60.0])
+    assert np.allclose(perturb(T0, np.zeros(6), c).as_matrix(), T0.as_matrix())
+    x = np.array([1.5, -20.0, 3.0, 5.0, -2.0, 7.0])
+    T = perturb(T0, x, c)
+    assert np.allclose(perturbation_of(T, T0, c), x, atol=1e-9)
+    # a pure rotation leaves the pivot where it was; translations move it along the camera axes
+    Tr = perturb(T0, [0, 0, 0, 10.0, -5.0, 3.0], c)
+    assert np.allclose(Tr.apply(c), T0.apply(c), atol=1e-9)
+    Tt = perturb(T0, [1.0, 2.0, 3.0, 0, 0, 0], c)
+    assert np.allclose(Tt.apply(c) - T0.apply(c), [1.0, 2.0, 3.0], atol=1e-9)
+
+
+def test_tracking_start_carries_the_previous_correction():
+    rng = np.random.default_rng(4)
+    mk = lambda: RigidTransform.from_rotvec(rng.normal(0, 0.3, 3), [*rng.normal(0, 50, 3), 0, 1100, 0],  # noqa: E731
+                                            to_frame="cam", from_frame="bone")
+    init_prev, init_cur, reg_prev = mk(), mk(), mk()
+    # with no correction (registered == initial) the start is the current initial pose
+    assert np.allclose(tracking_start(init_prev, init_prev, init_cur).as_matrix(), init_cur.as_matrix())
+    # the registered pose moved by the MoCap motion
+    start = tracking_start(reg_prev, init_prev, init_cur)
+    motion = init_cur @ init_prev.inverse()
+    assert np.allclose(start.as_matrix(), (motion @ reg_prev).as_matrix())
+
+
+def test_bounds_are_table_2_2_and_config_is_checked():
+    assert BOUNDS["normal"].as_array().tolist() == [10, 40, 10, 20, 10, 10]
+    assert BOUNDS["large"].as_array().tolist() == [15, 50, 15, 30, 15, 15]
+    assert DOF == ("tx", "ty", "tz", "rx", "ry", "rz")
+    with pytest.raises(ValueError, match="metric must be one of wems, ned, sm, ncc"):
+        RegisterConfig(metric="mi")
+    with pytest.raises(ValueError, match="bounds must be one of normal, large"):
+        RegisterConfig(bounds="huge")
+
+
+def test_refusals_carry_their_reason(scene):
+    model, T_true, image, _mask = scene
+    reg = Registrar(model, K, RegisterConfig(metric="sm"))
+    r = reg.register(image, T_true)
+    assert not r and "needs the segmentation mask" in r.reason and r.quality == "failed"
+    r = Registrar(model, K).register(image[:100], T_true)
+    assert not r and "200x100 px, the camera 200x200" in r.reason
+    far = RigidTransform(T_true.R, [*T_true.t_mm, 5000.0, 0, 0], "cam", "bone")
+    r = Registrar(model, K).register(image, far)
+    assert not r and "outside the image" in r.reason
+
+
+@pytest.mark.parametrize("metric", ["ncc", "ned", "sm+ned"])
+def test_converges_from_a_reference_start(scene, metric):
+    model, T_true, image, mask = scene
+    x0 = np.array([4.0, 15.0, -3.0, 3.0, -3.0, 2.5])
+    T0 = perturb(T_true, x0, model.centre_mm)
+    res = Registrar(model, K, RegisterConfig(metric=metric)).register(image, T0, mask=mask)
+    assert res.ok, res.reason
+    e = perturbation_of(res.T_cam_from_bone, T_true, model.centre_mm)
+    # in-plane is found, depth and the long-axis rotation only roughly, even against the model's own
+    # rendering: measured in-plane <= 0.29 mm, depth -6.5 / -8.0 / -17.3 mm, rotations <= 3.6 deg
+    # (ncc / ned / sm+ned; sm alone: depth -25 mm, 9 deg). Single-plane depth comes from the silhouette's
+    # scale only (+-3 % in size over the whole +-40 mm bound).
+    assert max(abs(e[0]), abs(e[2])) < 0.5, e
+    assert abs(e[1]) < 20.0, e
+    assert np.max(np.abs(e[3:])) < 4.0, e
+    assert res.n_evals > 0 and res.time_s > 0 and res.quality in ("good", "check")
+    assert res.on_bound == ()
+    assert {"score", "start_score", "metrics_agree", "depth_halfwidth_mm"} <= set(res.quality_basis)
+    assert res.quality_basis["score"] < res.quality_basis["start_score"]
+    d = res.as_dict()
+    assert np.allclose(d["T_cam_from_bone"], res.T_cam_from_bone.as_matrix()) and d["pose6"]["order"] == "ZXY"
+
+
+def test_a_result_on_a_bound_is_flagged(scene):
+    model, T_true, image, mask = scene
+    # 16 mm off in x with a 10 mm bound: the search ends on the bound
+    T0 = perturb(T_true, [16.0, 0, 0, 0, 0, 0], model.centre_mm)
+    res = Registrar(model, K, RegisterConfig(metric="sm")).register(image, T0, mask=mask)
+    assert res.ok and "tx" in res.on_bound and res.quality != "good"
