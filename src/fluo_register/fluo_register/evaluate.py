@@ -3,7 +3,8 @@
 What it estimates uses only what a lab has: the session's calibration (``calibration.file`` or
 ``--calibration``; none is an error), the sync pairing and the markers at the paired pulse time (the
 initializer's AD_AP poses, :func:`fluo_init.evaluate.lab_initial_poses`), the DICOM frames, the bone
-model (``files.bone``) and, for the ``sm`` metric, segmentation masks (``--masks DIR`` of
+model (``files.bone``) and, for the ``sm`` metric, segmentation masks (``--masks``: a bag recorded by
+``fluo run --record``, whose ``/segment/mask`` the graph's segmentation node published, or a folder of
 ``<DICOM stem>_mask.png`` files, as ``fluo segment predict`` writes them; without it ``sm`` is not
 evaluated, and says so).
 
@@ -35,6 +36,7 @@ Examples::
 
     fluo eval register runs/walk --frames 10 --json
     fluo eval register runs/walk --strategies mocap_normal,tracking --metrics sm --masks runs/pred
+    fluo eval register runs/walk --metrics sm,sm+ned,ncc --masks runs/latest/walk.mcap
     fluo eval register runs/walk --frames 20 --plots runs/walk/plots
 """
 
@@ -72,15 +74,41 @@ THESIS = {
 _DOF = ("x", "y", "z", "rx", "ry", "rz")
 
 
+def _masks_from_bag(path: Path) -> dict[int, np.ndarray]:
+    """``/segment/mask`` of a bag recorded by ``fluo run --record`` (what the graph's segmentation node
+    published), by acquisition index (``frame_id`` ``xray_detector#<index>``)."""
+    from mcap_ros2.reader import read_ros2_messages
+
+    from fluo_common.frames import split_frame_id
+
+    out = {}
+    try:
+        for m in read_ros2_messages(str(path), topics=["/segment/mask"]):
+            msg = m.ros_msg
+            _, index = split_frame_id(msg.header.frame_id)
+            if index is None or msg.encoding != "mono8":
+                continue
+            a = np.frombuffer(bytes(msg.data), np.uint8).reshape(msg.height, msg.step)[:, :msg.width]
+            out[int(index)] = a > 0
+    except Exception as exc:  # a truncated or foreign file
+        raise ValueError(f"--masks {path}: not a readable MCAP bag ({exc.__class__.__name__}: {exc})") from None
+    if not out:
+        raise ValueError(f"--masks {path}: the bag has no /segment/mask message")
+    return out
+
+
 def _load_masks(session: Session, masks_dir: Path) -> dict[int, np.ndarray]:
-    """``<DICOM stem>_mask.png`` of ``masks_dir`` by acquisition index (frames without one are left out)."""
+    """Segmentation masks by acquisition index: ``/segment/mask`` of an MCAP bag (:func:`_masks_from_bag`)
+    or the ``<DICOM stem>_mask.png`` files of a folder (frames without one are left out)."""
     from PIL import Image
 
     from fluo_common.io.dicom import read_fluoro
 
+    if masks_dir.suffix == ".mcap" and masks_dir.is_file():
+        return _masks_from_bag(masks_dir)
     series = read_fluoro(session.fluoro_path)
     if not masks_dir.is_dir():
-        raise ValueError(f"--masks {masks_dir}: no such folder")
+        raise ValueError(f"--masks {masks_dir}: no such folder or bag")
     out = {}
     for k, f in enumerate(series.files):
         p = masks_dir / f"{Path(f).stem}_mask.png"
@@ -357,7 +385,8 @@ def main(argv: list[str] | None = None) -> int:
                    help=f"comma-separated, of {', '.join(METRICS)} (default wems,ned,ncc; sm needs --masks)")
     p.add_argument("--frames", type=int, default=10,
                    help="the first N frames with an initial pose (default 10; 0 = all)")
-    p.add_argument("--masks", help="folder of <DICOM stem>_mask.png segmentation masks (for sm)")
+    p.add_argument("--masks", help="segmentation masks for sm: a bag of `fluo run --record` (its /segment/mask) "
+                                   "or a folder of <DICOM stem>_mask.png files")
     p.add_argument("--reference-starts", type=int, default=10, help="starts per frame of Reference (default 10)")
     p.add_argument("--seed", type=int, default=0, help="seed of the Reference starts (default 0)")
     p.add_argument("--json", action="store_true", help="print the JSON report instead of the table")

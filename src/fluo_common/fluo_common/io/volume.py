@@ -1,5 +1,6 @@
-"""Bone volumes (CT/MRI or a segmentation of them): NIfTI (nibabel), a DICOM series (SimpleITK) or a
-closed surface mesh (STL, PLY, OBJ; trimesh), voxelised into a partial-volume bone fraction.
+"""Bone volumes (CT/MRI or a segmentation of them): NIfTI (nibabel), a DICOM series (SimpleITK), a
+multi-page TIFF stack (tifffile, one page per slice, voxel size given by the caller) or a closed surface
+mesh (STL, PLY, OBJ; trimesh), voxelised into a partial-volume bone fraction.
 
 The bone frame
 --------------
@@ -14,6 +15,28 @@ of the volume, as the thesis defines it (section 2.2.1, "Bone Coordinate System"
 
 An oblique acquisition is brought to the closest RAS axes (nibabel ``as_closest_canonical``; for DICOM
 SimpleITK ``DICOMOrient``); the small residual rotation is kept in ``affine_ras`` only.
+
+TIFF stacks
+-----------
+A multi-page TIFF (Autoscoper's and XMALab's volume format) stores one slice per page and nothing else:
+no voxel size, no orientation. The caller gives the voxel size ``voxel_size_mm = (sx, sy, sz)``: along a
+page's columns, along its rows, and between pages (slice spacing), in that order, as Autoscoper's
+``VolumeFile`` scale and ITK's (x, y, z) name them. The axes are kept as stored, without flips::
+
+    data[i, j, k] = page_k[row j, column i]          (i: column, j: row, k: page)
+
+This is the order ITK, ImageJ and Autoscoper's voxel indexing read a stack in, so a voxel keeps its
+indices across tools. Autoscoper's volume frame (below) differs from it by a proper rotation, so a stack
+that Autoscoper shows unmirrored with "no flip" (the sample wrist CTs, ``../shared/data/README.md``) is
+unmirrored here too. The anatomical directions of a stack are unknown to the file: the bone frame is
+these voxel axes (origin at the volume centre as above), and a stack whose pages run distal -> proximal,
+as the sample distal radius does, has ``k`` pointing proximally like the S axis of a RAS volume (the
+renderer takes its rotation centre near the distal end and its cut at the proximal face on that axis).
+Autoscoper's own volume frame is ``(x, y, z)_autoscoper = (i sx, -j sy, -k sz)`` plus an origin shift
+(its ray caster samples the texture at ``(x, 1 - y, -z)``): a 180 deg turn about ``i``, so poses convert
+by a fixed rigid transform.
+:attr:`Volume.affine_ras` is ``diag(sx, sy, sz)`` (voxel index -> mm from the first voxel): a stack has
+no scanner position.
 
 Surface meshes
 --------------
@@ -45,6 +68,7 @@ __all__ = ["Volume", "read_volume"]
 
 _NIFTI_SUFFIXES = (".nii", ".nii.gz")
 _MESH_SUFFIXES = (".stl", ".ply", ".obj")  # fluo_common.io.mesh.MESH_SUFFIXES
+_TIFF_SUFFIXES = (".tif", ".tiff")
 
 
 @dataclass(frozen=True, eq=False)
@@ -117,24 +141,43 @@ class Volume:
         return self.voxel_to_bone(np.argwhere(m))
 
 
-def read_volume(path: str | os.PathLike) -> Volume:
-    """Read a NIfTI file (``.nii``, ``.nii.gz``), a folder holding one DICOM series, or a closed surface
-    mesh (``.stl``, ``.ply``, ``.obj``), voxelised with the defaults of
-    :func:`fluo_common.io.mesh.mesh_to_volume` (see "Surface meshes" above).
+def read_volume(path: str | os.PathLike, *, voxel_size_mm: tuple[float, float, float] | None = None) -> Volume:
+    """Read a NIfTI file (``.nii``, ``.nii.gz``), a folder holding one DICOM series, a multi-page TIFF
+    stack (``.tif``, ``.tiff``; see "TIFF stacks" above) or a closed surface mesh (``.stl``, ``.ply``,
+    ``.obj``), voxelised with the defaults of :func:`fluo_common.io.mesh.mesh_to_volume` (see "Surface
+    meshes" above).
+
+    Parameters
+    ----------
+    path : str or PathLike
+    voxel_size_mm : (float, float, float), optional
+        For a TIFF stack only, and required there: ``(sx, sy, sz)`` mm along a page's columns, its rows
+        and between pages (for the Autoscoper sample wrist CTs ``(0.39625, 0.39625, 0.625)``). The other
+        formats carry their own voxel size; giving one for them is an error.
+
+    Returns
+    -------
+    Volume
 
     Raises
     ------
     ValueError
         Unreadable or not a 3-D volume, or a mesh that is not a closed, manifold, consistently wound
-        surface; the message names the file.
+        surface; a TIFF stack without ``voxel_size_mm`` (or another format with it); the message names
+        the file.
     OSError
         The path does not exist.
     """
     path = Path(path)
+    is_tiff = path.name.lower().endswith(_TIFF_SUFFIXES)
+    if voxel_size_mm is not None and not is_tiff:
+        raise ValueError(f"{path}: voxel_size_mm is only for TIFF stacks; this file carries its own voxel size")
     if path.is_dir():
         return _read_dicom_series(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such volume file or DICOM folder")
+    if is_tiff:
+        return _read_tiff_stack(path, voxel_size_mm)
     if path.name.lower().endswith(_NIFTI_SUFFIXES):
         return _read_nifti(path)
     if path.name.lower().endswith(_MESH_SUFFIXES):
@@ -142,7 +185,39 @@ def read_volume(path: str | os.PathLike) -> Volume:
 
         return mesh_to_volume(read_mesh(path))
     raise ValueError(f"{path}: unknown volume format (expected a NIfTI file .nii/.nii.gz, a folder of DICOM "
-                     f"files or an STL/PLY/OBJ mesh)")
+                     f"files, a multi-page TIFF stack .tif/.tiff or an STL/PLY/OBJ mesh)")
+
+
+def _read_tiff_stack(path: Path, voxel_size_mm: tuple[float, float, float] | None) -> Volume:
+    """One page per slice -> ``data[i, j, k] = page_k[j, i]`` (module notes, "TIFF stacks")."""
+    if voxel_size_mm is None:
+        raise ValueError(f"{path}: a TIFF stack carries no voxel size; give voxel_size_mm=(sx, sy, sz) in mm "
+                         f"(columns, rows, slice spacing), e.g. --voxel-size-mm 0.39625 0.39625 0.625")
+    try:
+        spacing = np.asarray(voxel_size_mm, dtype=np.float64).reshape(3)
+    except (TypeError, ValueError):
+        raise ValueError(f"{path}: voxel_size_mm must be three numbers (sx, sy, sz) in mm, "
+                         f"got {voxel_size_mm!r}") from None
+    _check_spacing(spacing, path)
+    import tifffile
+
+    try:
+        with tifffile.TiffFile(path) as tif:
+            pages = [page.asarray() for page in tif.pages]
+    except Exception as exc:  # tifffile raises TiffFileError, ValueError, struct errors on corrupt files
+        raise ValueError(f"{path}: unreadable TIFF file ({exc.__class__.__name__}: {exc})") from None
+    if not pages:
+        raise ValueError(f"{path}: unreadable TIFF file (no page could be read)")
+    if len(pages) < 2:
+        raise ValueError(f"{path}: a TIFF with 1 page; a volume needs one page per slice")
+    shapes = {p.shape for p in pages}
+    if len(shapes) != 1:
+        raise ValueError(f"{path}: pages of different sizes {sorted(shapes)}; a volume needs equal slices")
+    shape = shapes.pop()
+    if len(shape) != 2:
+        raise ValueError(f"{path}: pages of shape {shape}; a volume needs single-channel (greyscale) slices")
+    data = np.ascontiguousarray(np.stack(pages, axis=0).transpose(2, 1, 0))  # (page, row, col) -> (i, j, k)
+    return Volume(path=path, data=data, spacing_mm=spacing, affine_ras=np.diag([*spacing, 1.0]))
 
 
 def _read_nifti(path: Path) -> Volume:

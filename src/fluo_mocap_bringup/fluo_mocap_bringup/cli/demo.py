@@ -10,7 +10,8 @@ Steps (each prints what it does and how long it took; a failed step is reported 
    a quarter of real time: on 2 CPU cores the segmentation node (no nnU-Net model here, so the classical
    baseline) needs ~50-160 ms a frame beside the other nodes, more than the 67 ms between frames, and in
    real time it would skip frames (counted and listed in the summary). At 0.25x nothing is dropped;
-5. ``fluo bag info`` of the recording and the stage evaluations that are available;
+5. ``fluo bag info`` of the recording and the stage evaluations that are available (registration: three
+   frames from the MoCap starts and by tracking, metric NED; the full table takes ``fluo eval register``);
 6. a report: ``OUT/report.md`` and ``OUT/report.json`` (every step, its exit code, its JSON), plots in
    ``OUT/plots``.
 
@@ -180,4 +181,9 @@ def _pipeline(args, out: Path, log) -> list[Step]:
     if _has(stages, "init"):
         steps.append(_run(Step("eval init", ["eval", "init", str(walk), "--json", "--plots", str(plots / "init")]),
                           log))
+    if _has(stages, "register"):
+        # a taste (~30 s): the full table is `fluo eval register` with its defaults (docs/registration.md)
+        steps.append(_run(Step("eval register", ["eval", "register", str(walk), "--frames", "3", "--strategies",
+                                                 "mocap_normal,tracking", "--metrics", "ned", "--json",
+                                                 "--plots", str(plots / "register")]), log))
     return steps
