@@ -55,7 +55,7 @@ def test_perturb_round_trips_and_pivots_at_the_centre():
 
 def test_tracking_start_carries_the_previous_correction():
     rng = np.random.default_rng(4)
-    mk = lambda: RigidTransform.from_rotvec(rng.normal(0, 0.3, 3), [*rng.normal(0, 50, 3), 0, 1100, 0],  # noqa: E731
+    mk = lambda: RigidTransform.from_rotvec(rng.normal(0, 0.3, 3), rng.normal(0, 50, 3) + np.array([0.0, 1100.0, 0.0]),  # noqa: E731
                                             to_frame="cam", from_frame="bone")
     init_prev, init_cur, reg_prev = mk(), mk(), mk()
     # with no correction (registered == initial) the start is the current initial pose
@@ -83,7 +83,7 @@ def test_refusals_carry_their_reason(scene):
     assert not r and "needs the segmentation mask" in r.reason and r.quality == "failed"
     r = Registrar(model, K).register(image[:100], T_true)
     assert not r and "200x100 px, the camera 200x200" in r.reason
-    far = RigidTransform(T_true.R, [*T_true.t_mm, 5000.0, 0, 0], "cam", "bone")
+    far = RigidTransform(T_true.R, T_true.t_mm + np.array([5000.0, 0.0, 0.0]), "cam", "bone")
     r = Registrar(model, K).register(image, far)
     assert not r and "outside the image" in r.reason
 

@@ -46,6 +46,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -53,6 +54,7 @@ import numpy as np
 from fluo_common.session import Session, load_session
 from fluo_common.transforms import Pose6, RigidTransform
 from fluo_register.metrics import METRICS, parse_metric
+from fluo_register.model import SessionModel, session_model
 from fluo_register.optimise import RegisterConfig, Registrar, perturb, perturbation_of, tracking_start
 from fluo_register.render import RenderModel
 
@@ -227,7 +229,9 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
         usable = usable[: int(frames)]
     if not usable:
         raise ValueError(f"{session.root}: no frame has an initial pose (see unused_frames)")
-    model = RenderModel.from_volume(read_volume(session.bone_path))
+    # errors and Reference starts about one centre for every metric: that of files.bone's model
+    centre = RenderModel.from_volume(read_volume(session.bone_path)).centre_mm
+    models: dict[str, SessionModel] = {}
     K = lab.intrinsics
     img0 = series.frame(pos[usable[0][0]])
     if (K.height_px, K.width_px) != img0.shape:
@@ -250,8 +254,11 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
             for strategy in strategies:
                 bounds = "large" if strategy == "mocap_large" else "normal"
                 key = (metric, bounds)
+                if metric not in models:
+                    models[metric] = session_model(session, metric)
+                smodel = models[metric]
                 if key not in registrars:
-                    registrars[key] = Registrar(model, K, RegisterConfig(metric=metric, bounds=bounds))
+                    registrars[key] = Registrar(smodel.model, K, RegisterConfig(metric=metric, bounds=bounds))
                 reg = registrars[key]
                 fixed = reg.prepare(image, mask=mask)
                 if strategy == "reference":
@@ -259,7 +266,7 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
                     for _ in range(reference_starts):
                         x0 = np.concatenate([rng.uniform(-1, 1, 3) * REFERENCE_RANGE["translation_mm"],
                                              rng.uniform(-1, 1, 3) * REFERENCE_RANGE["rotation_deg"]])
-                        starts.append(perturb(answer_key[k], x0, model.centre_mm))
+                        starts.append(perturb(answer_key[k], x0, centre))
                 elif strategy == "tracking" and metric in prev and prev[metric][2].ok \
                         and prev[metric][2].quality in ("good", "check"):
                     _, p_init, p_res = prev[metric]
@@ -267,16 +274,18 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
                 else:
                     starts = [est.T_cam_from_bone]
                 for T0 in starts:
-                    res = reg.register(image, T0, mask=mask, fixed=fixed)
+                    res = reg.register(image, smodel.to_model(T0), mask=mask, fixed=fixed)
+                    if res.ok:  # back to files.bone's frame
+                        res = replace(res, T_cam_from_bone=smodel.to_bone(res.T_cam_from_bone), T_start=T0)
                     done += 1
                     row = {"index": k, "strategy": strategy, "metric": metric, "ok": res.ok,
                            "quality": res.quality, "time_s": res.time_s, "n_evals": res.n_evals,
                            "on_bound": list(res.on_bound), "score": res.score,
                            "depth_halfwidth_mm": res.quality_basis.get("depth_halfwidth_mm")}
-                    start_err = _errors(T0, answer_key[k], model.centre_mm)["knee"]
+                    start_err = _errors(T0, answer_key[k], centre)["knee"]
                     row["start_error_knee"] = start_err.round(3).tolist()
                     if res.ok:
-                        e = _errors(res.T_cam_from_bone, answer_key[k], model.centre_mm)
+                        e = _errors(res.T_cam_from_bone, answer_key[k], centre)
                         row |= {"error_knee": e["knee"].round(4).tolist(), "error_pose6": e["pose6"].round(4).tolist(),
                                 "success": _success(e["knee"])}
                     rows.append(row)
@@ -284,7 +293,7 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
                         prev[metric] = (k, est.T_cam_from_bone, res)
                     if progress:
                         print(f"\r[{done}/{total}] frame {k} {metric} {strategy}: "
-                              f"{'ok' if res.ok and row['success'] else 'miss'} {res.time_s:.2f} s",
+                              f"{'ok' if row.get('success') else 'miss'} {res.time_s:.2f} s",
                               end="", file=sys.stderr, flush=True)
     if progress:
         print(file=sys.stderr)
@@ -297,6 +306,7 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
         "success_thresholds": SUCCESS, "reference_range": REFERENCE_RANGE, "table": cells,
         "failed_registrations": len(failed), "notes": notes, "thesis": THESIS,
         "wall_s": round(time.perf_counter() - t_start, 1), "euler_order": "ZXY",
+        "models": {m: sm.source for m, sm in models.items()},
     }
     return report, rows
 

@@ -14,12 +14,12 @@ was waiting for (:meth:`RegisterStream.summary`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from fluo_common.camera import Intrinsics
-from fluo_common.transforms import RigidTransform
+from fluo_common.transforms import Pose6, RigidTransform
 from fluo_register.metrics import parse_metric
 from fluo_register.optimise import RegisterConfig, Registrar, RegistrationResult, tracking_start
 from fluo_register.render import RenderModel
@@ -98,8 +98,10 @@ class RegisterStream:
     stream : StreamConfig
     """
 
-    def __init__(self, model: RenderModel, config: RegisterConfig, stream: StreamConfig = StreamConfig()):
+    def __init__(self, model: RenderModel, config: RegisterConfig, stream: StreamConfig = StreamConfig(), *,
+                 T_bone_from_model: RigidTransform | None = None):
         self.model = model
+        self.T_bone_from_model = T_bone_from_model or RigidTransform.identity("bone", "bone")
         self.config = config
         self.stream = stream
         self.intrinsics: Intrinsics | None = None
@@ -174,10 +176,14 @@ class RegisterStream:
         return job.T_init, "init"
 
     def run(self, job: FrameJob) -> tuple[RegistrationResult, str]:
-        """Register one ready frame; returns the result and the start strategy used."""
+        """Register one ready frame; returns the result (poses in ``files.bone``'s frame) and the start
+        strategy used."""
         reg = self.registrar_for(job.image.shape)
         T0, how = self.start_for(job)
-        res = reg.register(job.image, T0, mask=job.mask)
+        res = reg.register(job.image, T0 @ self.T_bone_from_model, mask=job.mask)
+        if res.ok:
+            T = res.T_cam_from_bone @ self.T_bone_from_model.inverse()
+            res = replace(res, T_cam_from_bone=T, pose6=Pose6.from_T_cam_from_bone(T), T_start=T0)
         self._done[job.index] = _Done(job.index, res, job.T_init, how)
         while len(self._done) > 8:  # tracking needs only the last few
             self._done.pop(min(self._done))

@@ -18,7 +18,6 @@ from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image
 
 from fluo_common.frames import CAM
-from fluo_common.io.volume import read_volume
 from fluo_common.ros.messages import (
     camera_info_to_intrinsics,
     image_to_msg,
@@ -33,9 +32,9 @@ from fluo_common.ros.status import StatusReporter
 from fluo_common.ros.work_queue import WorkQueue
 from fluo_common.session import load_session
 from fluo_register.metrics import parse_metric
+from fluo_register.model import session_model
 from fluo_register.optimise import RegisterConfig
 from fluo_register.overlay import overlay_mono8, silhouette_mask
-from fluo_register.render import RenderModel
 from fluo_register.stream import FrameJob, RegisterStream, StreamConfig, StreamTally
 
 __all__ = ["RegistrationNode", "main"]
@@ -89,9 +88,6 @@ class RegistrationNode(Node):
         if not session_path:
             raise ValueError("registration: parameter 'session' (the session folder) is required")
         session = load_session(session_path)
-        if session.bone_path is None:
-            raise ValueError(f"{session.root / 'session.yaml'}: field 'files.bone' is missing: the "
-                             "registration needs the segmented femur")
         config = declare_config(self, RegisterConfig)
         stream_config = declare_config(self, StreamConfig)
         self.worker_index, self.worker_count = int(p("worker_index")), max(1, int(p("worker_count")))
@@ -101,10 +97,11 @@ class RegistrationNode(Node):
             raise ValueError("start:=tracking needs worker_count:=1 (tracking uses the previous frame, which "
                              "another worker registers); use start:=init with several workers")
         t0 = time.perf_counter()
-        model = RenderModel.from_volume(read_volume(session.bone_path))
-        self.get_logger().info(f"bone model {session.bone_path.name}: {model.n_voxels} voxels in "
+        sm = session_model(session, config.metric)  # once: the CT for the image metrics when there is one
+        self.get_logger().info(f"bone model {sm.source}: {sm.model.n_voxels} voxels in "
                                f"{time.perf_counter() - t0:.1f} s")
-        self.stream = RegisterStream(model, config, stream_config)
+        self.model_source = sm.source
+        self.stream = RegisterStream(sm.model, config, stream_config, T_bone_from_model=sm.T_bone_from_model)
         self.config = config
         self.tally = StreamTally()
         self.publish_overlay = bool(p("overlay"))
@@ -220,7 +217,7 @@ class RegistrationNode(Node):
             self._pose_pub.publish(transform_to_pose_msg(res.T_cam_from_bone, job.stamp_ns, index=job.index))
             if self.publish_overlay:
                 K = self.stream.registrar_for(job.image.shape).intrinsics
-                sil = silhouette_mask(self.stream.model, res.T_cam_from_bone, K)
+                sil = silhouette_mask(self.stream.model, res.T_cam_from_bone @ self.stream.T_bone_from_model, K)
                 self._overlay_pub.publish(image_to_msg(overlay_mono8(job.image, sil), job.stamp_ns,
                                                        frame=job.frame_id, index=job.index))
             with self._lock:
@@ -244,6 +241,7 @@ class RegistrationNode(Node):
         q = self._queue.stats
         with self._lock:
             return {"role": ROLE, "metric": self.config.metric, "bounds": self.config.bounds,
+                    "model": self.model_source,
                     "start": self.stream.stream.start, **self.counts, **self.tally.summary(),
                     "dropped_indices": list(q.dropped_ids), "discarded_at_exit": q.discarded,
                     "never_ready": self.stream.never_ready + self.stream.waiting()}
