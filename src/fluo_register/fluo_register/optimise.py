@@ -26,7 +26,10 @@ Stages
    so a line search along y from one start often stops in the wrong basin.
 2. All six DoF at the coarse scale from the best stage-1 result.
 3. All six DoF at the fine scale (a narrower box: ``fine_fraction`` of each bound about the stage-2
-   result, still clipped to the overall bounds).
+   result, still clipped to the overall bounds), from the better *at the fine scale* of the stage-2
+   result and the start: the coarse scale's minimum is not always the fine one's (on a realistic phantom
+   frame started at the truth, NCC's coarse search moved 7 mm in depth and 4 deg to a pose whose
+   full-resolution cost was 0.93 against the truth's 0.82), and a search must not end worse than it began.
 
 Quality
 -------
@@ -329,9 +332,9 @@ class Registrar:
         return float(cost(metric, r, fixed, explainable=ex))
 
     def _powell(self, f, z0, lo, hi, counter, maxfev=None, xtol=None):
-        res = minimize(f, z0, method="Powell", bounds=list(zip(lo, hi, strict=True)),
-                       options={"xtol": xtol or self.config.xtol_coarse, "ftol": self.config.ftol,
-                                "maxfev": maxfev or self.config.max_evals_stage})
+        opts = {"xtol": xtol or self.config.xtol_coarse, "ftol": self.config.ftol,
+                "maxfev": maxfev or self.config.max_evals_stage}
+        res = minimize(f, z0, method="Powell", bounds=list(zip(lo, hi, strict=True)), options=opts)
         return np.clip(res.x, lo, hi), float(res.fun), int(res.nit)
 
     # ------------------------------------------------------------------ the search
@@ -393,7 +396,12 @@ class Registrar:
         f2 = self._objective(T_start, fixed[scales[0]], Kc, cfg.metric, counter, -one, one, lev_c, free6)
         z6, _, nit = self._powell(f2, z6, -one, one, counter)
         iters += nit
-        # stage 3: six DoF, fine, a narrower box about the stage-2 result
+        # stage 3: six DoF, fine, a narrower box about the better (at the fine scale) of the stage-2
+        # result and the start: the coarse scale's minimum is not always the fine one's, and a search must
+        # never end worse than where it began
+        f_fine = self._objective(T_start, fixed[scales[1]], Kf, cfg.metric, counter, -one, one, lev_f, free6)
+        if f_fine(np.zeros(6)) < f_fine(z6):
+            z6 = np.zeros(6)
         lo = np.maximum(z6 - cfg.fine_fraction, -1.0)
         hi = np.minimum(z6 + cfg.fine_fraction, 1.0)
         f3 = self._objective(T_start, fixed[scales[1]], Kf, cfg.metric, counter, lo, hi, lev_f, free6)
