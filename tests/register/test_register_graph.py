@@ -1,0 +1,44 @@
+"""The whole graph with the registration node (issue 14): every paired frame that has an initial pose gets a
+``/register/pose`` and a ``/register/overlay``, recorded in the bag; the others are listed with the reason."""
+
+from __future__ import annotations
+
+import pytest
+from _graph_helpers import run
+from _segment_helpers import make_calibrated_phantoms
+
+pytestmark = pytest.mark.ros
+
+
+@pytest.fixture(scope="module")
+def walk(tmp_path_factory):
+    root = tmp_path_factory.mktemp("reg_graph")
+    (s,) = make_calibrated_phantoms([(root / "walk", ["--seed", "5", "--scale", "0.125", "--seconds", "1.0"])])
+    return s
+
+
+@pytest.mark.timeout(600)
+def test_every_frame_with_an_initial_pose_is_registered_and_recorded(walk, tmp_path):
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    bag = tmp_path / "run.mcap"
+    out = run(walk, tmp_path, "--fast", "--record", str(bag), "--timeout", "500")
+    topics = out["topics"]
+    reg = out["nodes"]["registration"]
+    assert topics["/init/pose"] > 0
+    assert topics["/register/pose"] == topics["/register/overlay"] == topics["/init/pose"]
+    assert reg["registered"] == reg["published"] == topics["/init/pose"] and reg["dropped"] == 0
+    assert reg["failed"] == 0 and reg["discarded_at_exit"] == 0
+    # the frames without an initial pose are named, with what they waited for
+    assert len(reg["never_ready"]) == topics["/sync/image"] - topics["/init/pose"]
+    assert all(w["waiting_for"] == ["initial pose (/init/pose)"] for w in reg["never_ready"])
+    # the recording, read back by an independent reader: one registered pose per initial pose, same index
+    store = get_typestore(Stores.ROS2_JAZZY)
+    ids: dict[str, list[str]] = {"/init/pose": [], "/register/pose": []}
+    with AnyReader([bag], default_typestore=store) as reader:
+        conns = [c for c in reader.connections if c.topic in ids]
+        for conn, _, raw in reader.messages(connections=conns):
+            ids[conn.topic].append(reader.deserialize(raw, conn.msgtype).header.frame_id)
+    assert sorted(ids["/register/pose"]) == sorted(ids["/init/pose"]) and len(ids["/init/pose"]) > 0
+    assert all(f.startswith("cam#") for f in ids["/register/pose"])
