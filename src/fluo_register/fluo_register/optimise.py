@@ -2,7 +2,9 @@
 
 The thesis refined the MoCap-based initial pose by maximising a similarity between the fluoroscopy
 frame and a DRR with Powell's method, first over the translations, then over all six DoF, each DoF
-bounded by ``max_error`` about the start (Table 2.2). We keep that structure and add what it lacked:
+bounded by ``max_error`` about the start (Table 2.2). We keep the bounds and the two stages, coarse then
+fine (the thesis's translations-first order is an option, ``translations_first``, off because it was
+measured to hurt), and add what it lacked:
 
 Search parameters
 -----------------
@@ -21,13 +23,13 @@ pivot). A rotation vector has no wrap-around; Euler angles appear only at the in
 
 Stages
 ------
-1. Translations only, at the coarse pyramid scale, from a few depth starts (``depth_starts_mm``, each
-   within the y bound): single-plane fluoroscopy determines depth only through the silhouette's scale,
-   so a line search along y from one start often stops in the wrong basin.
-2. All six DoF at the coarse scale from the best stage-1 result.
-3. All six DoF at the fine scale (a narrower box: ``fine_fraction`` of each bound about the stage-2
-   result, still clipped to the overall bounds), from the better *at the fine scale* of the stage-2
-   result and the start: the coarse scale's minimum is not always the fine one's (on a realistic phantom
+1. All six DoF at the coarse pyramid scale, from the start and from optional depth starts
+   (``depth_starts_mm``: single-plane fluoroscopy sees depth only through the silhouette's scale). With
+   ``translations_first`` each start first searches the translations alone, as the thesis did; that is
+   off by default (measured: see :class:`RegisterConfig`).
+2. All six DoF at the fine scale (a narrower box: ``fine_fraction`` of each bound about the best
+   candidate, still clipped to the overall bounds), from the best *at the fine scale* of the coarse
+   results and the start: the coarse scale's minimum is not always the fine one's (on a realistic phantom
    frame started at the truth, NCC's coarse search moved 7 mm in depth and 4 deg to a pose whose
    full-resolution cost was 0.93 against the truth's 0.82), and a search must not end worse than it began.
 
@@ -114,7 +116,14 @@ class RegisterConfig:
     coarse_scale, fine_scale : float
         Image scales of the pyramid (1 = the full image).
     depth_starts_mm : tuple of float
-        Depth (camera y) offsets of the stage-1 starts, clipped to the y bound.
+        Depth (camera y) offsets of extra coarse starts (the start itself is always one), clipped to the y
+        bound. None by default: with -15 and +15 mm the four-frame test above ended on the same poses in
+        twice the time.
+    translations_first : bool
+        The thesis's order: each coarse start first searches the translations alone, then all six DoF.
+        Off by default: with a start that is off in rotation, the translations "correct" the rotation
+        error and the six-DoF stage does not undo it (realistic phantom, NCC, four frames from Reference
+        starts: rotations off by 10-18 deg on three of four with it, on one of four without it).
     fine_fraction : float
         Stage 3 searches this fraction of each bound about the stage-2 result.
     xtol, xtol_coarse, ftol : float
@@ -142,7 +151,8 @@ class RegisterConfig:
     bounds: str = "normal"
     coarse_scale: float = 0.5
     fine_scale: float = 1.0
-    depth_starts_mm: tuple[float, ...] = (-15.0, 0.0, 15.0)
+    depth_starts_mm: tuple[float, ...] = ()
+    translations_first: bool = False
     fine_fraction: float = 0.15
     xtol: float = 5e-3
     xtol_coarse: float = 0.02
@@ -380,28 +390,26 @@ class Registrar:
         counter = _Counter()
         iters = 0
         one = np.ones(6)
-        # stage 1: translations, a few depth starts
-        free_t = np.array([True, True, True, False, False, False])
-        f1 = self._objective(T_start, fixed[scales[0]], Kc, cfg.metric, counter, -one, one, lev_c, free_t)
-        best = None
-        for dy in cfg.depth_starts_mm:
-            z0 = np.array([0.0, np.clip(dy / self.bounds[1], -0.95, 0.95), 0.0])
-            z, fz, nit = self._powell(f1, z0, -one[:3], one[:3], counter)
-            iters += nit
-            if best is None or fz < best[1]:
-                best = (z, fz)
-        z6 = np.concatenate([best[0], np.zeros(3)])
-        # stage 2: six DoF, coarse
         free6 = np.ones(6, dtype=bool)
-        f2 = self._objective(T_start, fixed[scales[0]], Kc, cfg.metric, counter, -one, one, lev_c, free6)
-        z6, _, nit = self._powell(f2, z6, -one, one, counter)
-        iters += nit
-        # stage 3: six DoF, fine, a narrower box about the better (at the fine scale) of the stage-2
-        # result and the start: the coarse scale's minimum is not always the fine one's, and a search must
-        # never end worse than where it began
+        f_coarse = self._objective(T_start, fixed[scales[0]], Kc, cfg.metric, counter, -one, one, lev_c, free6)
         f_fine = self._objective(T_start, fixed[scales[1]], Kf, cfg.metric, counter, -one, one, lev_f, free6)
-        if f_fine(np.zeros(6)) < f_fine(z6):
-            z6 = np.zeros(6)
+        candidates = [np.zeros(6)]  # the start itself: a search must never end worse than it began
+        for dy in (0.0, *(d for d in cfg.depth_starts_mm if d != 0.0)):
+            z0 = np.zeros(6)
+            z0[1] = np.clip(dy / self.bounds[1], -0.95, 0.95)
+            if cfg.translations_first:
+                # the thesis's first stage: translations only, then all six DoF from there
+                free_t = np.array([True, True, True, False, False, False])
+                f_t = self._objective(T_start, fixed[scales[0]], Kc, cfg.metric, counter, -one, one, lev_c, free_t)
+                zt, _, nit = self._powell(f_t, z0[:3], -one[:3], one[:3], counter)
+                iters += nit
+                z0[:3] = zt
+            z, _, nit = self._powell(f_coarse, z0, -one, one, counter)
+            iters += nit
+            candidates.append(z)
+        # the fine stage starts from the best candidate AT THE FINE SCALE: the coarse scale's minimum is not
+        # always the fine one's
+        z6 = min(candidates, key=f_fine)
         lo = np.maximum(z6 - cfg.fine_fraction, -1.0)
         hi = np.minimum(z6 + cfg.fine_fraction, 1.0)
         f3 = self._objective(T_start, fixed[scales[1]], Kf, cfg.metric, counter, lo, hi, lev_f, free6)
