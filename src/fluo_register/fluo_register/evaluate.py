@@ -349,9 +349,10 @@ def write_plots(report: dict, rows: list[dict], out_dir: str | Path) -> list[Pat
         sd = [cell["sd_error_knee"][k] for k in _DOF]
         ax.bar(np.arange(6) + c * width, mean, width, yerr=sd, label=f"{s} / {m}", capsize=2)
     t = THESIS["tsai_2010_wems"]
-    ax.plot([-0.2, 0.8, 1.8, 2.8], [t["in_plane_mm"], t["out_of_plane_mm"], t["in_plane_mm"], t["rotation_deg"]],
+    centres = np.arange(6) + 0.4 - width / 2
+    ax.plot(centres, [t["in_plane_mm"], t["out_of_plane_mm"], t["in_plane_mm"], *[t["rotation_deg"]] * 3],
             "k*", ms=10, label="Tsai 2010 (WEMS, cadaver): 0.77 mm, 3.06 mm, 1.13 deg")
-    ax.set_xticks(np.arange(6) + 0.4 - width / 2, [f"{n} ({u})" for n, u in zip(names, units, strict=True)])
+    ax.set_xticks(centres, [f"{n} ({u})" for n, u in zip(names, units, strict=True)])
     ax.set_ylabel("mean |error| +- SD")
     ax.legend(fontsize=7, ncol=3)
     ax.set_title("Registration errors by condition (cf. thesis Fig. 3.7, whose bars are given only graphically)")
