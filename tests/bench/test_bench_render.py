@@ -25,12 +25,9 @@ import sys
 import time
 from pathlib import Path
 
-import nanodrr.data
-import nanodrr.drr
 import numpy as np
 import pytest
 import torch
-from torchio import ScalarImage
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "register"))
@@ -60,12 +57,17 @@ OURS_REPEATS = 20
 REFERENCE_REPEATS = 3
 
 
-def nanodrr_setup(volume: Volume, intrinsics: Intrinsics) -> tuple[nanodrr.drr.DRR, nanodrr.data.Subject]:
+def nanodrr_setup(volume: Volume, intrinsics: Intrinsics) -> tuple:
     """nanodrr 0.1.7 set up to render ``volume`` (values as they are) in the camera ``intrinsics``.
 
     nanodrr's camera is OpenCV's (x along columns, y down the image, z along the beam) with pixel
     centres at half-integers: our principal point ``(cx, cy)`` is ``(cx + 1/2, cy + 1/2)`` in its ``K``.
-    Its world is the volume's affine, here our bone frame (the centre voxel at the origin)."""
+    Its world is the volume's affine, here our bone frame (the centre voxel at the origin). Imported here,
+    not at collection: torchio imports SimpleITK, after which ezc3d cannot write a C3D in this process."""
+    import nanodrr.data
+    import nanodrr.drr
+    from torchio import ScalarImage
+
     data = np.asarray(volume.data, np.float32)
     spacing = np.asarray(volume.spacing_mm, float)
     affine = np.diag([*spacing, 1.0])
@@ -78,8 +80,7 @@ def nanodrr_setup(volume: Volume, intrinsics: Intrinsics) -> tuple[nanodrr.drr.D
     return nanodrr.drr.DRR(k_inv, torch.tensor([DIFFDRR_SDD_MM]), K.height_px, K.width_px), subject
 
 
-def nanodrr_render(drr: nanodrr.drr.DRR, subject: nanodrr.data.Subject,
-                   T_cam_from_bone: RigidTransform) -> np.ndarray:
+def nanodrr_render(drr, subject, T_cam_from_bone: RigidTransform) -> np.ndarray:
     """nanodrr's image (H, W): its ``rt_inv`` is the camera-to-world matrix, ``T_bone_from_cam_cv``."""
     rt_inv = torch.tensor((T_cam_from_bone.inverse() @ T_cam_from_cam_cv()).as_matrix(), dtype=torch.float32)[None]
     with torch.no_grad():

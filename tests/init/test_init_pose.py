@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
-
 import numpy as np
 import pytest
 
@@ -118,17 +116,18 @@ def test_bone_model_from_volume_like_object():
     np.testing.assert_allclose(bm.cube.v, [0, 0, 1], atol=0.02)
 
 
-@pytest.mark.skipif(importlib.util.find_spec("diffdrr") is None,
-                    reason="DiffDRR is not installed (optional); the convention is pinned in fluo_common")
-def test_round_trip_through_diffdrr_convert():  # pragma: no cover - needs diffdrr
+def test_round_trip_through_diffdrr_convert():
+    """DiffDRR 0.6.1 is a pinned test dependency: imported here, not at collection (its torchio imports
+    SimpleITK, after which ezc3d cannot write a C3D in this process)."""
     import torch
     from diffdrr.pose import convert
 
     T = lateral_pose(20.0)
     p6 = Pose6.from_T_cam_from_bone(T)
-    rot, xyz = p6.diffdrr_convert_args()
+    rot, xyz, convention = p6.diffdrr_convert_args()
+    assert convention == "ZXY"
     pose = convert(torch.tensor(rot[None]), torch.tensor(xyz[None]), parameterization="euler_angles",
-                   convention="ZYX")
+                   convention=convention)
     M = pose.matrix[0].numpy()
     np.testing.assert_allclose(M[:3, :3], T.inverse().R, atol=1e-6)
     np.testing.assert_allclose(M[:3, 3], T.inverse().t_mm, atol=1e-4)

@@ -18,15 +18,12 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
+from types import SimpleNamespace
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
 import torch
-from diffdrr.data import read
-from diffdrr.drr import DRR
-from diffdrr.pose import RigidTransform as DiffdrrTransform
-from diffdrr.pose import convert
-from torchio import ScalarImage
 
 from fluo_common.camera import Intrinsics, project_points
 from fluo_common.io.volume import Volume, read_volume
@@ -36,6 +33,22 @@ from fluo_register.render import RenderModel, project_bounds, render
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from _segment_helpers import make_phantoms
+
+if TYPE_CHECKING:
+    from diffdrr.drr import DRR
+    from diffdrr.pose import RigidTransform as DiffdrrTransform
+
+
+def _dd() -> SimpleNamespace:
+    """DiffDRR and torchio, imported when a test renders: torchio imports SimpleITK, after which ezc3d can
+    no longer write a C3D in this process (tests/_segment_helpers.py), and pytest imports every test
+    module at collection. A pinned test dependency: missing, the tests fail (ModuleNotFoundError)."""
+    from diffdrr.data import read
+    from diffdrr.drr import DRR
+    from diffdrr.pose import convert
+    from torchio import ScalarImage
+
+    return SimpleNamespace(read=read, DRR=DRR, convert=convert, ScalarImage=ScalarImage)
 
 #: DiffDRR 0.6.1's camera with its defaults (``orientation="AP"``, ``reverse_x_axis=True``) is the thesis
 #: frame turned 180 deg about the vertical (a mirrored image); these two reproduce ``fluo_common.camera``:
@@ -83,11 +96,13 @@ def diffdrr_setup(volume: Volume, intrinsics: Intrinsics, *, renderer: str = "si
     """
     data = np.asarray(volume.data if values is None else values, dtype=np.float32)
     affine = np.diag([*np.asarray(volume.spacing_mm, float), 1.0])
-    subject = read(ScalarImage(tensor=torch.from_numpy(data)[None], affine=affine), orientation=DIFFDRR_ORIENTATION)
+    dd = _dd()
+    subject = dd.read(dd.ScalarImage(tensor=torch.from_numpy(data)[None], affine=affine),
+                      orientation=DIFFDRR_ORIENTATION)
     subject.density.set_data(torch.from_numpy(data)[None])
     K = intrinsics
     delx, dely = DIFFDRR_SDD_MM / K.fx_px, DIFFDRR_SDD_MM / K.fy_px
-    return DRR(subject, sdd=DIFFDRR_SDD_MM, height=K.height_px, width=K.width_px, delx=delx, dely=dely,
+    return _dd().DRR(subject, sdd=DIFFDRR_SDD_MM, height=K.height_px, width=K.width_px, delx=delx, dely=dely,
                x0=delx * ((K.width_px - 1) / 2.0 - K.cx_px), y0=dely * (K.cy_px - (K.height_px - 1) / 2.0),
                reverse_x_axis=DIFFDRR_REVERSE_X_AXIS, renderer=renderer)
 
@@ -97,7 +112,7 @@ def diffdrr_pose(T_cam_from_bone: RigidTransform) -> DiffdrrTransform:
     parameterization="euler_angles", convention="ZXY")`` builds ``T_bone_from_cam = [R | R x]``, so the
     arguments are :meth:`fluo_common.transforms.Pose6.diffdrr_convert_args`."""
     rotation, translation, convention = Pose6.from_T_cam_from_bone(T_cam_from_bone).diffdrr_convert_args()
-    return convert(torch.tensor(rotation, dtype=torch.float32)[None],
+    return _dd().convert(torch.tensor(rotation, dtype=torch.float32)[None],
                    torch.tensor(translation, dtype=torch.float32)[None],
                    parameterization="euler_angles", convention=convention)
 
