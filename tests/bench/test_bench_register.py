@@ -2,7 +2,8 @@
 
 A realistic phantom frame (324x332, the femur nearest the image centre) is cropped to 256x256 around the
 bone (the principal point moves with the crop), and registered with the default configuration
-(:class:`fluo_register.optimise.RegisterConfig`, metric ``ned``) from five Reference starts (each DoF
+(:class:`fluo_register.optimise.RegisterConfig`, metric ``ned``, rendering the session's CT as the node
+does) from five Reference starts (each DoF
 uniform in +-6.2 mm / +-4.2 deg about the true pose, thesis 2.2.5). Recorded: seconds and cost
 evaluations per frame, and DiffDRR 0.6.1's time for the same search (its Siddon render of the same
 volume on the same detector, timed in this run, times the evaluations of our search), the search as the
@@ -33,7 +34,9 @@ from test_render_diffdrr import PHANTOM_CONFIG, diffdrr_render, diffdrr_setup, p
 
 from fluo_common.camera import Intrinsics
 from fluo_common.io.dicom import read_fluoro
+from fluo_common.session import load_session
 from fluo_common.truth import load_truth
+from fluo_register.model import session_model
 from fluo_register.optimise import RegisterConfig, Registrar, perturb, perturbation_of
 from fluo_register.render import project_bounds
 
@@ -59,19 +62,21 @@ def test_bench_one_frame_registration(tmp_path, capfd):
     left = int(np.clip(cc - SIZE // 2, 0, K_full.width_px - SIZE))
     image = frame[top:top + SIZE, left:left + SIZE]
     K = Intrinsics(K_full.fx_px, K_full.fy_px, K_full.cx_px - left, K_full.cy_px - top, SIZE, SIZE)
-    reg = Registrar(model, K, RegisterConfig())
+    # what the node renders for the default metric: the session's CT (fluo_register.model)
+    smodel = session_model(load_session(session), RegisterConfig().metric)
+    reg = Registrar(smodel.model, K, RegisterConfig())
     rng = np.random.default_rng(0)
     rows = []
-    reg.register(image, T)  # compile / load numba's cache
+    reg.register(image, smodel.to_model(T))  # compile / load numba's cache
     for _ in range(STARTS):
         x0 = np.concatenate([rng.uniform(-6.2, 6.2, 3), rng.uniform(-4.2, 4.2, 3)])
-        res = reg.register(image, perturb(T, x0, model.centre_mm))
-        e = perturbation_of(res.T_cam_from_bone, T, model.centre_mm)
+        res = reg.register(image, smodel.to_model(perturb(T, x0, model.centre_mm)))
+        e = perturbation_of(smodel.to_bone(res.T_cam_from_bone), T, model.centre_mm)
         rows.append({"seconds": res.time_s, "n_evals": res.n_evals, "error_knee": e.round(3).tolist(),
-                     "quality": res.quality})
+                     "start_knee": x0.round(3).tolist(), "quality": res.quality})
     s_frame = float(np.mean([r["seconds"] for r in rows]))
     evals = float(np.mean([r["n_evals"] for r in rows]))
-    drr = diffdrr_setup(volume, K)
+    drr = diffdrr_setup(volume, K)  # DiffDRR's time per render does not depend on the volume's values
     diffdrr_render(drr, T)
     t0 = time.perf_counter()
     for _ in range(2):

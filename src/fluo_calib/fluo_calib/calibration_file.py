@@ -30,6 +30,7 @@ import numpy as np
 import yaml
 
 from fluo_common.camera import Intrinsics
+from fluo_common.errors import FieldError
 from fluo_common.transforms import RigidTransform
 
 __all__ = ["FORMAT", "Calibration", "CalibrationFileError", "find_calibration_file", "load_calibration",
@@ -38,12 +39,8 @@ __all__ = ["FORMAT", "Calibration", "CalibrationFileError", "find_calibration_fi
 FORMAT = "fluo-calibration/1"
 
 
-class CalibrationFileError(ValueError):
+class CalibrationFileError(FieldError):
     """A calibration file is missing or malformed (the message names the file and the field)."""
-
-    def __init__(self, path: Path | str, field_name: str | None, message: str):
-        where = f"{path}" + (f": field '{field_name}'" if field_name else "")
-        super().__init__(f"{where}: {message}")
 
 
 @dataclass(frozen=True)

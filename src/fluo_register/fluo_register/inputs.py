@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from fluo_common.camera import Intrinsics
+from fluo_common.errors import FieldError
 from fluo_common.io.volume import Volume, read_volume
 from fluo_common.transforms import Pose6, RigidTransform
 from fluo_register.render import RenderModel
@@ -67,12 +68,8 @@ _TIFF_SUFFIXES = (".tif", ".tiff")
 _AGREE_MM, _AGREE_DEG = 1e-3, 1e-4
 
 
-class InputError(ValueError):
+class InputError(FieldError):
     """A registration input is missing or malformed; the message names the file and the field."""
-
-    def __init__(self, path: Path | str, field_name: str | None, message: str):
-        where = f"{path}" + (f": field '{field_name}'" if field_name else "")
-        super().__init__(f"{where}: {message}")
 
 
 # ----------------------------------------------------------------------------------------------- image

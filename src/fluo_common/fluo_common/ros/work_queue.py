@@ -29,7 +29,7 @@ from collections.abc import Callable, Hashable
 from dataclasses import dataclass
 from typing import Generic, TypeVar
 
-__all__ = ["QueueStats", "WorkQueue"]
+__all__ = ["QueueStats", "WorkQueue", "counting_reporters"]
 
 Item = TypeVar("Item")
 
@@ -233,3 +233,27 @@ class WorkQueue(Generic[Item]):
                 with self._cond:
                     self._busy = False
                     self._cond.notify_all()
+
+
+def counting_reporters(status, counts: dict, lock, what: str):
+    """``on_drop`` and ``on_error`` callbacks of a node's :class:`WorkQueue`: each counts in
+    ``counts["dropped"]`` / ``counts["failed"]`` (under ``lock``) and says it on ``/fluo/status``
+    (``status``: :class:`fluo_common.ros.status.StatusReporter`), naming the frame and ``what`` failed.
+
+    Returns
+    -------
+    (on_drop, on_error)
+    """
+    def on_drop(index) -> None:
+        with lock:
+            counts["dropped"] += 1
+            n = counts["dropped"]
+        status.set("dropped", n)
+        status.warn(f"{what} queue full: frame {index} dropped")
+
+    def on_error(index, exc: BaseException) -> None:
+        with lock:
+            counts["failed"] += 1
+        status.error(f"frame {index}: {what} failed: {exc.__class__.__name__}: {exc}")
+
+    return on_drop, on_error

@@ -29,7 +29,7 @@ from fluo_common.ros.node_main import run_node
 from fluo_common.ros.params import declare_config
 from fluo_common.ros.qos import deep_qos, qos_for
 from fluo_common.ros.status import StatusReporter
-from fluo_common.ros.work_queue import WorkQueue
+from fluo_common.ros.work_queue import WorkQueue, counting_reporters
 from fluo_common.session import load_session
 from fluo_register.metrics import parse_metric
 from fluo_register.model import session_model
@@ -123,8 +123,9 @@ class RegistrationNode(Node):
             self.create_subscription(Image, "/segment/mask", self._on_mask, deep_qos("/segment/mask", 64))
         self.create_subscription(CameraInfo, "/calib/camera_info", self._on_camera_info,
                                  qos_for("/calib/camera_info"))
+        on_drop, on_error = counting_reporters(self.status, self.counts, self._lock, "registration")
         self._queue = WorkQueue(self._work, maxsize=max(1, int(p("queue_size"))), name="registration-worker",
-                                identify=lambda j: j.index, on_drop=self._on_dropped, on_error=self._on_failed)
+                                identify=lambda j: j.index, on_drop=on_drop, on_error=on_error)
 
     # ------------------------------------------------------------ callbacks: convert, join, enqueue
     def _mine(self, index: int | None) -> bool:
@@ -189,17 +190,6 @@ class RegistrationNode(Node):
             jobs = self.stream.set_intrinsics(K)
         self.status.increment("camera_updates")
         self._enqueue(jobs)
-
-    def _on_dropped(self, index: int) -> None:
-        with self._lock:
-            self.counts["dropped"] += 1
-        self.status.set("dropped", self.counts["dropped"])
-        self.status.warn(f"registration queue full: frame {index} dropped")
-
-    def _on_failed(self, index: int, exc: BaseException) -> None:
-        with self._lock:
-            self.counts["failed"] += 1
-        self.status.error(f"frame {index}: registration failed: {exc.__class__.__name__}: {exc}")
 
     # ------------------------------------------------------------ worker
     def _work(self, job: FrameJob) -> None:

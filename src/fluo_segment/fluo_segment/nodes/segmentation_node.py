@@ -30,7 +30,7 @@ from fluo_common.ros.node_main import run_node
 from fluo_common.ros.params import declare_config
 from fluo_common.ros.qos import deep_qos, qos_for
 from fluo_common.ros.status import StatusReporter
-from fluo_common.ros.work_queue import WorkQueue
+from fluo_common.ros.work_queue import WorkQueue, counting_reporters
 from fluo_segment.predict import PredictorConfig
 
 __all__ = ["SegmentationNode", "main"]
@@ -138,9 +138,10 @@ class SegmentationNode(Node):
         self.create_subscription(CameraInfo, "/calib/camera_info", self._on_camera_info,
                                  qos_for("/calib/camera_info"))
         # slow work off the executor: the shared drop-oldest queue (fluo_common.ros.work_queue)
+        on_drop, on_error = counting_reporters(self.status, self.counts, self._lock, "segmentation")
         self._queue = WorkQueue(self._work, maxsize=self.queue_size, name="segmentation-worker",
                                 identify=lambda f: -1 if f.index is None else f.index,
-                                on_drop=self._on_dropped, on_error=self._on_failed)
+                                on_drop=on_drop, on_error=on_error)
 
     # ------------------------------------------------------------ set-up helpers
     def _session_info(self, session: str, leg: str) -> tuple[str, tuple[float, float] | None]:
@@ -188,17 +189,6 @@ class SegmentationNode(Node):
                 self.counts["skipped_other_worker"] += 1
                 return
         self._queue.put(_Frame(image, stamp_ns, index, frame))
-
-    def _on_dropped(self, index: int) -> None:
-        with self._lock:
-            self.counts["dropped"] += 1
-        self.status.set("dropped", self.counts["dropped"])
-        self.status.warn(f"segmentation queue full: frame {index} dropped")
-
-    def _on_failed(self, index: int, exc: BaseException) -> None:
-        with self._lock:
-            self.counts["failed"] += 1
-        self.status.error(f"frame {index}: segmentation failed: {exc.__class__.__name__}: {exc}")
 
     def _on_markers(self, msg: MarkerArray) -> None:
         try:
