@@ -154,6 +154,20 @@ def _success(knee: np.ndarray) -> bool:
                 and np.max(np.abs(knee[3:])) <= SUCCESS["rotation_deg"])
 
 
+def _failure_cause(reg: Registrar, fixed: dict, T_result: RigidTransform, T_true: RigidTransform) -> dict:
+    """Why a registration missed the success band: the metric or the search.
+
+    The truth is touched here only to compare (an evaluation's answer key): both poses are scored the
+    same way (:meth:`fluo_register.optimise.Registrar.score`, the metric at the fine scale). ``metric``:
+    the metric rates the wrong result at least as well as the true pose, so no search could have found
+    the truth with it; ``search``: the truth scores better, the search stopped in a local minimum.
+    """
+    result_score = reg.score(fixed, T_result)
+    truth_score = reg.score(fixed, T_true)
+    return {"result_score_fine": round(result_score, 5), "truth_score_fine": round(truth_score, 5),
+            "failure_cause": "metric" if result_score <= truth_score else "search"}
+
+
 def _cell_summary(rows: list[dict]) -> dict:
     if not rows:
         return {"registrations": 0}
@@ -174,6 +188,8 @@ def _cell_summary(rows: list[dict]) -> dict:
         "evals_per_registration": round(float(np.mean([r["n_evals"] for r in rows])), 1),
         "quality": {q: int(sum(r["quality"] == q for r in rows)) for q in ("good", "check", "poor", "failed")},
         "on_bound": int(sum(bool(r["on_bound"]) for r in rows)),
+        # of the misses: the metric preferred the wrong pose, or the search stopped short of the truth
+        "failure_cause": {c: int(sum(r.get("failure_cause") == c for r in rows)) for c in ("metric", "search")},
     }
 
 
@@ -288,6 +304,9 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
                         e = _errors(res.T_cam_from_bone, answer_key[k], centre)
                         row |= {"error_knee": e["knee"].round(4).tolist(), "error_pose6": e["pose6"].round(4).tolist(),
                                 "success": _success(e["knee"])}
+                        if not row["success"]:
+                            row |= _failure_cause(reg, fixed, smodel.to_model(res.T_cam_from_bone),
+                                                  smodel.to_model(answer_key[k]))
                     rows.append(row)
                     if strategy == "tracking":
                         prev[metric] = (k, est.T_cam_from_bone, res)
@@ -367,7 +386,7 @@ def write_plots(report: dict, rows: list[dict], out_dir: str | Path) -> list[Pat
 def _table(report: dict) -> str:
     lines = [f"session {report['session']}: {report['frames']} frames, camera from {report['camera']['file']}",
              f"{'strategy':<14}{'metric':<7}{'n':>4}{'x':>7}{'y':>7}{'z':>7}{'rx':>7}{'ry':>7}{'rz':>7}"
-             f"{'succ':>7}{'s/reg':>7}{'evals':>7}   (mean |error| at the knee: mm, deg)"]
+             f"{'succ':>7}{'s/reg':>7}{'evals':>7}{'miss:metric/search':>20}   (mean |error| at the knee: mm, deg)"]
     for s, by in report["table"].items():
         for m, c in by.items():
             if not c.get("registrations"):
@@ -375,7 +394,8 @@ def _table(report: dict) -> str:
                 continue
             e = c["mean_abs_error_knee"]
             lines.append(f"{s:<14}{m:<7}{c['registrations']:>4}" + "".join(f"{e[k]:7.2f}" for k in _DOF)
-                         + f"{c['success_rate']:7.2f}{c['s_per_registration']:7.2f}{c['evals_per_registration']:7.0f}")
+                         + f"{c['success_rate']:7.2f}{c['s_per_registration']:7.2f}{c['evals_per_registration']:7.0f}"
+                         + f"{c['failure_cause']['metric']:>14}/{c['failure_cause']['search']}")
     t = THESIS["tsai_2010_wems"]
     lines.append(f"Tsai 2010 (WEMS): in-plane {t['in_plane_mm']} mm, out-of-plane {t['out_of_plane_mm']} mm, "
                  f"{t['rotation_deg']} deg")

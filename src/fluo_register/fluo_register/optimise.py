@@ -429,6 +429,26 @@ class Registrar:
             True, "", T, Pose6.from_T_cam_from_bone(T), T_start, x, score, counter.n, iters,
             time.perf_counter() - t0, on_bound, quality, basis, cfg.metric)
 
+    def score(self, fixed: dict[float, FixedImage], T: RigidTransform) -> float:
+        """The configured metric's cost of pose ``T`` at the fine scale, as :meth:`register` scores its result.
+
+        Parameters
+        ----------
+        fixed : dict
+            :meth:`prepare`'s fixed images of the frame.
+        T : RigidTransform
+            ``T_cam_from_bone`` in this registrar's model frame.
+
+        Returns
+        -------
+        float
+            Lower is better; comparable with :attr:`RegistrationResult.score` of the same frame (an
+            evaluation compares the two at the true pose to tell a metric failure from a search failure).
+        """
+        cfg = self.config
+        K = self.intrinsics.scaled(cfg.fine_scale)
+        return self._cost_at(T, fixed[cfg.fine_scale], K, cfg.metric, self._level(K, T))
+
     def prepare(self, image: np.ndarray, *, mask: np.ndarray | None = None) -> dict[float, FixedImage]:
         """The fixed image at both pyramid scales (shared by several registrations of one frame)."""
         cfg = self.config

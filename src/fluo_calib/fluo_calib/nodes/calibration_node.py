@@ -90,11 +90,13 @@ class CalibrationNode(Node):
         if not cal_path:
             self._problem("error", f"{session.root}: no calibration (calibration.file in session.yaml); "
                           "nothing published")
+            self._subscribe_idle()
             return
         try:
             cal = load_calibration(cal_path)
         except (ValueError, OSError) as exc:
             self._problem("error", f"calibration not loaded: {exc}")
+            self._subscribe_idle()
             return
         sid_model = p("sid_model").value
         self.intrinsics, self.sid_mm = intrinsics_for_trial(cal, sid_mm=session.sid_mm,
@@ -123,6 +125,14 @@ class CalibrationNode(Node):
         # flow control (issue 4, replay graph): --fast sends up to 1.5 s of 100 Hz frames in a burst; a
         # depth-10 reader queue loses the oldest silently. Depth is not part of QoS matching.
         self.create_subscription(MarkerArray, "/mocap/markers", self._on_markers, deep_qos("/mocap/markers", 300))
+
+    def _subscribe_idle(self) -> None:
+        """Without a calibration, still subscribe to ``/mocap/markers`` (raw, taken and dropped): the role
+        declares that it reads them (``reads_mocap``), and the MoCap replay waits for every such reader
+        before its first frame; a reader that never came made the whole graph wait for the replay's
+        start timeout (30 s, issue 15)."""
+        self.create_subscription(MarkerArray, "/mocap/markers", lambda _raw: None, deep_qos("/mocap/markers", 300),
+                                 raw=True)
 
     def _problem(self, level: str, message: str) -> None:
         self.problems.append(message)

@@ -35,6 +35,7 @@ def run_node(node_cls, args: list[str] | None = None, *, multithreaded: bool = F
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 
     from fluo_common.ros.executors import make_executor
+    from fluo_common.ros.ready import announce_ready
 
     argv = list(sys.argv if args is None else ["node", *args])
     if any(a in ("-h", "--help") for a in argv[1:] if a != "--ros-args") and "--ros-args" not in argv[:2]:
@@ -44,6 +45,7 @@ def run_node(node_cls, args: list[str] | None = None, *, multithreaded: bool = F
     node = None
     try:
         node = node_cls()
+        announce_ready(node)  # the MoCap replay of a run waits for every node's "ready"
         executor = MultiThreadedExecutor() if multithreaded else make_executor(node=node)
         executor.add_node(node)
         freeze_heap()

@@ -31,15 +31,13 @@ import time
 from dataclasses import dataclass, field
 
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
-from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+from fluo_common.ros.ready import PROGRESS_TOPIC, progress_qos
 
 __all__ = ["PROGRESS_TOPIC", "Peer", "ProgressChannel", "drain", "parse_roles"]
 
-PROGRESS_TOPIC = "/fluo/progress"
-_PUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
-_SUB_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=200, reliability=ReliabilityPolicy.RELIABLE,
-                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+_PUB_QOS = progress_qos(1)
+_SUB_QOS = progress_qos(200)
 
 
 def drain(subscription, limit: int = 64):

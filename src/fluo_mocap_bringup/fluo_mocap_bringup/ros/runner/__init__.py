@@ -22,7 +22,8 @@ The run ends when the replays are done, the sync node has flushed and no topic h
 ``--drain-s`` seconds; Ctrl-C stops it cleanly (the bag is closed). The summary (printed, and written
 with ``--summary-json``) has: ``topics`` (topic -> messages seen on the graph), ``pairs`` ([image index,
 pulse index, exposure ns] ...), ``n_pairs``, ``unpaired_images``, ``unpaired_pulses`` (indices),
-``clock_offset_ms``, ``clock_drift_ppm``, ``real_time_factor``, ``dropped`` (messages lost anywhere),
+``clock_offset_ms``, ``clock_drift_ppm``, ``real_time_factor``, ``startup_s`` (run start to the first MoCap
+frame), ``dropped`` (messages lost anywhere),
 ``nodes`` (each node's own summary), ``skipped`` (roles not available), ``recording``, and ``cpu_s``
 (CPU time of this process during the run: every node in one process, the runner's own with
 ``--processes``).
@@ -61,7 +62,7 @@ __all__ = [
 
 #: Keys of the summary ``fluo run`` prints (``--summary-json`` writes all of it).
 BRIEF_KEYS = ("topics", "n_pairs", "unpaired_images", "unpaired_pulses", "clock_offset_ms", "clock_drift_ppm",
-              "real_time_factor", "dropped", "skipped")
+              "real_time_factor", "startup_s", "dropped", "skipped")
 
 
 def build_parser() -> argparse.ArgumentParser:

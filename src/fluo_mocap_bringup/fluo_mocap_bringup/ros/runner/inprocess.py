@@ -43,6 +43,7 @@ def run_in_process(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: li
     from rclpy.signals import SignalHandlerOptions
 
     from fluo_common.ros.node_main import freeze_heap
+    from fluo_common.ros.ready import announce_ready
 
     not_monitored = config.not_monitored
     context = rclpy.Context()
@@ -52,6 +53,7 @@ def run_in_process(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: li
     spinners = Spinners(context)
     monitor = None
     t0 = time.monotonic()
+    t0_epoch_ns = time.time_ns()
     cpu0 = cpu_s()
     try:
         monitor = make_monitor(context, roles, skip=not_monitored)
@@ -61,6 +63,7 @@ def run_in_process(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: li
             overrides = [Parameter(k, value=v) for k, v in params.items()]
             node = spec.load_class()(context=context, parameter_overrides=overrides)
             nodes[role] = node
+            announce_ready(node)  # the MoCap replay waits for every role's "ready" (fluo_common.ros.ready)
             spinners.add(node)
         freeze_heap()
         # a node with work in hand (``idle()`` false: segmentation, registration) keeps the run going
@@ -97,7 +100,8 @@ def run_in_process(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: li
             monitor.destroy_node()
         context.try_shutdown()
         gc.unfreeze()  # freeze_heap(): the graph's objects can be collected again
-    out = summarize(counts, summaries, list(roles), skipped, recording, wall, not_monitored=not_monitored)
+    out = summarize(counts, summaries, list(roles), skipped, recording, wall, not_monitored=not_monitored,
+                    started_epoch_ns=t0_epoch_ns)
     out["cpu_s"] = cpu
     add_callback_errors(out, spinners.errors)
     return out

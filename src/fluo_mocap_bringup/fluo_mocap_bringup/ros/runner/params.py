@@ -58,7 +58,9 @@ def node_params(role: str, roles: Mapping[str, RoleSpec], config: RunConfig, *, 
         p["use_sim_time"] = False
     if role == MOCAP_REPLAY:
         pace = [r for r in PACED_ROLES if r in roles]
-        p.update(rate=float(config.rate), fast=bool(config.fast), wait_for=",".join([RUNNER, *pace]),
+        # every other node of the run says "ready" once built (fluo_common.ros.ready): none misses the start
+        others = [r for r in roles if r != MOCAP_REPLAY]
+        p.update(rate=float(config.rate), fast=bool(config.fast), wait_for=",".join([RUNNER, *others]),
                  pace_by=",".join(pace))
         if config.fast:
             # credit window: 1.5 s of frames; the paced consumers queue up to 300 markers, and the

@@ -118,6 +118,8 @@ def run_processes(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: lis
     from rclpy.parameter import Parameter
     from rclpy.signals import SignalHandlerOptions
 
+    from fluo_common.ros.ready import announce_ready
+
     not_monitored = config.not_monitored
     domain_id = config.domain_id
     tmp = Path(tempfile.mkdtemp(prefix="fluo_run_"))
@@ -134,6 +136,7 @@ def run_processes(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: lis
     recording = None
     monitor = None
     t0 = time.monotonic()
+    t0_epoch_ns = time.time_ns()
     cpu0 = cpu_s()
     try:
         monitor = make_monitor(context, roles, skip=not_monitored)
@@ -142,6 +145,7 @@ def run_processes(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: lis
             params = node_params(RECORDER, roles, config, processes=True, tmp=tmp)
             recorder = roles[RECORDER].load_class()(
                 context=context, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+            announce_ready(recorder)
             spinners.add(recorder)
         for role, spec in roles.items():
             if role == RECORDER:
@@ -185,7 +189,8 @@ def run_processes(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: lis
         context.try_shutdown()
     for k in dds:
         os.environ.pop(k, None)
-    out = summarize(counts, summaries, list(roles), skipped, recording, wall, not_monitored=not_monitored)
+    out = summarize(counts, summaries, list(roles), skipped, recording, wall, not_monitored=not_monitored,
+                    started_epoch_ns=t0_epoch_ns)
     out["cpu_s"] = cpu_s() - cpu0
     add_callback_errors(out, spinners.errors)
     if all("error" not in v for v in summaries.values()):

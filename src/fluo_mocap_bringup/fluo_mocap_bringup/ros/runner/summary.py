@@ -7,7 +7,7 @@ from collections.abc import Iterable
 from fluo_common.constants import NS_PER_S
 from fluo_mocap_bringup.plugin import MOCAP_REPLAY, REPLAY_ROLES, SYNC
 
-__all__ = ["add_callback_errors", "cpu_s", "expected_counts", "publisher_counts", "summarize"]
+__all__ = ["add_callback_errors", "cpu_s", "expected_counts", "publisher_counts", "startup_s", "summarize"]
 
 #: Roles whose published counts the runner's own counter checks (their losses are "(runner)" losses).
 PRODUCER_ROLES = (*REPLAY_ROLES, SYNC)
@@ -25,7 +25,7 @@ def expected_counts(monitor, published: list, not_monitored: frozenset[str]) -> 
 
 
 def summarize(monitor_counts: dict, node_summaries: dict, roles, skipped, recording, wall_s,
-              *, not_monitored: frozenset[str] = frozenset()) -> dict:
+              *, not_monitored: frozenset[str] = frozenset(), started_epoch_ns: int | None = None) -> dict:
     """The summary of a run (without ``cpu_s`` and ``executor_errors``, which the run paths add).
 
     Parameters
@@ -42,6 +42,8 @@ def summarize(monitor_counts: dict, node_summaries: dict, roles, skipped, record
         Wall time of the run.
     not_monitored : frozenset of str
         Topics counted by their publishers instead of the monitor.
+    started_epoch_ns : int, optional
+        Wall clock (``time.time_ns``) when the run began, for ``startup_s``.
 
     Returns
     -------
@@ -49,7 +51,8 @@ def summarize(monitor_counts: dict, node_summaries: dict, roles, skipped, record
         ``topics``, ``pairs``, ``n_pairs``, ``unpaired_images``, ``unpaired_pulses``, ``clock_offset_ms``,
         ``clock_drift_ppm``, ``real_time_factor``, ``pipeline_real_time_factor``, ``dropped``,
         ``dropped_detail``, ``wall_s``, ``roles``, ``skipped``, ``recording``, ``nodes``,
-        ``counted_by_publishers``.
+        ``counted_by_publishers``, ``startup_s`` (from the run's start to the MoCap replay's first frame:
+        every node constructed, matched and ready; None without a MoCap replay).
     """
     sync = node_summaries.get(SYNC) or {}
     mocap = node_summaries.get(MOCAP_REPLAY) or {}
@@ -103,6 +106,7 @@ def summarize(monitor_counts: dict, node_summaries: dict, roles, skipped, record
         "dropped": dropped,
         "dropped_detail": lost,
         "wall_s": wall_s,
+        "startup_s": startup_s(mocap, started_epoch_ns),
         "roles": list(roles),
         "skipped": list(skipped),
         "recording": recording,
@@ -120,6 +124,15 @@ def pipeline_rtf(mocap: dict, sync: dict) -> float | None:
     if not (start and out and sim) or max(out) <= start:
         return None
     return float(sim) / ((max(out) - int(start)) / NS_PER_S)
+
+
+def startup_s(mocap: dict, started_epoch_ns: int | None) -> float | None:
+    """Seconds from the run's start to the MoCap replay's first frame (issue 15: no start-up step waits
+    for a timeout because a node has nothing to say)."""
+    first = mocap.get("started_epoch_ns")
+    if not (first and started_epoch_ns):
+        return None
+    return round((int(first) - int(started_epoch_ns)) / NS_PER_S, 3)
 
 
 def add_callback_errors(out: dict, errors: list[str]) -> None:
