@@ -125,3 +125,44 @@ def test_stop_of_an_idle_queue_is_quick_and_repeatable():
 def test_bad_maxsize_is_refused():
     with pytest.raises(ValueError, match="maxsize"):
         WorkQueue(lambda item: None, maxsize=0)
+
+
+def test_outstanding_counts_waiting_and_busy_items_and_on_finished_follows_each():
+    """What --fast backpressure reports (issue 15): frames not finished with, after every item."""
+    gate = threading.Event()
+    done: list[int] = []
+    seen: list[int] = []
+    q = WorkQueue(_gated(done, gate), maxsize=10, name="t-outstanding")
+    q._on_finished = lambda: seen.append(q.outstanding())
+    for i in range(3):
+        q.put(i)
+    deadline = time.monotonic() + TIMEOUT_S
+    while not q.stats.busy and time.monotonic() < deadline:
+        time.sleep(0.005)
+    assert q.outstanding() == 3 and q.pending() == 2
+    gate.set()
+    assert q.wait_idle(TIMEOUT_S)
+    deadline = time.monotonic() + TIMEOUT_S
+    while len(seen) < 3 and time.monotonic() < deadline:
+        time.sleep(0.005)
+    assert seen == [2, 1, 0] and q.outstanding() == 0
+    assert q.stop()
+
+
+def test_busy_seconds_add_up_the_work_and_a_failing_on_finished_is_survived():
+    def work(item):
+        time.sleep(0.05)
+        if item == 1:
+            raise RuntimeError("bad frame")
+
+    def boom():
+        raise RuntimeError("reporter down")
+
+    q = WorkQueue(work, maxsize=10, name="t-busy", on_finished=boom)
+    for i in range(3):
+        q.put(i)
+    assert q.wait_idle(TIMEOUT_S)
+    s = q.stats
+    assert (s.done, s.failed) == (2, 1)
+    assert 0.14 <= s.busy_s < 1.0
+    assert q.stop()

@@ -108,6 +108,11 @@ class RoleSpec:
     params : Mapping[str, bool | int | float | str]
         ROS parameters the graph runner passes this role besides the common ones (``session``,
         ``use_sim_time``), e.g. a queue deep enough for the graph's bursts. Doubles as ``1.0``.
+    fast_backlog : int, optional
+        ``fluo run --fast`` backpressure (issue 15): the MoCap replay holds back while more than this many
+        ``/sync/image`` frames wait at this node (received and not yet finished with, as the node reports
+        on ``/fluo/progress``: :func:`fluo_common.ros.ready.report_frames`), so a slow stage gets every
+        frame and its bounded queue never drops one. None: the role does not pace the replay.
 
     Raises
     ------
@@ -122,6 +127,7 @@ class RoleSpec:
     process_module: str | None = None
     reads_mocap: bool = False
     params: Mapping[str, ParamValue] = field(default_factory=dict)
+    fast_backlog: int | None = None
 
     def __post_init__(self) -> None:
         _check_target("RoleSpec.node", self.node, attr=True)
@@ -129,6 +135,9 @@ class RoleSpec:
             _check_target("RoleSpec.process_module", self.process_module, attr=False)
         if isinstance(self.order, bool) or not isinstance(self.order, int):
             raise ValueError(f"RoleSpec.order must be an int, got {self.order!r}")
+        if self.fast_backlog is not None and (isinstance(self.fast_backlog, bool)
+                                              or not isinstance(self.fast_backlog, int) or self.fast_backlog < 1):
+            raise ValueError(f"RoleSpec.fast_backlog must be an int >= 1 or None, got {self.fast_backlog!r}")
         object.__setattr__(self, "params", MappingProxyType(dict(self.params)))
 
     @property

@@ -9,12 +9,16 @@ from __future__ import annotations
 
 from fluo_common.plugins import ORDER_SEGMENTATION, CommandSpec, RoleSpec
 
-__all__ = ["GRAPH_QUEUE_SIZE", "SEGMENTATION_ROLE", "SEGMENT_EVAL", "SEGMENT_VERB"]
+__all__ = ["FAST_BACKLOG", "GRAPH_QUEUE_SIZE", "SEGMENTATION_ROLE", "SEGMENT_EVAL", "SEGMENT_VERB"]
 
 #: Frames the node's worker queue holds in the graph: the sync releases the images that waited for its
 #: clock lock (up to ~1.6 s of 15 Hz frames) in one burst; a 4-deep queue would drop half of them in
 #: every real-time run.
-GRAPH_QUEUE_SIZE = 32
+GRAPH_QUEUE_SIZE = 48
+#: ``fluo run --fast``: frames that may wait here before the MoCap replay holds back (issue 15). The
+#: replay's own window (1.5 s, ~22 frames of 15 Hz) and the sync's lock burst come on top: 28 frames
+#: waited at most in a 2 s walk paced by the registration, hence the queue of 48.
+FAST_BACKLOG = 4
 
 #: Role ``segmentation``: the femur mask of every synchronised image (/segment/mask).
 SEGMENTATION_ROLE = RoleSpec(
@@ -22,6 +26,7 @@ SEGMENTATION_ROLE = RoleSpec(
     order=ORDER_SEGMENTATION,
     help="femur segmentation, nnU-Net v2 or the classical baseline (/segment/mask)",
     params={"queue_size": GRAPH_QUEUE_SIZE},
+    fast_backlog=FAST_BACKLOG,
 )
 
 #: ``fluo segment dataset|train|predict``.

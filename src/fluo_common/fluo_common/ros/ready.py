@@ -12,10 +12,12 @@ right after constructing a node (its subscriptions exist by then).
 
 from __future__ import annotations
 
-__all__ = ["PROGRESS_TOPIC", "announce_ready", "progress_qos"]
+__all__ = ["FRAMES_TOPIC", "PROGRESS_TOPIC", "announce_ready", "progress_qos", "report_frames"]
 
 #: The progress / handshake topic (not part of the recorded contract).
 PROGRESS_TOPIC = "/fluo/progress"
+#: The stream a paced consumer counts in its reports (``count:/sync/image``), as the sync counts it.
+FRAMES_TOPIC = "/sync/image"
 
 
 def progress_qos(depth: int = 1):
@@ -44,17 +46,38 @@ def announce_ready(node, role: str | None = None) -> bool:
     bool
         True if this call announced, False if the node announces through its own channel.
     """
-    from diagnostic_msgs.msg import DiagnosticStatus
-
     if getattr(node, "progress", None) is not None:
         return False
+    _publish(node, role, "ready", {})
+    return True
+
+
+def report_frames(node, finished: int, role: str | None = None) -> None:
+    """Report on ``/fluo/progress`` how many ``/sync/image`` frames ``node`` has finished with
+    (``running``, ``count:/sync/image`` = ``finished``): worked, failed, dropped, left to another worker
+    or parked waiting for an input. ``fluo run --fast`` holds the MoCap replay back while the sync's count
+    runs more than the role's ``fast_backlog`` ahead of it (:class:`fluo_common.plugins.RoleSpec`).
+    Thread-safe; called on a worker thread after each frame."""
+    _publish(node, role, "running", {FRAMES_TOPIC: int(finished)})
+
+
+def _publish(node, role: str | None, state: str, counts: dict[str, int]) -> None:
+    import threading
+
+    from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+
     pub = getattr(node, "_fluo_ready_pub", None)
     if pub is None:
         pub = node.create_publisher(DiagnosticStatus, PROGRESS_TOPIC, progress_qos())
         node._fluo_ready_pub = pub
+        node._fluo_ready_lock = threading.Lock()
     msg = DiagnosticStatus()
     msg.name = role or node.get_name()
-    msg.message = "ready"
+    msg.message = state
     msg.hardware_id = node.get_fully_qualified_name()
-    pub.publish(msg)
-    return True
+    msg.values = [KeyValue(key=f"count:{k}", value=str(int(v))) for k, v in counts.items()]
+    with node._fluo_ready_lock:  # reports of one role must leave in order
+        try:
+            pub.publish(msg)
+        except Exception:  # context shut down at exit
+            pass

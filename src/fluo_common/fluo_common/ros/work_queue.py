@@ -24,6 +24,7 @@ Example::
 from __future__ import annotations
 
 import threading
+import time
 from collections import deque
 from collections.abc import Callable, Hashable
 from dataclasses import dataclass
@@ -58,6 +59,9 @@ class QueueStats:
         The worker is running the work function now.
     dropped_ids : tuple
         Identities of the dropped items, oldest drop first (see ``identify``; at most ``keep_ids``).
+    busy_s : float
+        Wall seconds the worker spent in the work function so far (a stage's own throughput: the
+        runner's ``bottleneck`` in ``fluo run --fast``).
     """
 
     put: int
@@ -69,6 +73,7 @@ class QueueStats:
     pending: int
     busy: bool
     dropped_ids: tuple
+    busy_s: float = 0.0
 
 
 class WorkQueue(Generic[Item]):
@@ -91,6 +96,9 @@ class WorkQueue(Generic[Item]):
     on_error : callable(identity, exception) -> None, optional
         Called on the worker thread when ``work`` raised; the worker carries on. Without it the
         exception is only counted in ``failed`` and kept as :attr:`last_error`.
+    on_finished : callable() -> None, optional
+        Called on the worker thread after each item's work returned or raised, with no lock held
+        (e.g. to report progress: :meth:`outstanding` no longer counts that item).
     keep_ids : int, optional
         Most dropped identities kept for :attr:`stats` (the count stays exact), default 10000.
     start : bool, optional
@@ -107,6 +115,7 @@ class WorkQueue(Generic[Item]):
                  identify: Callable[[Item], Hashable] | None = None,
                  on_drop: Callable[[Hashable], None] | None = None,
                  on_error: Callable[[Hashable, BaseException], None] | None = None,
+                 on_finished: Callable[[], None] | None = None,
                  keep_ids: int = 10_000, start: bool = True):
         if int(maxsize) < 1:
             raise ValueError(f"maxsize must be >= 1, got {maxsize}")
@@ -116,11 +125,13 @@ class WorkQueue(Generic[Item]):
         self._identify = identify or (lambda item: item)
         self._on_drop = on_drop
         self._on_error = on_error
+        self._on_finished = on_finished
         self._cond = threading.Condition()
         self._items: deque[Item] = deque()
         self._stopping = False
         self._busy = False
         self._put = self._done = self._failed = self._dropped = self._discarded = self._max_depth = 0
+        self._busy_s = 0.0
         self._dropped_ids: deque[Hashable] = deque(maxlen=max(int(keep_ids), 0))
         self.last_error: BaseException | None = None
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
@@ -164,6 +175,11 @@ class WorkQueue(Generic[Item]):
         with self._cond:
             return len(self._items)
 
+    def outstanding(self) -> int:
+        """Items not finished with: waiting, plus the one being worked on."""
+        with self._cond:
+            return len(self._items) + int(self._busy)
+
     def idle(self) -> bool:
         """Nothing waits and the worker is not busy."""
         with self._cond:
@@ -181,7 +197,7 @@ class WorkQueue(Generic[Item]):
         with self._cond:
             return QueueStats(put=self._put, done=self._done, failed=self._failed, dropped=self._dropped,
                               discarded=self._discarded, max_depth=self._max_depth, pending=len(self._items),
-                              busy=self._busy, dropped_ids=tuple(self._dropped_ids))
+                              busy=self._busy, dropped_ids=tuple(self._dropped_ids), busy_s=self._busy_s)
 
     def stop(self, *, drain: bool = False, timeout_s: float | None = 5.0) -> bool:
         """Stop taking items and end the worker; returns True when the thread has ended.
@@ -215,6 +231,7 @@ class WorkQueue(Generic[Item]):
                     return
                 item = self._items.popleft()
                 self._busy = True
+            t_work = time.monotonic()
             try:
                 self._work(item)
             except Exception as exc:  # a bad item must not end the worker: count, report, go on
@@ -232,7 +249,13 @@ class WorkQueue(Generic[Item]):
             finally:
                 with self._cond:
                     self._busy = False
+                    self._busy_s += time.monotonic() - t_work
                     self._cond.notify_all()
+            if self._on_finished is not None:
+                try:
+                    self._on_finished()
+                except Exception:  # a reporter failing must not end the worker
+                    pass
 
 
 def counting_reporters(status, counts: dict, lock, what: str):

@@ -21,6 +21,7 @@ from fluo_common.io.c3d import read_c3d
 from fluo_common.ros.messages import markers_to_cdr, ns_to_time
 from fluo_common.ros.node_main import run_node
 from fluo_common.ros.qos import deep_qos
+from fluo_common.ros.ready import FRAMES_TOPIC
 from fluo_common.ros.status import StatusReporter
 from fluo_common.session import load_session
 from fluo_mocap_bringup.replay import MocapSchedule, Pacer
@@ -29,6 +30,23 @@ from fluo_mocap_bringup.ros.progress import ProgressChannel, parse_roles
 __all__ = ["MocapReplayNode", "main"]
 
 ROLE = "mocap_replay"
+#: The role whose ``/sync/image`` count the backlogs are measured against.
+SYNC_ROLE = "sync"
+
+
+def _parse_backlogs(text: str) -> dict[str, int]:
+    """``"segmentation:4, registration:2"`` -> ``{"segmentation": 4, "registration": 2}``."""
+    out = {}
+    for item in parse_roles(text):
+        role, sep, n = item.partition(":")
+        try:
+            value = int(n)
+        except ValueError:
+            value = 0
+        if not sep or value < 1:
+            raise ValueError(f"mocap_replay: parameter 'backlog_by' item {item!r} must be role:N with N >= 1")
+        out[role.strip()] = value
+    return out
 
 
 class MocapReplayNode(Node):
@@ -57,6 +75,11 @@ class MocapReplayNode(Node):
         replay; empty = none (then only reliable QoS and the subscribers' queues protect them).
     window_frames : int, 10
         ``fast``: frames the replay may run ahead of the slowest role in ``pace_by``.
+    backlog_by : string, ""
+        ``fast``: comma-separated ``role:N`` (``segmentation:4,registration:2``): before each frame the
+        replay waits while the sync's ``/sync/image`` count runs more than ``N`` ahead of what the role
+        reports finished (``count:/sync/image`` on ``/fluo/progress``), so the slowest stage paces the
+        whole replay and its bounded queue drops nothing (issue 15).
     start_timeout_s : double, 30.0
         Longest wait for ``wait_for`` roles and subscribers before starting anyway (with a warning).
     min_subscribers : int, 0
@@ -77,6 +100,7 @@ class MocapReplayNode(Node):
         self.declare_parameter("wait_for", "")
         self.declare_parameter("pace_by", "")
         self.declare_parameter("window_frames", 10)
+        self.declare_parameter("backlog_by", "")
         self.declare_parameter("start_timeout_s", 30.0)
         self.declare_parameter("min_subscribers", 0)
         self.declare_parameter("start_delay_s", 0.0)
@@ -92,6 +116,8 @@ class MocapReplayNode(Node):
         self.wait_for = parse_roles(p("wait_for").value)
         self.pace_by = parse_roles(p("pace_by").value)
         self.window_frames = max(1, int(p("window_frames").value))
+        self.backlog_by = _parse_backlogs(p("backlog_by").value)
+        self.backlog_wait_s = 0.0
         self.start_timeout_s = float(p("start_timeout_s").value)
         self.min_subscribers = int(p("min_subscribers").value)
         self.start_delay_s = float(p("start_delay_s").value)
@@ -168,6 +194,10 @@ class MocapReplayNode(Node):
                     self.progress.wait(lambda need=need: (self.progress.min_progress_ns(self.pace_by) or -1)
                                        >= need, 3600.0, self._stop)
                     self.waited_s += time.monotonic() - t0
+                if self.backlog_by:
+                    t0 = time.monotonic()
+                    self.progress.wait(self._backlogs_ok, 3600.0, self._stop)
+                    self.backlog_wait_s += time.monotonic() - t0
             else:
                 delay = pacer.wall_at(t) - time.monotonic()
                 if delay > 0 and self._stop.wait(delay):
@@ -181,6 +211,21 @@ class MocapReplayNode(Node):
                 self.published["/clock"] += 1
             self._last_t = t  # (no per-frame progress: /clock says it, and the channel stays quiet)
         self.status.set("frames", int(times.size))
+
+    def _backlogs_ok(self) -> bool:
+        """No paced consumer has more than its backlog of /sync/image frames unfinished (called under the
+        progress channel's lock)."""
+        sync = self.progress.peers.get(SYNC_ROLE)
+        if sync is None:
+            return True
+        published = sync.counts.get(FRAMES_TOPIC, 0)
+        for role, n in self.backlog_by.items():
+            peer = self.progress.peers.get(role)
+            if peer is None or peer.state in ("done", "stopped"):
+                continue
+            if published - peer.counts.get(FRAMES_TOPIC, 0) > n:
+                return False
+        return True
 
     # ------------------------------------------------------------ reporting
     def summary(self) -> dict:
@@ -198,6 +243,8 @@ class MocapReplayNode(Node):
             "real_time_factor": (sim / wall) if wall else None,
             "fast": self.fast,
             "flow_control_wait_s": self.waited_s,
+            "backpressure_wait_s": self.backlog_wait_s,
+            "backlog_by": dict(self.backlog_by),
             "started_epoch_ns": self.started_epoch_ns,
         }
 

@@ -306,7 +306,8 @@ class SyncNode(Node):
         if t is not None and (self._reported_ns is None or t - self._reported_ns >= self.progress_step_ns):
             if self._reported_ns is None or t > self._reported_ns:
                 self._reported_ns = t
-                self.progress.publish("running", t)
+                # with the /sync/image count: --fast backpressure measures the consumers' backlogs by it
+                self.progress.publish("running", t, {"/sync/image": self.published["/sync/image"]})
 
     def _check_end(self) -> None:
         if self.finished or self._inputs_done_wall is None:

@@ -28,6 +28,7 @@ from fluo_common.ros.messages import (
 from fluo_common.ros.node_main import run_node
 from fluo_common.ros.params import declare_config
 from fluo_common.ros.qos import deep_qos, qos_for
+from fluo_common.ros.ready import report_frames
 from fluo_common.ros.status import StatusReporter
 from fluo_common.ros.work_queue import WorkQueue, counting_reporters
 from fluo_common.session import load_session
@@ -124,8 +125,18 @@ class RegistrationNode(Node):
         self.create_subscription(CameraInfo, "/calib/camera_info", self._on_camera_info,
                                  qos_for("/calib/camera_info"))
         on_drop, on_error = counting_reporters(self.status, self.counts, self._lock, "registration")
+        self._frames_seen = 0  # every /sync/image message, for the --fast backpressure report
         self._queue = WorkQueue(self._work, maxsize=max(1, int(p("queue_size"))), name="registration-worker",
-                                identify=lambda j: j.index, on_drop=on_drop, on_error=on_error)
+                                identify=lambda j: j.index, on_drop=on_drop, on_error=on_error,
+                                on_finished=self._report_frames)
+
+    def _report_frames(self) -> None:
+        """Frames finished with on /fluo/progress (registered, failed, dropped, another worker's, or parked
+        until their inputs come): the MoCap replay of ``fluo run --fast`` holds back while too many wait in
+        the work queue (issue 15)."""
+        with self._lock:
+            seen = self._frames_seen
+        report_frames(self, seen - self._queue.outstanding())
 
     # ------------------------------------------------------------ callbacks: convert, join, enqueue
     def _mine(self, index: int | None) -> bool:
@@ -142,6 +153,14 @@ class RegistrationNode(Node):
             self._queue.put(j)
 
     def _on_image(self, msg: Image) -> None:
+        try:
+            self._take_image(msg)
+        finally:
+            self._report_frames()
+
+    def _take_image(self, msg: Image) -> None:
+        with self._lock:
+            self._frames_seen += 1
         try:
             image, stamp_ns, index = msg_to_image(msg)
         except ValueError as exc:
@@ -234,6 +253,7 @@ class RegistrationNode(Node):
                     "model": self.model_source,
                     "start": self.stream.stream.start, **self.counts, **self.tally.summary(),
                     "dropped_indices": list(q.dropped_ids), "discarded_at_exit": q.discarded,
+                    "max_queue": q.max_depth, "busy_s": round(q.busy_s, 3),
                     "never_ready": self.stream.never_ready + self.stream.waiting()}
 
     def close(self) -> None:

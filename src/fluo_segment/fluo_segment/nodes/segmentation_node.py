@@ -29,6 +29,7 @@ from fluo_common.ros.messages import (
 from fluo_common.ros.node_main import run_node
 from fluo_common.ros.params import declare_config
 from fluo_common.ros.qos import deep_qos, qos_for
+from fluo_common.ros.ready import report_frames
 from fluo_common.ros.status import StatusReporter
 from fluo_common.ros.work_queue import WorkQueue, counting_reporters
 from fluo_segment.predict import PredictorConfig
@@ -139,9 +140,17 @@ class SegmentationNode(Node):
                                  qos_for("/calib/camera_info"))
         # slow work off the executor: the shared drop-oldest queue (fluo_common.ros.work_queue)
         on_drop, on_error = counting_reporters(self.status, self.counts, self._lock, "segmentation")
+        self._frames_seen = 0  # every /sync/image message, for the --fast backpressure report
         self._queue = WorkQueue(self._work, maxsize=self.queue_size, name="segmentation-worker",
                                 identify=lambda f: -1 if f.index is None else f.index,
-                                on_drop=on_drop, on_error=on_error)
+                                on_drop=on_drop, on_error=on_error, on_finished=self._report_frames)
+
+    def _report_frames(self) -> None:
+        """Frames finished with (segmented, failed, dropped, another worker's) on /fluo/progress: the
+        MoCap replay of ``fluo run --fast`` holds back while too many wait here (issue 15)."""
+        with self._lock:
+            seen = self._frames_seen
+        report_frames(self, seen - self._queue.outstanding())
 
     # ------------------------------------------------------------ set-up helpers
     def _session_info(self, session: str, leg: str) -> tuple[str, tuple[float, float] | None]:
@@ -176,18 +185,26 @@ class SegmentationNode(Node):
 
     # ------------------------------------------------------------ callbacks (convert, enqueue)
     def _on_image(self, msg: Image) -> None:
+        with self._lock:
+            self._frames_seen += 1
         try:
             image, stamp_ns, index = msg_to_image(msg)
         except ValueError as exc:
             self.counts["failed"] += 1
             self.status.error(f"/sync/image not decodable: {exc}")
+            self._report_frames()
             return
         frame = msg.header.frame_id.partition("#")[0] or "xray_detector"
         with self._lock:
             self.counts["received"] += 1
             if index is not None and index % self.worker_count != self.worker_index:
                 self.counts["skipped_other_worker"] += 1
-                return
+                skip = True
+            else:
+                skip = False
+        if skip:
+            self._report_frames()
+            return
         self._queue.put(_Frame(image, stamp_ns, index, frame))
 
     def _on_markers(self, msg: MarkerArray) -> None:
@@ -296,6 +313,7 @@ class SegmentationNode(Node):
                 "dropped_indices": list(q.dropped_ids),
                 "max_queue": q.max_depth,
                 "queue_size": self.queue_size,
+                "busy_s": round(q.busy_s, 3),
                 "ms_per_frame": float(np.mean(self.ms)) if self.ms else None,
             }
 

@@ -67,6 +67,10 @@ def node_params(role: str, roles: Mapping[str, RoleSpec], config: RunConfig, *, 
             # progress they report (every ~0.1 s) returns credit long before the window runs out
             p["window_frames"] = FAST_WINDOW_FRAMES
             p["clock_every"] = FAST_CLOCK_EVERY
+            # backpressure: the slow stages that declare a backlog hold the replay back (issue 15)
+            if SYNC in roles:
+                p["backlog_by"] = ",".join(f"{r}:{spec.fast_backlog}" for r, spec in roles.items()
+                                           if spec.fast_backlog is not None)
         # subscribers of /mocap/markers: the runner's counter and every role that declares it reads them
         p["min_subscribers"] = 1 + sum(bool(spec.reads_mocap) for spec in roles.values())
         # writers match readers a little after readers match writers: settle before the first frame

@@ -7,7 +7,8 @@ from collections.abc import Iterable
 from fluo_common.constants import NS_PER_S
 from fluo_mocap_bringup.plugin import MOCAP_REPLAY, REPLAY_ROLES, SYNC
 
-__all__ = ["add_callback_errors", "cpu_s", "expected_counts", "publisher_counts", "startup_s", "summarize"]
+__all__ = ["add_callback_errors", "bottleneck", "cpu_s", "expected_counts", "publisher_counts", "startup_s",
+           "summarize"]
 
 #: Roles whose published counts the runner's own counter checks (their losses are "(runner)" losses).
 PRODUCER_ROLES = (*REPLAY_ROLES, SYNC)
@@ -107,6 +108,7 @@ def summarize(monitor_counts: dict, node_summaries: dict, roles, skipped, record
         "dropped_detail": lost,
         "wall_s": wall_s,
         "startup_s": startup_s(mocap, started_epoch_ns),
+        **bottleneck(node_summaries, wall_s, startup_s(mocap, started_epoch_ns)),
         "roles": list(roles),
         "skipped": list(skipped),
         "recording": recording,
@@ -133,6 +135,25 @@ def startup_s(mocap: dict, started_epoch_ns: int | None) -> float | None:
     if not (first and started_epoch_ns):
         return None
     return round((int(first) - int(started_epoch_ns)) / NS_PER_S, 3)
+
+
+def bottleneck(node_summaries: dict, wall_s: float, startup: float | None) -> dict:
+    """The slowest stage and how busy it was (issue 15's pipeline efficiency, as far as one run tells).
+
+    ``bottleneck``: the role whose worker spent the most seconds working (``busy_s`` of its summary);
+    ``bottleneck_utilisation``: those seconds over the run's replay span (wall time after start-up). In a
+    ``--fast`` run paced by that stage, 1.0 means the graph went as fast as the stage can; what is below
+    is time the stage waited for frames. (The stage's throughput *alone* on the same frames is for a
+    benchmark to measure: here it shares the machine with the rest of the graph.)
+    """
+    busy = {r: float(v["busy_s"]) for r, v in node_summaries.items()
+            if isinstance(v, dict) and isinstance(v.get("busy_s"), int | float)}
+    if not busy:
+        return {"bottleneck": None, "bottleneck_utilisation": None}
+    role = max(busy, key=busy.get)
+    span = wall_s - (startup or 0.0)
+    return {"bottleneck": role, "bottleneck_busy_s": round(busy[role], 3),
+            "bottleneck_utilisation": round(busy[role] / span, 3) if span > 0 else None}
 
 
 def add_callback_errors(out: dict, errors: list[str]) -> None:
