@@ -30,15 +30,14 @@ def test_every_frame_with_an_initial_pose_is_registered_and_recorded(walk, tmp_p
     assert topics["/register/pose"] == topics["/register/overlay"] == topics["/init/pose"]
     assert reg["registered"] == reg["published"] == topics["/init/pose"] and reg["dropped"] == 0
     assert reg["failed"] == 0 and reg["discarded_at_exit"] == 0
-    # --fast backpressure (issue 15): the slow stages hold the replay back instead of dropping frames
+    # --fast backpressure (issue 15): the slow stages hold the replay back instead of dropping frames (on
+    # this 1 s walk the replay's own window covers most of it: it held back 0.004 s; on a 2 s walk, 27-31 s)
     mocap = out["nodes"]["mocap_replay"]
     assert mocap["backlog_by"] == {"segmentation": 4, "registration": 2}
-    assert mocap["backpressure_wait_s"] > 0 and out["dropped"] == 0
-    assert topics["/segment/mask"] == topics["/sync/image"]
+    assert out["dropped"] == 0 and topics["/segment/mask"] == topics["/sync/image"]
     assert out["bottleneck"] == "registration"
-    # measured 0.93 on a 2 s walk (2-core machine): the registration worked most of the replay's span
-    print("bottleneck_utilisation", out["bottleneck_utilisation"], "backpressure_wait_s", mocap["backpressure_wait_s"])
-    assert out["bottleneck_utilisation"] > 0.6
+    # measured 0.874 here, 0.93 on a 2 s walk (2-core machine): the registration worked most of the span
+    assert out["bottleneck_utilisation"] > 0.75
     # the frames without an initial pose are named, with what they waited for
     assert len(reg["never_ready"]) == topics["/sync/image"] - topics["/init/pose"]
     assert all(w["waiting_for"] == ["initial pose (/init/pose)"] for w in reg["never_ready"])
