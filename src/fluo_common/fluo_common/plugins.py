@@ -108,6 +108,11 @@ class RoleSpec:
     params : Mapping[str, bool | int | float | str]
         ROS parameters the graph runner passes this role besides the common ones (``session``,
         ``use_sim_time``), e.g. a queue deep enough for the graph's bursts. Doubles as ``1.0``.
+    frame_topics : (str, str), optional
+        ``(input, output)``: the role publishes one ``output`` message per ``input`` frame it processes,
+        both carrying the acquisition index (``frame_id "<frame>#<index>"``). ``fluo run --processes``
+        names, after a node process died and was restarted, the input frames that never got an output
+        from it (the frames it lost).
     fast_backlog : int, optional
         ``fluo run --fast`` backpressure (issue 15): the MoCap replay holds back while more than this many
         ``/sync/image`` frames wait at this node (received and not yet finished with, as the node reports
@@ -127,6 +132,7 @@ class RoleSpec:
     process_module: str | None = None
     reads_mocap: bool = False
     params: Mapping[str, ParamValue] = field(default_factory=dict)
+    frame_topics: tuple[str, str] | None = None
     fast_backlog: int | None = None
 
     def __post_init__(self) -> None:

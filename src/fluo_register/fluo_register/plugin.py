@@ -20,6 +20,7 @@ REGISTRATION_ROLE = RoleSpec(
     order=ORDER_REGISTRATION,
     help="2D-3D registration of the bone model to each image (/register/pose, /register/overlay)",
     params={"queue_size": GRAPH_QUEUE_SIZE, "max_evals_stage": 120, "max_evals_fine": 80},
+    frame_topics=("/init/pose", "/register/pose"),
     fast_backlog=2,  # --fast: seconds per frame; the replay holds back once two frames wait here (issue 15)
 )
 

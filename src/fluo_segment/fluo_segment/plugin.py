@@ -27,6 +27,7 @@ SEGMENTATION_ROLE = RoleSpec(
     help="femur segmentation, nnU-Net v2 or the classical baseline (/segment/mask)",
     params={"queue_size": GRAPH_QUEUE_SIZE},
     fast_backlog=FAST_BACKLOG,
+    frame_topics=("/sync/image", "/segment/mask"),
 )
 
 #: ``fluo segment dataset|train|predict``.

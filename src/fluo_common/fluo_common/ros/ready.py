@@ -12,12 +12,15 @@ right after constructing a node (its subscriptions exist by then).
 
 from __future__ import annotations
 
-__all__ = ["FRAMES_TOPIC", "PROGRESS_TOPIC", "announce_ready", "progress_qos", "report_frames"]
+__all__ = ["FRAMES_TOPIC", "OUTSTANDING", "PROGRESS_TOPIC", "announce_ready", "backlog", "progress_qos",
+           "report_frames", "report_state"]
 
 #: The progress / handshake topic (not part of the recorded contract).
 PROGRESS_TOPIC = "/fluo/progress"
 #: The stream a paced consumer counts in its reports (``count:/sync/image``), as the sync counts it.
 FRAMES_TOPIC = "/sync/image"
+#: The count of frames a consumer has received and not finished with, in its reports.
+OUTSTANDING = "outstanding"
 
 
 def progress_qos(depth: int = 1):
@@ -48,20 +51,36 @@ def announce_ready(node, role: str | None = None) -> bool:
     """
     if getattr(node, "progress", None) is not None:
         return False
-    _publish(node, role, "ready", {})
+    report_state(node, role, "ready", {})
     return True
 
 
-def report_frames(node, finished: int, role: str | None = None) -> None:
-    """Report on ``/fluo/progress`` how many ``/sync/image`` frames ``node`` has finished with
-    (``running``, ``count:/sync/image`` = ``finished``): worked, failed, dropped, left to another worker
-    or parked waiting for an input. ``fluo run --fast`` holds the MoCap replay back while the sync's count
-    runs more than the role's ``fast_backlog`` ahead of it (:class:`fluo_common.plugins.RoleSpec`).
-    Thread-safe; called on a worker thread after each frame."""
-    _publish(node, role, "running", {FRAMES_TOPIC: int(finished)})
+def report_frames(node, finished: int, outstanding: int, role: str | None = None) -> None:
+    """Report on ``/fluo/progress`` how far ``node`` is with the ``/sync/image`` frames (``running``):
+    ``count:/sync/image`` = ``finished`` (worked, failed, dropped, left to another worker or parked
+    waiting for an input) and ``count:outstanding`` = ``outstanding`` (received, not finished with: its
+    work queue). ``fluo run --fast`` holds the MoCap replay back while a role's outstanding frames exceed
+    its ``fast_backlog`` (:class:`fluo_common.plugins.RoleSpec`), and ``--processes`` ends a run only when
+    no role has any. Thread-safe; called on a worker thread after each frame."""
+    report_state(node, role, "running", {FRAMES_TOPIC: int(finished), OUTSTANDING: int(outstanding)})
 
 
-def _publish(node, role: str | None, state: str, counts: dict[str, int]) -> None:
+def backlog(consumer_counts: dict) -> int:
+    """The frames a consumer has in hand by its last report (:func:`report_frames`; 0 for a ``ready``).
+
+    Its own count, not the sync's count minus what it finished: the images the sync holds (for its clock
+    lock, or for the markers after their exposure) need more MoCap frames to come out, and a restarted
+    process starts counting from 0; measured against the sync, both stalled the graph (240 s). The sync's
+    lock releases its held images in one burst (~16 frames) on top, which the consumers' queues are sized
+    for.
+    """
+    return int(consumer_counts.get(OUTSTANDING, 0))
+
+
+def report_state(node, role: str | None, state: str, counts: dict[str, int]) -> None:
+    """Publish ``state`` and ``counts`` for ``role`` (default: the node's name) on ``/fluo/progress``. The
+    runner of ``fluo run --processes`` speaks for a dead node this way (``restarting``, with every frame
+    outstanding, so that the replay waits for its successor)."""
     import threading
 
     from diagnostic_msgs.msg import DiagnosticStatus, KeyValue

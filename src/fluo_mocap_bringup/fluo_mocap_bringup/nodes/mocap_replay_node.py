@@ -21,7 +21,7 @@ from fluo_common.io.c3d import read_c3d
 from fluo_common.ros.messages import markers_to_cdr, ns_to_time
 from fluo_common.ros.node_main import run_node
 from fluo_common.ros.qos import deep_qos
-from fluo_common.ros.ready import FRAMES_TOPIC
+from fluo_common.ros.ready import backlog
 from fluo_common.ros.status import StatusReporter
 from fluo_common.session import load_session
 from fluo_mocap_bringup.replay import MocapSchedule, Pacer
@@ -30,8 +30,6 @@ from fluo_mocap_bringup.ros.progress import ProgressChannel, parse_roles
 __all__ = ["MocapReplayNode", "main"]
 
 ROLE = "mocap_replay"
-#: The role whose ``/sync/image`` count the backlogs are measured against.
-SYNC_ROLE = "sync"
 
 
 def _parse_backlogs(text: str) -> dict[str, int]:
@@ -77,8 +75,8 @@ class MocapReplayNode(Node):
         ``fast``: frames the replay may run ahead of the slowest role in ``pace_by``.
     backlog_by : string, ""
         ``fast``: comma-separated ``role:N`` (``segmentation:4,registration:2``): before each frame the
-        replay waits while the sync's ``/sync/image`` count runs more than ``N`` ahead of what the role
-        reports finished (``count:/sync/image`` on ``/fluo/progress``), so the slowest stage paces the
+        replay waits while the role reports more than ``N`` frames in hand (``count:outstanding`` on
+        ``/fluo/progress``: :func:`fluo_common.ros.ready.report_frames`), so the slowest stage paces the
         whole replay and its bounded queue drops nothing (issue 15).
     start_timeout_s : double, 30.0
         Longest wait for ``wait_for`` roles and subscribers before starting anyway (with a warning).
@@ -213,17 +211,11 @@ class MocapReplayNode(Node):
         self.status.set("frames", int(times.size))
 
     def _backlogs_ok(self) -> bool:
-        """No paced consumer has more than its backlog of /sync/image frames unfinished (called under the
+        """No paced consumer has more than its backlog of /sync/image frames in hand (called under the
         progress channel's lock)."""
-        sync = self.progress.peers.get(SYNC_ROLE)
-        if sync is None:
-            return True
-        published = sync.counts.get(FRAMES_TOPIC, 0)
         for role, n in self.backlog_by.items():
             peer = self.progress.peers.get(role)
-            if peer is None or peer.state in ("done", "stopped"):
-                continue
-            if published - peer.counts.get(FRAMES_TOPIC, 0) > n:
+            if peer is not None and peer.state not in ("done", "stopped") and backlog(peer.counts) > n:
                 return False
         return True
 

@@ -136,7 +136,8 @@ class RegistrationNode(Node):
         the work queue (issue 15)."""
         with self._lock:
             seen = self._frames_seen
-        report_frames(self, seen - self._queue.outstanding())
+        outstanding = self._queue.outstanding()
+        report_frames(self, seen - outstanding, outstanding)
 
     # ------------------------------------------------------------ callbacks: convert, join, enqueue
     def _mine(self, index: int | None) -> bool:
@@ -151,6 +152,8 @@ class RegistrationNode(Node):
     def _enqueue(self, jobs: list[FrameJob]) -> None:
         for j in jobs:
             self._queue.put(j)
+        if jobs:
+            self._report_frames()  # at once: a --fast replay must see a burst arrive, not only its end
 
     def _on_image(self, msg: Image) -> None:
         try:

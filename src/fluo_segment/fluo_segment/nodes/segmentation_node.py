@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 import threading
@@ -88,6 +89,8 @@ class SegmentationNode(Node):
     worker_index, worker_count : int, 0 / 1
         Several segmentation nodes on one topic: this one takes frames with
         ``index % worker_count == worker_index`` (results do not depend on the split).
+    summary_json : string, ""
+        Write :meth:`summary` there on close (``fluo run --processes`` collects it).
     """
 
     def __init__(self, **kwargs):
@@ -102,6 +105,7 @@ class SegmentationNode(Node):
         self.declare_parameter("marker_wait_s", 0.2)
         self.declare_parameter("worker_index", 0)
         self.declare_parameter("worker_count", 1)
+        self.declare_parameter("summary_json", "")
         p = lambda name: self.get_parameter(name).value  # noqa: E731
 
         self.status = StatusReporter(self, ROLE)
@@ -150,7 +154,8 @@ class SegmentationNode(Node):
         MoCap replay of ``fluo run --fast`` holds back while too many wait here (issue 15)."""
         with self._lock:
             seen = self._frames_seen
-        report_frames(self, seen - self._queue.outstanding())
+        outstanding = self._queue.outstanding()
+        report_frames(self, seen - outstanding, outstanding)
 
     # ------------------------------------------------------------ set-up helpers
     def _session_info(self, session: str, leg: str) -> tuple[str, tuple[float, float] | None]:
@@ -206,6 +211,7 @@ class SegmentationNode(Node):
             self._report_frames()
             return
         self._queue.put(_Frame(image, stamp_ns, index, frame))
+        self._report_frames()  # at once: a --fast replay must see a burst arrive, not only its end
 
     def _on_markers(self, msg: MarkerArray) -> None:
         try:
@@ -322,6 +328,9 @@ class SegmentationNode(Node):
         with self._lock:
             self._lock.notify_all()  # a worker waiting for markers gives up
         self._queue.stop(timeout_s=5.0)
+        path = str(self.get_parameter("summary_json").value)
+        if path:  # fluo run --processes collects it
+            Path(path).write_text(json.dumps(self.summary(), indent=2, default=float))
 
 
 def main(args=None):

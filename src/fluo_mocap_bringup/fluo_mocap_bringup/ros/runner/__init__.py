@@ -31,7 +31,7 @@ frame), ``dropped`` (messages lost anywhere),
 The package: :mod:`.config` (the typed run configuration and the command line), :mod:`.roles` (which
 roles run), :mod:`.params` (each role's parameters), :mod:`.spin` (executor threads, malloc tuning),
 :mod:`.monitor` (the runner's node, the end of a run), :mod:`.inprocess` and :mod:`.processes` (the two
-run paths), :mod:`.summary`.
+run paths), :mod:`.supervise` (restarting dead node processes of ``--processes``), :mod:`.summary`.
 """
 
 from __future__ import annotations
@@ -39,6 +39,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 
 from fluo_mocap_bringup.ros.runner.config import RunConfig
 from fluo_mocap_bringup.ros.runner.config import build_parser as _build_parser
@@ -62,7 +63,7 @@ __all__ = [
 
 #: Keys of the summary ``fluo run`` prints (``--summary-json`` writes all of it).
 BRIEF_KEYS = ("topics", "n_pairs", "unpaired_images", "unpaired_pulses", "clock_offset_ms", "clock_drift_ppm",
-              "real_time_factor", "startup_s", "dropped", "skipped")
+              "real_time_factor", "startup_s", "dropped", "skipped", "ended_early")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -87,7 +88,8 @@ def run_graph(config: RunConfig | argparse.Namespace) -> dict:
     ValueError
         A bad flag, or a bad session (the message names the file and the field).
     RuntimeError
-        A role asked for is not available in this build, or a node process exited early.
+        A role asked for is not available in this build. (A node process that dies is restarted or ends
+        the run early: ``supervision`` and ``ended_early`` in the summary, :mod:`.supervise`.)
     """
     from fluo_common.ros.executors import EXECUTOR_ENV, executor_kind
     from fluo_common.session import load_session
@@ -125,7 +127,9 @@ def main(argv: list[str] | None = None) -> int:
     Returns
     -------
     int
-        0.
+        0; 1 when frames were lost (``dropped`` > 0: queue drops, frames lost to a node restart, failed
+        callbacks) or the run ended early (a node process died and was not restarted, ``ended_early``).
+        The summary is written in every case.
     """
     config = RunConfig.from_args(build_parser().parse_args(argv))
     summary = run_graph(config)
@@ -133,6 +137,11 @@ def main(argv: list[str] | None = None) -> int:
         config.summary_json.parent.mkdir(parents=True, exist_ok=True)
         config.summary_json.write_text(json.dumps(summary, indent=2, default=str))
     if not config.quiet:
-        print(json.dumps({k: summary[k] for k in BRIEF_KEYS}, indent=2, default=str))
+        print(json.dumps({k: summary.get(k) for k in BRIEF_KEYS}, indent=2, default=str))
+    lost = int(summary.get("dropped") or 0)
+    if summary.get("ended_early") or lost:
+        why = summary.get("ended_early") or f"{lost} frame(s) lost: {summary.get('dropped_detail')}"
+        print(f"fluo run: {why}", file=sys.stderr)
+        return 1
     return 0
 

@@ -14,12 +14,14 @@ from pathlib import Path
 
 from fluo_common.plugins import roles as discovered_roles
 
-__all__ = ["DEFAULT_DRAIN_S", "EXECUTORS", "FAST_NOT_MONITORED", "RunConfig", "build_parser"]
+__all__ = ["DEFAULT_DRAIN_S", "EXECUTORS", "FAST_NOT_MONITORED", "RESPAWN_BACKOFF_S", "RunConfig", "build_parser"]
 
 #: Quiet time (s) that ends a run once the replays and the sync are done.
 DEFAULT_DRAIN_S = 0.5
 #: ``--fast``: topics the runner does not subscribe to (full-resolution images); counted by their publishers.
 FAST_NOT_MONITORED = frozenset({"/fluoro/image", "/sync/image"})
+#: ``--processes``: first wait before restarting a dead node process (doubles with each restart of the role).
+RESPAWN_BACKOFF_S = 0.5
 #: ``--executor`` choices (:func:`fluo_common.ros.executors.make_executor`).
 EXECUTORS = ("events", "single")
 
@@ -56,6 +58,10 @@ class RunConfig:
         rclpy executor of every node (``events``, ``single``), None: the environment's (``FLUO_EXECUTOR``).
     quiet : bool
         Do not print the summary.
+    respawn : bool
+        ``--processes``: restart a node process that dies (``--no-respawn``: end the run instead).
+    max_restarts : int
+        Restarts allowed per role (back-off :data:`RESPAWN_BACKOFF_S` doubling each time).
     """
 
     session: Path
@@ -71,6 +77,8 @@ class RunConfig:
     image_latency_ms: float = 0.0
     executor: str | None = None
     quiet: bool = False
+    respawn: bool = True
+    max_restarts: int = 3
 
     def __post_init__(self) -> None:
         if not self.rate > 0:
@@ -85,6 +93,8 @@ class RunConfig:
             raise ValueError(f"--executor {self.executor!r}; choose one of {', '.join(EXECUTORS)}")
         if self.nodes is not None and not self.nodes:
             raise ValueError("--nodes names no role")
+        if self.max_restarts < 0:
+            raise ValueError(f"--max-restarts must be >= 0, got {self.max_restarts}")
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> RunConfig:
@@ -124,6 +134,8 @@ class RunConfig:
             image_latency_ms=float(args.image_latency_ms),
             executor=args.executor,
             quiet=bool(args.quiet),
+            respawn=not bool(getattr(args, "no_respawn", False)),
+            max_restarts=int(getattr(args, "max_restarts", 3)),
         )
 
     @property
@@ -173,4 +185,8 @@ def build_parser(doc: str | None = None) -> argparse.ArgumentParser:
                     help="rclpy executor of every node: events (rclpy's events executor, the default) or "
                          "single (SingleThreadedExecutor); also FLUO_EXECUTOR")
     ap.add_argument("--quiet", action="store_true", help="do not print the summary")
+    ap.add_argument("--no-respawn", action="store_true",
+                    help="--processes: end the run when a node process dies (default: restart it, with back-off)")
+    ap.add_argument("--max-restarts", type=int, default=3, metavar="N",
+                    help="--processes: restarts allowed per node (default 3)")
     return ap

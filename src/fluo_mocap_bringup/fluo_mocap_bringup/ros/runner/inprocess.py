@@ -103,5 +103,6 @@ def run_in_process(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: li
     out = summarize(counts, summaries, list(roles), skipped, recording, wall, not_monitored=not_monitored,
                     started_epoch_ns=t0_epoch_ns)
     out["cpu_s"] = cpu
+    out["ended_early"] = None
     add_callback_errors(out, spinners.errors)
     return out

@@ -8,11 +8,12 @@ import time
 from collections.abc import Callable, Iterable
 from functools import partial
 
+from fluo_common.ros.ready import backlog
 from fluo_mocap_bringup.plugin import FLUORO_REPLAY, MOCAP_REPLAY, REPLAY_ROLES, RUNNER, SYNC
 from fluo_mocap_bringup.ros.runner.config import RunConfig
 
-__all__ = ["ENDING_ROLES", "READY_STREAMS", "await_recorder", "close_recorder", "finished", "make_monitor",
-           "wait_for_end"]
+__all__ = ["ENDING_ROLES", "READY_STREAMS", "await_recorder", "close_recorder", "finished", "frame_index_of_cdr",
+           "make_monitor", "wait_for_end"]
 
 #: role -> topics whose writers the monitor must be matched to before it reports ``ready``.
 READY_STREAMS = {MOCAP_REPLAY: ("/mocap/markers", "/clock"),
@@ -22,7 +23,24 @@ READY_STREAMS = {MOCAP_REPLAY: ("/mocap/markers", "/clock"),
 ENDING_ROLES = (*REPLAY_ROLES, SYNC)
 
 
-def make_monitor(context, roles: Iterable[str], *, skip: frozenset[str] = frozenset()):
+def frame_index_of_cdr(raw: bytes) -> int | None:
+    """The acquisition index of a serialised message that starts with a ``std_msgs/Header`` whose
+    ``frame_id`` is ``"<frame>#<index>"`` (Image, PoseStamped), read from the bytes without deserialising:
+    4 bytes of CDR encapsulation, 8 of stamp, then the string's length (uint32) and its characters."""
+    if len(raw) < 16:
+        return None
+    little = raw[1] == 1
+    n = int.from_bytes(raw[12:16], "little" if little else "big")
+    text = bytes(raw[16:16 + max(n - 1, 0)]).decode("utf-8", "replace")
+    _, sep, idx = text.rpartition("#")
+    try:
+        return int(idx) if sep else None
+    except ValueError:
+        return None
+
+
+def make_monitor(context, roles: Iterable[str], *, skip: frozenset[str] = frozenset(),
+                 indexed: Iterable[str] = (), paced: Iterable[str] = ()):
     """The runner's node ``fluo_run``.
 
     It counts every contract topic but ``skip`` (raw, no deserialisation) and follows /fluo/progress;
@@ -37,11 +55,18 @@ def make_monitor(context, roles: Iterable[str], *, skip: frozenset[str] = frozen
         The roles of the run.
     skip : frozenset of str
         Topics not to subscribe to (``RunConfig.not_monitored``).
+    indexed : iterable of str
+        Topics whose messages' acquisition indices are kept with their arrival time (``arrivals``: topic
+        -> {index: time.time_ns()}), for the frames a restarted node lost (:mod:`.supervise`).
+    paced : iterable of str
+        Roles that report the frames they have finished with (``RoleSpec.fast_backlog``):
+        ``consumers_busy()`` is true while one still owes work once the sync is done.
 
     Returns
     -------
     rclpy.node.Node
-        With ``counts`` (topic -> messages seen), ``last_change`` (monotonic s of the last message) and
+        With ``counts`` (topic -> messages seen), ``last_change`` (monotonic s of the last message),
+        ``arrivals`` (see ``indexed``), ``ready_ns`` (role -> wall ns of each ``ready`` it announced) and
         ``progress`` (:class:`fluo_mocap_bringup.ros.progress.ProgressChannel`).
     """
     from rclpy.node import Node
@@ -52,11 +77,13 @@ def make_monitor(context, roles: Iterable[str], *, skip: frozenset[str] = frozen
     from fluo_mocap_bringup.ros.recorder import import_message_type
 
     roles = list(roles)
+    paced = list(paced)
 
     class RunMonitor(Node):
         def __init__(self):
             super().__init__("fluo_run", context=context, start_parameter_services=False)
             self.counts = {name: 0 for name in TOPICS}
+            self.arrivals: dict[str, dict[int, int]] = {t: {} for t in indexed if t not in skip}
             self.last_change = time.monotonic()
             self._by_topic: dict = {}
             for name, spec in TOPICS.items():
@@ -68,11 +95,31 @@ def make_monitor(context, roles: Iterable[str], *, skip: frozenset[str] = frozen
                     continue
                 self._by_topic[name] = self.create_subscription(cls, name, partial(self._count, name),
                                                                 deep_qos(name, 300), raw=True)
-            self.progress = ProgressChannel(self, RUNNER)
+            self.ready_ns: dict[str, list[int]] = {}  # role -> wall ns of each "ready" it announced
+            self.progress = ProgressChannel(self, RUNNER, callback=self._on_progress)
             self._need = [t for r in roles for t in READY_STREAMS.get(r, ()) if t not in skip]
             self._subs = {s.topic_name: s for s in self.subscriptions}
             self._ready = False
             self._timer = self.create_timer(0.05, self._check_ready)
+
+        def _on_progress(self, role, peer):
+            if peer.state == "ready":
+                self.ready_ns.setdefault(role, []).append(time.time_ns())
+
+        def consumers_busy(self) -> bool:
+            """Once the sync is done, a paced consumer (``paced``) still has frames in hand by its last report
+            on /fluo/progress (all the runner sees of a node in another process; a restarted process's
+            ``ready`` replaces its dead predecessor's last report)."""
+            sync = self.progress.peer(SYNC)
+            if sync is None or sync.state != "done":
+                return False
+            for role in paced:
+                peer = self.progress.peer(role)
+                # (a role being restarted is the supervisor's to wait for: Supervisor.busy)
+                if peer is not None and peer.state not in ("done", "stopped", "restarting") \
+                        and backlog(peer.counts) > 0:
+                    return True
+            return False
 
         def _check_ready(self):
             if self._ready:
@@ -82,9 +129,17 @@ def make_monitor(context, roles: Iterable[str], *, skip: frozenset[str] = frozen
                 self.progress.publish("ready")
                 self._timer.cancel()
 
-        def _count(self, name, _msg):
+        def _count(self, name, msg):
             # and whatever else is queued: one executor wake-up per burst, not per message
-            self.counts[name] += 1 + sum(1 for _ in drain(self._by_topic[name]))
+            keep = self.arrivals.get(name)
+            if keep is None:
+                self.counts[name] += 1 + sum(1 for _ in drain(self._by_topic[name]))
+            else:
+                for raw in (msg, *drain(self._by_topic[name])):
+                    self.counts[name] += 1
+                    k = frame_index_of_cdr(raw)
+                    if k is not None:
+                        keep.setdefault(k, time.time_ns())
             self.last_change = time.monotonic()
 
     return RunMonitor()

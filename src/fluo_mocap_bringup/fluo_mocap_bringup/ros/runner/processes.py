@@ -6,8 +6,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -16,12 +14,13 @@ from functools import partial
 from pathlib import Path
 
 from fluo_common.plugins import RoleSpec
-from fluo_mocap_bringup.plugin import RECORDER
-from fluo_mocap_bringup.ros.runner.config import RunConfig
+from fluo_mocap_bringup.plugin import RECORDER, SYNC
+from fluo_mocap_bringup.ros.runner.config import RESPAWN_BACKOFF_S, RunConfig
 from fluo_mocap_bringup.ros.runner.monitor import await_recorder, close_recorder, make_monitor, wait_for_end
 from fluo_mocap_bringup.ros.runner.params import node_params, ros_value
 from fluo_mocap_bringup.ros.runner.spin import Spinners, malloc_env
 from fluo_mocap_bringup.ros.runner.summary import add_callback_errors, cpu_s, expected_counts, summarize
+from fluo_mocap_bringup.ros.runner.supervise import RunEndedEarlyError, Supervisor, lost_frames
 
 __all__ = ["FASTDDS_PROFILE_XML", "dds_env", "run_processes"]
 
@@ -86,16 +85,6 @@ def dds_env(folder: Path) -> dict[str, str]:
     return {"FASTRTPS_DEFAULT_PROFILES_FILE": str(path)}
 
 
-def _check_children(procs: dict, tmp: Path) -> None:
-    """Raise, with the last line of each log, if a node process has exited before the end."""
-    dead = [r for r, p in procs.items() if p.poll() is not None]
-    if dead:
-        logs = {r: (tmp / f"{r}.log").read_text(errors="replace")[-2000:] for r in dead}
-        raise RuntimeError(f"node process(es) {', '.join(dead)} exited early: "
-                           + " | ".join(f"{r}: {t.strip().splitlines()[-1] if t.strip() else '?'}"
-                                        for r, t in logs.items()))
-
-
 def run_processes(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: list[str]) -> dict:
     """Run each node of the graph in its own process until the run is over; returns the summary.
 
@@ -118,7 +107,7 @@ def run_processes(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: lis
     from rclpy.parameter import Parameter
     from rclpy.signals import SignalHandlerOptions
 
-    from fluo_common.ros.ready import announce_ready
+    from fluo_common.ros.ready import OUTSTANDING, announce_ready, report_state
 
     not_monitored = config.not_monitored
     domain_id = config.domain_id
@@ -131,15 +120,19 @@ def run_processes(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: lis
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain_id))
     for k, v in malloc_env().items():
         env.setdefault(k, v)
-    procs: dict[str, subprocess.Popen] = {}
+    supervisor = None
+    ended_early = None
     recorder = None
     recording = None
     monitor = None
     t0 = time.monotonic()
     t0_epoch_ns = time.time_ns()
     cpu0 = cpu_s()
+    frame_topics = {r: spec.frame_topics for r, spec in roles.items() if spec.frame_topics}
+    indexed = {t for pair in frame_topics.values() for t in pair if t != "/sync/image"}
     try:
-        monitor = make_monitor(context, roles, skip=not_monitored)
+        paced = [r for r, spec in roles.items() if spec.fast_backlog is not None]
+        monitor = make_monitor(context, roles, skip=not_monitored, indexed=indexed, paced=paced)
         spinners.add(monitor)
         if RECORDER in roles:  # the recorder lives in the runner, so its close() result is at hand
             params = node_params(RECORDER, roles, config, processes=True, tmp=tmp)
@@ -147,6 +140,7 @@ def run_processes(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: lis
                 context=context, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
             announce_ready(recorder)
             spinners.add(recorder)
+        commands = {}
         for role, spec in roles.items():
             if role == RECORDER:
                 continue
@@ -154,26 +148,26 @@ def run_processes(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: lis
             cmd = [sys.executable, "-m", spec.runnable_module, "--ros-args"]
             for k, v in params.items():
                 cmd += ["-p", f"{k}:={ros_value(v)}"]
-            log = open(tmp / f"{role}.log", "wb")  # the child keeps its own descriptor
-            procs[role] = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT)
-            log.close()
-        wait_for_end(monitor, roles, config, t0, check=partial(_check_children, procs, tmp))
+            commands[role] = cmd
+        supervisor = Supervisor(commands, env, tmp, respawn=config.respawn, max_restarts=config.max_restarts,
+                                backoff_s=RESPAWN_BACKOFF_S, t0=t0,
+                                ready=lambda role, since: any(t >= since for t in monitor.ready_ns.get(role, ())),
+                                on_death=lambda role: report_state(monitor, role, "restarting", {OUTSTANDING: 1 << 30}))
+        supervisor.start_all()
+        # the children's queues are out of sight: their progress reports stand in (monitor.consumers_busy)
+        wait_for_end(monitor, roles, config, t0, check=supervisor.poll,
+                     busy=lambda: supervisor.busy() or monitor.consumers_busy())
+    except RunEndedEarlyError as exc:
+        ended_early = str(exc)
+        print(f"fluo run: {exc}: stopping the run", file=sys.stderr)
     except KeyboardInterrupt:
         print("fluo run: interrupted, stopping", file=sys.stderr)
     finally:
         wall = time.monotonic() - t0
-        for p in procs.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGINT)
-        deadline = time.monotonic() + 15.0
-        for p in procs.values():
-            try:
-                p.wait(timeout=max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
+        if supervisor is not None:
+            supervisor.stop_all()
         summaries = {}
-        for role in procs:  # written by each child at exit
+        for role in (supervisor.children if supervisor is not None else ()):  # written by each child at exit
             f = tmp / f"{role}.json"
             try:
                 summaries[role] = json.loads(f.read_text())
@@ -193,6 +187,20 @@ def run_processes(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: lis
                     started_epoch_ns=t0_epoch_ns)
     out["cpu_s"] = cpu_s() - cpu0
     add_callback_errors(out, spinners.errors)
+    if supervisor is not None:
+        sup = supervisor.report()
+        sup["lost_frames"] = lost_frames(
+            supervisor.restarts, frame_topics,
+            {**(monitor.arrivals if monitor is not None else {}),
+             "/sync/image": {int(k): int(v) for k, v in
+                             ((summaries.get(SYNC) or {}).get("sync_publish_wall_ns") or {}).items()}},
+            monitor.ready_ns if monitor is not None else {})
+        for role, idx in sup["lost_frames"].items():
+            if idx:
+                out["dropped_detail"][f"{role} (restart)"] = len(idx)
+                out["dropped"] += len(idx)
+        out["supervision"] = sup
+    out["ended_early"] = ended_early
     if all("error" not in v for v in summaries.values()):
         shutil.rmtree(tmp, ignore_errors=True)
     else:

@@ -40,12 +40,13 @@ class Spinners:
 
         ex = make_executor(self._context, node=node)
         ex.add_node(node)
-        th = threading.Thread(target=self._spin, args=(ex, node.get_name()), name=f"spin-{node.get_name()}",
+        th = threading.Thread(target=self._spin, args=(ex, node), name=f"spin-{node.get_name()}",
                               daemon=True)
         self._items.append((node, ex, th))
         th.start()
 
-    def _spin(self, ex, name: str) -> None:
+    def _spin(self, ex, node) -> None:
+        name = node.get_name()
         while not self._stop.is_set() and self._context.ok():
             try:
                 ex.spin_once(timeout_sec=0.1)
@@ -53,6 +54,12 @@ class Spinners:
                 if self._stop.is_set():
                     return
                 self.errors.append(f"{name}: {exc.__class__.__name__}: {exc}")
+                status = getattr(node, "status", None)  # and on /fluo/status, as the node's own error
+                if callable(getattr(status, "error", None)):
+                    try:
+                        status.error(f"callback failed: {exc.__class__.__name__}: {exc}")
+                    except Exception:
+                        pass
                 if len(self.errors) <= 20:
                     print(f"fluo run: node {name}: callback failed: {exc.__class__.__name__}: {exc}",
                           file=sys.stderr)

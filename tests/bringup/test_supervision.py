@@ -1,0 +1,161 @@
+"""Supervision of ``fluo run --processes`` under SIGKILL (issue 15), real rclpy and Fast DDS.
+
+A node process is killed mid-run (after it has published its first outputs, seen by this test's own
+subscription): a consumer role is restarted, rejoins and serves the rest of the stream; the summary lists the
+exit and the restart, and the frames it reports lost are exactly the frames without an output. A replay or the
+sync is not restarted: the run ends early, with its summary written and exit status 1.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from _graph_helpers import domain_id
+from _segment_helpers import make_calibrated_phantoms
+
+pytestmark = pytest.mark.ros
+
+
+@pytest.fixture(scope="module")
+def walk(tmp_path_factory):
+    root = tmp_path_factory.mktemp("supervise")
+    (s,) = make_calibrated_phantoms([(root / "walk", ["--seed", "5", "--scale", "0.125", "--seconds", "4.0"])])
+    return s
+
+
+def _children(module: str) -> list[int]:
+    """pids of this process's children running ``python -m module``."""
+    me = os.getpid()
+    out = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            stat = (d / "stat").read_text()
+            ppid = int(stat.rsplit(")", 1)[1].split()[1])
+            cmd = (d / "cmdline").read_bytes().split(b"\0")
+        except (OSError, ValueError, IndexError):
+            continue
+        if ppid == me and module.encode() in cmd:
+            out.append(int(d.name))
+    return out
+
+
+class _Killer:
+    """Kill the process of ``module`` once ``topic`` has carried ``after`` messages (or, with ``topic`` None,
+    ``delay_s`` after the process appeared)."""
+
+    def __init__(self, domain: int, module: str, topic: str | None, msg_type, after: int = 2, delay_s: float = 0.0):
+        self.killed: list[int] = []
+        self.seen = 0
+        self._stop = threading.Event()
+        self._args = (domain, module, topic, msg_type, after, delay_s)
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+
+        from fluo_common.ros.qos import deep_qos
+
+        domain, module, topic, msg_type, after, delay_s = self._args
+        ctx = rclpy.Context()
+        rclpy.init(context=ctx, domain_id=domain)
+        node = rclpy.create_node("fault_injector", context=ctx)
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(node)
+        if topic is not None:
+            def count(_msg):
+                self.seen += 1
+            node.create_subscription(msg_type, topic, count, deep_qos(topic, 64), raw=True)
+        t_seen = None
+        deadline = time.monotonic() + 240
+        try:
+            while not self._stop.is_set() and time.monotonic() < deadline and not self.killed:
+                ex.spin_once(timeout_sec=0.02)
+                pids = _children(module)
+                if not pids:
+                    continue
+                t_seen = t_seen or time.monotonic()
+                due = self.seen >= after if topic is not None else time.monotonic() - t_seen >= delay_s
+                if due:
+                    for pid in pids:
+                        os.kill(pid, signal.SIGKILL)
+                    self.killed = pids
+        finally:
+            node.destroy_node()
+            ctx.try_shutdown()
+
+    def join(self):
+        self._stop.set()
+        self._thread.join(10)
+
+
+def _run(walk, tmp_path, killer_args, *extra):
+    from fluo_mocap_bringup.ros.runner import main
+
+    dom = domain_id()
+    killer = _Killer(dom, *killer_args)
+    out = tmp_path / "summary.json"
+    rc = main([str(walk), "--quiet", "--processes", "--fast", "--domain-id", str(dom), "--summary-json", str(out),
+               "--timeout", "240", *extra])
+    killer.join()
+    assert killer.killed, "the fault was not injected (the node never published)"
+    return rc, json.loads(out.read_text())
+
+
+@pytest.mark.timeout(400)
+@pytest.mark.parametrize("role,module,topic,in_topic", [
+    ("segmentation", "fluo_segment.nodes.segmentation_node", "/segment/mask", "/sync/image"),
+    ("registration", "fluo_register.nodes.registration_node", "/register/pose", "/init/pose"),
+])
+def test_a_killed_consumer_is_restarted_and_its_lost_frames_are_exactly_those_without_output(
+        walk, tmp_path, role, module, topic, in_topic):
+    from geometry_msgs.msg import PoseStamped
+    from sensor_msgs.msg import Image
+
+    msg_type = Image if topic == "/segment/mask" else PoseStamped
+    rc, out = _run(walk, tmp_path, (module, topic, msg_type, 2))
+    sup = out["supervision"]
+    assert out["ended_early"] is None
+    assert [e["role"] for e in sup["exits"]] == [role] and sup["exits"][0]["how"] == "killed by SIGKILL"
+    assert [r["role"] for r in sup["restarts"]] == [role] and sup["restarts"][0]["attempt"] == 1
+    node = out["nodes"][role]
+    assert "error" not in node, node  # the restarted process wrote its summary at the end
+    topics = out["topics"]
+    lost = sup["lost_frames"][role]
+    # every input frame got an output or is reported lost, none both (the counts of the whole run)
+    n_in = topics[in_topic]
+    assert topics[topic] + len(lost) == n_in
+    assert out["dropped_detail"].get(f"{role} (restart)", 0) == len(lost) and out["dropped"] == len(lost)
+    assert rc == (1 if lost else 0)
+    # the restarted process served the rest of the stream
+    served = node["published"]
+    assert served > 0
+
+
+@pytest.mark.timeout(300)
+def test_a_killed_sync_ends_the_run_early_with_its_summary_and_exit_status_1(walk, tmp_path):
+    from visualization_msgs.msg import MarkerArray
+
+    rc, out = _run(walk, tmp_path, ("fluo_mocap_bringup.nodes.sync_node", "/sync/markers", MarkerArray, 2))
+    assert rc == 1
+    assert out["ended_early"] and "sync" in out["ended_early"] and "not restarted" in out["ended_early"]
+    assert out["supervision"]["exits"][0]["role"] == "sync" and out["supervision"]["restarts"] == []
+    assert out["nodes"]["mocap_replay"].get("error") is None  # the others were stopped cleanly, summaries kept
+
+
+@pytest.mark.timeout(300)
+def test_no_respawn_fails_fast_on_a_consumer(walk, tmp_path):
+    from geometry_msgs.msg import PoseStamped
+
+    rc, out = _run(walk, tmp_path, ("fluo_init.nodes.initializer_node", "/init/pose", PoseStamped, 2), "--no-respawn")
+    assert rc == 1 and "--no-respawn" in out["ended_early"]
+    assert out["supervision"]["restarts"] == [] and out["supervision"]["exits"][0]["role"] == "initializer"
