@@ -114,6 +114,8 @@ class FluoroSeries:
     transfer_syntax : str
         Name of the transfer syntax of the (first) file.
     modality : str
+    skipped : list of str
+        Files left out by ``read_fluoro(..., skip_unreadable=True)``, each message naming the file and why.
     """
 
     def __init__(self, source: Path, infos: list[_FileInfo], frame_refs: list[tuple[int, int]],
@@ -131,6 +133,7 @@ class FluoroSeries:
         self.frame_time_ms = frame_time_ms
         self.timing_source = timing_source
         self.acquisition_indices = acquisition_indices
+        self.skipped: list[str] = []  # files left out by read_fluoro(..., skip_unreadable=True), with why
         self.sid_mm = first.sid_mm
         self.pixel_spacing_mm = first.pixel_spacing_mm
         self.source_to_patient_mm = first.source_to_patient_mm
@@ -190,7 +193,8 @@ class FluoroSeries:
             i += 1
 
 
-def read_fluoro(path: str | os.PathLike, *, frame_time_ms: float | None = None) -> FluoroSeries:
+def read_fluoro(path: str | os.PathLike, *, frame_time_ms: float | None = None,
+                skip_unreadable: bool = False) -> FluoroSeries:
     """Open a fluoroscopy sequence: a multi-frame DICOM file or a folder of per-frame DICOM files.
 
     Parameters
@@ -198,6 +202,12 @@ def read_fluoro(path: str | os.PathLike, *, frame_time_ms: float | None = None) 
     path : str or PathLike
     frame_time_ms : float, optional
         Frame interval to use only when the files carry no timing at all.
+    skip_unreadable : bool
+        In a folder of per-frame files, leave out a file that is not DICOM, unreadable or truncated
+        instead of refusing the folder; each is named with its reason in :attr:`FluoroSeries.skipped`
+        and its frame becomes a gap in ``acquisition_indices`` (the replay: a corrupt frame in the middle
+        of a session is reported and the rest replays, issue 15). A folder left with no readable file is
+        still refused.
 
     Returns
     -------
@@ -212,7 +222,7 @@ def read_fluoro(path: str | os.PathLike, *, frame_time_ms: float | None = None) 
     """
     path = Path(path)
     if path.is_dir():
-        return _read_folder(path, frame_time_ms)
+        return _read_folder(path, frame_time_ms, skip_unreadable)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such DICOM file or folder")
     info = _scan_file(path)
@@ -403,11 +413,28 @@ def _is_candidate(p: Path) -> bool:
             and p.suffix.lower() not in _NOT_DICOM_SUFFIXES)
 
 
-def _read_folder(folder: Path, frame_time_ms: float | None) -> FluoroSeries:
+def _read_folder(folder: Path, frame_time_ms: float | None, skip_unreadable: bool = False) -> FluoroSeries:
     files = sorted(p for p in folder.iterdir() if _is_candidate(p))
     if not files:
         raise ValueError(f"{folder}: no DICOM files in this folder")
-    infos = [_scan_file(p) for p in files]
+    skipped: list[str] = []
+    if skip_unreadable:
+        infos = []
+        for p in files:
+            try:
+                infos.append(_scan_file(p))
+            except ValueError as exc:
+                skipped.append(str(exc))
+        if not infos:
+            raise ValueError(f"{folder}: no readable DICOM file ({len(skipped)} skipped: {skipped[0]})")
+    else:
+        infos = [_scan_file(p) for p in files]
+    series = _series_of_folder(folder, infos, frame_time_ms)
+    series.skipped = skipped
+    return series
+
+
+def _series_of_folder(folder: Path, infos: list, frame_time_ms: float | None) -> FluoroSeries:
     if len(infos) > 1:
         multi = [i.path.name for i in infos if i.n_frames > 1]
         if multi:

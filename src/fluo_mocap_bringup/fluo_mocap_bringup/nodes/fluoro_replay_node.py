@@ -90,8 +90,13 @@ class FluoroReplayNode(Node):
 
         self.status = StatusReporter(self, ROLE)
         session = load_session(self.session_path)
-        self.series = read_fluoro(session.fluoro_path)  # frames decode lazily, on the worker thread
+        # frames decode lazily, on the worker thread; a corrupt file is left out and said (its pulse goes
+        # unpaired, the rest replays)
+        self.series = read_fluoro(session.fluoro_path, skip_unreadable=True)
         self.problems: list[str] = []
+        for message in self.series.skipped:
+            self._problem("error", f"frame skipped: {message}")
+        self.skipped_files = list(self.series.skipped)
         trial = read_c3d(session.c3d_path)
         try:
             pulses = pulse_times_from_c3d(trial, session.pulse_channel)
@@ -273,6 +278,7 @@ class FluoroReplayNode(Node):
             "pulses": int(self.schedule.pulse_times_ns.size),
             "missing_frames": list(self.missing_indices),
             "problems": list(self.problems),
+            "skipped_files": list(self.skipped_files),
             "image_publish_wall_ns": {str(k): v for k, v in self.publish_wall_ns.items()},
         }
 
