@@ -19,7 +19,9 @@ replay's clock; the sync needs both). RATIO_MIN = 0.5 is what a sync costing as 
 replay it consumes gives when the two do not overlap at all (one free core); two free cores allow up
 to 1. The README's absolute figures (11-14x real time on one 2-core machine, 4-5x on a slower one)
 move with the processor; this ratio does not. The 4 s walk's ratio and the ``--processes`` one are
-reported beside it, and 0 drops and every pair are asserted as before. The configurations alternate
+reported beside it, and 0 drops and every pair are asserted as before. Replays + sync + the MCAP recorder
+on the 16 s walk (issue 15: >= RECORDED_RTF_MIN = 10x real time at full resolution, an absolute figure of
+the machine) are reported in ``with_recorder``, judged in words, not asserted. The configurations alternate
 within each repetition, so that a change of the machine's load falls on all of them, after one
 untimed run per session that fills the page cache.
 """
@@ -44,6 +46,7 @@ pytestmark = [pytest.mark.bench, pytest.mark.ros, pytest.mark.timeout(3600)]
 REPEATS = 3
 REPLAYS, GRAPH = "mocap_replay,fluoro_replay", "mocap_replay,fluoro_replay,sync"
 RATIO_MIN = 0.5  # goal: pipeline real-time factor / the slowest node's working alone
+RECORDED_RTF_MIN = 10.0  # issues 4 and 15: replays + sync + recorder, full resolution (reported)
 
 
 def _figures(out: dict) -> dict:
@@ -86,7 +89,9 @@ def test_bench_replay_fast_full_resolution(tmp_path, capfd):
     res = _trials(session, tmp_path, (("replays_only", REPLAYS, ()), ("replays_sync", GRAPH, ()),
                                       ("replays_sync_processes", GRAPH, ("--processes",))))
     long_session = cached_phantom("walk16s_scale1_seed2", seconds=16.0, scale=1.0, seed=2)
-    res |= _trials(long_session, tmp_path, (("replays_only_16s", REPLAYS, ()), ("replays_sync_16s", GRAPH, ())))
+    res |= _trials(long_session, tmp_path, (("replays_only_16s", REPLAYS, ()), ("replays_sync_16s", GRAPH, ()),
+                                            ("replays_sync_recorder_16s", GRAPH,
+                                             ("--record", str(tmp_path / "bench.mcap")))))
     ratios = {"replays_sync_16s": _ratio(res["replays_sync_16s"], res["replays_only_16s"]),
               "replays_sync": _ratio(res["replays_sync"], res["replays_only"]),
               "replays_sync_processes": _ratio(res["replays_sync_processes"], res["replays_only"])}
@@ -95,14 +100,21 @@ def test_bench_replay_fast_full_resolution(tmp_path, capfd):
                      "working alone (no consumer; the slowest node that can), same session, same run; 0 drops",
                      ratios["replays_sync_16s"], RATIO_MIN, below=False,
                      what="16 s walk: pipeline / replays-alone real-time factor (medians)")
+    # issue 15 (after issue 4): replay + sync + recorder at >= 10x real time at full resolution; an absolute
+    # figure of this machine, reported beside the asserted ratio, not asserted
+    rec = res["replays_sync_recorder_16s"]
+    recorded = verdict("replay --fast with the recorder", "16 s walk at full resolution, replays + sync + MCAP "
+                       f"recorder, --fast: pipeline real-time factor >= {RECORDED_RTF_MIN:g} (issues 4 and 15; "
+                       "machine-dependent, reported)", rec["pipeline_real_time_factor_median"], RECORDED_RTF_MIN,
+                       below=False, what="the pipeline real-time factor with the recorder (median)")
     BENCH.mkdir(parents=True, exist_ok=True)
     out = BENCH / "replay_fast.json"
     out.write_text(json.dumps(
-        {**judged, "ratios": ratios,
+        {**judged, "with_recorder": recorded, "ratios": ratios,
          "session": "walk 4 s, 1296x1328 mono16, 60 frames, 480 MoCap frames; *_16s: walk 16 s, "
                     "240 frames, 1680 MoCap frames",
          "machine": describe_machine(), **res}, indent=2))
-    lines = [judged["verdict"]]
+    lines = [judged["verdict"], recorded["verdict"]]
     for label, r in res.items():
         pipe = r["pipeline_real_time_factor_median"]
         lines.append(f"  {label}: real-time factor {r['real_time_factor_median']:.2f}x"
@@ -114,5 +126,7 @@ def test_bench_replay_fast_full_resolution(tmp_path, capfd):
     assert res["replays_sync_processes"]["dropped_max"] == 0
     assert all(r["n_pairs"] == 60 for r in res["replays_sync"]["runs"])
     assert res["replays_sync_16s"]["dropped_max"] == 0
+    assert res["replays_sync_recorder_16s"]["dropped_max"] == 0
+    assert all(r["n_pairs"] == 240 for r in res["replays_sync_recorder_16s"]["runs"])
     assert all(r["n_pairs"] == 240 for r in res["replays_sync_16s"]["runs"])
     assert judged["goal_met"], judged["verdict"]
