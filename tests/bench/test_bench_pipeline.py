@@ -12,11 +12,13 @@ node's graph configuration, one after the other, on the same machine.
 Goal (issue 15), a ratio of two timings of this run: pipeline efficiency = the stage's time alone / the
 graph's replay span (wall time after start-up) >= EFFICIENCY_MIN = 0.9: the graph goes (nearly) as fast
 as its slowest stage can. The summary's own ``bottleneck_utilisation`` (the stage's working time in the
-graph over the same span) is recorded beside it and asserted (> 0.9). Where the efficiency goal is not met
-the JSON says so and the test is an expected failure with that sentence. Measured on the 2-core machine:
-efficiency 0.78 with utilisation 0.99 (the registration worked 215 s of the 218 s span, 1.64 s a frame,
-against 1.30 s alone): the stage never waited for frames; what the graph loses is the CPU the other stages
-(segmentation, sync, replays, recorder) take from it on two cores.
+graph over the same span) is recorded beside it and asserted (> 0.9). The graph runs twice, in one process
+(recorded, for the inputs of the stage alone) and with ``--processes``; the goal is judged on the latter,
+the one-process figure is reported beside it. Where the goal is not met the JSON says so and the test is an
+expected failure with that sentence. Measured on the 2-core machine (runs of this file and of the same
+commands by hand): in one process 0.78 with utilisation 0.99 (the registration worked 215 s of the 218 s
+span, 1.64 s a frame against 1.30 s alone: it never waited for frames, but its Python shares one GIL with
+every other node); with ``--processes`` 1.09 (157 s span, 1.16 s a frame).
 """
 
 from __future__ import annotations
@@ -86,51 +88,65 @@ def _alone(session: Path, bag: Path) -> dict:
     return {"frames": len(jobs), "seconds": time.perf_counter() - t0}
 
 
+def _mode(out: dict, alone: dict) -> dict:
+    topics = out["topics"]
+    reg = out["nodes"]["registration"]
+    span = out["wall_s"] - (out["startup_s"] or 0.0)
+    return {"efficiency": alone["seconds"] / span if span > 0 else None, "graph_span_s": span,
+            "startup_s": out["startup_s"], "wall_s": out["wall_s"], "bottleneck": out["bottleneck"],
+            "bottleneck_busy_s": out.get("bottleneck_busy_s"), "bottleneck_utilisation": out["bottleneck_utilisation"],
+            "dropped": out["dropped"], "dropped_detail": out["dropped_detail"],
+            "topics": {k: v for k, v in topics.items() if v}, "n_pairs": out["n_pairs"],
+            "init_refused": out["nodes"]["initializer"]["counts"].get("refused"),
+            "registration": {k: reg.get(k) for k in ("registered", "published", "failed", "s_per_frame",
+                                                     "max_queue", "discarded_at_exit")},
+            "registration_failures": [f for f in reg.get("frames", []) if not f["ok"]],
+            "segmentation_max_queue": out["nodes"]["segmentation"].get("max_queue"),
+            "backpressure_wait_s": out["nodes"]["mocap_replay"].get("backpressure_wait_s")}
+
+
+def _check(m: dict) -> None:
+    """Every paired frame: a mask, an initial pose or the initializer's stated refusal, a registered pose or
+    a failure with its reason; 0 drops; the bottleneck worked nearly all of the span."""
+    t = m["topics"]
+    assert t["/sync/image"] == m["n_pairs"] == t["/segment/mask"]
+    assert t["/init/pose"] + m["init_refused"] == m["n_pairs"]
+    unregistered = m["registration_failures"]
+    assert t.get("/register/pose", 0) + len(unregistered) == t["/init/pose"] and m["dropped"] == 0
+    assert all(f["reason"] for f in unregistered)
+    assert m["bottleneck"] == "registration" and m["bottleneck_utilisation"] > 0.9
+
+
 def test_bench_pipeline_efficiency(tmp_path, capfd):
     (session,) = make_calibrated_phantoms(
         [(tmp_path / "walk", ["--seed", "6", "--scale", "0.25", "--seconds", str(SECONDS)])], timeout_s=1800)
     bag = tmp_path / "run.mcap"
-    out = run(session, tmp_path, "--fast", "--record", str(bag), "--timeout", "3000")
-    topics = out["topics"]
-    init = out["nodes"]["initializer"]["counts"]
-    reg = out["nodes"]["registration"]
-    span = out["wall_s"] - (out["startup_s"] or 0.0)
+    first = run(session, tmp_path, "--fast", "--record", str(bag), "--timeout", "3000")
     alone = _alone(session, bag)
-    efficiency = alone["seconds"] / span if span > 0 else None
-    judged = verdict("pipeline --fast", f"{SECONDS:g} s calibrated phantom walk, every default node: the slowest "
-                     f"stage's time alone on the same frames / the graph's replay span >= {EFFICIENCY_MIN:g}; 0 drops",
-                     efficiency, EFFICIENCY_MIN, below=False,
-                     what="registration alone / graph span (the pipeline efficiency)")
-    result = {**judged, "efficiency": efficiency, "alone": alone, "graph_span_s": span,
-              "startup_s": out["startup_s"], "wall_s": out["wall_s"], "bottleneck": out["bottleneck"],
-              "bottleneck_busy_s": out.get("bottleneck_busy_s"),
-              "bottleneck_utilisation": out["bottleneck_utilisation"], "dropped": out["dropped"],
-              "dropped_detail": out["dropped_detail"], "topics": {k: v for k, v in topics.items() if v},
-              "n_pairs": out["n_pairs"], "init_refused": init.get("refused"),
-              "registration": {k: reg.get(k) for k in ("registered", "published", "failed", "s_per_frame",
-                                                       "max_queue", "discarded_at_exit")},
-              "registration_failures": [f for f in reg["frames"] if not f["ok"]],
-              "segmentation_max_queue": out["nodes"]["segmentation"]["max_queue"],
-              "backpressure_wait_s": out["nodes"]["mocap_replay"]["backpressure_wait_s"],
-              "machine": describe_machine()}
+    modes = {"in_process": _mode(first, alone),
+             "processes": _mode(run(session, tmp_path, "--fast", "--processes", "--timeout", "3000"), alone)}
+    judged = verdict("pipeline --fast --processes", f"{SECONDS:g} s calibrated phantom walk, every default node, "
+                     "one process per node: the slowest stage's time alone on the same frames / the graph's replay "
+                     f"span >= {EFFICIENCY_MIN:g}; 0 drops", modes["processes"]["efficiency"], EFFICIENCY_MIN,
+                     below=False, what="registration alone / graph span (the pipeline efficiency)")
+    one = verdict("pipeline --fast (one process)", "the same in one process (reported: its nodes share one GIL)",
+                  modes["in_process"]["efficiency"], EFFICIENCY_MIN, below=False,
+                  what="registration alone / graph span")
+    result = {**judged, "in_process": one, "alone": alone, "modes": modes, "machine": describe_machine()}
     BENCH.mkdir(parents=True, exist_ok=True)
     path = BENCH / "pipeline.json"
     path.write_text(json.dumps(result, indent=2, default=float))
-    say(capfd, judged["verdict"],
-        f"  graph span {span:.1f} s for {reg.get('registered')} registrations; alone {alone['seconds']:.1f} s for "
-        f"{alone['frames']}; bottleneck {out['bottleneck']} busy {out['bottleneck_utilisation']}",
-        f"  /sync/image {topics['/sync/image']}, /segment/mask {topics['/segment/mask']}, /init/pose "
-        f"{topics['/init/pose']} (+{init.get('refused')} refused with the reason), dropped {out['dropped']}",
-        f"results: {path}")
-    # every paired frame: a mask, and an initial pose or the initializer's stated refusal
-    assert topics["/sync/image"] == out["n_pairs"] == topics["/segment/mask"]
-    assert topics["/init/pose"] + init["refused"] == out["n_pairs"]
-    # every initial pose: a registered pose, or a failure with its reason (e.g. a start outside the image)
-    unregistered = [f for f in reg["frames"] if not f["ok"]]
-    assert topics["/register/pose"] + len(unregistered) == topics["/init/pose"] and out["dropped"] == 0
-    assert all(f["reason"] for f in unregistered)
-    assert alone["frames"] == topics["/init/pose"]
-    # the graph goes at its bottleneck's pace: that stage worked nearly all of the span (measured 0.99)
-    assert out["bottleneck"] == "registration" and out["bottleneck_utilisation"] > 0.9
-    if not judged["goal_met"]:  # measured 0.78: the other stages share the 2 cores with it (module docstring)
+    lines = [judged["verdict"], one["verdict"]]
+    for name, m in modes.items():
+        t = m["topics"]
+        lines.append(f"  {name}: span {m['graph_span_s']:.1f} s (start-up {m['startup_s']} s), alone "
+                     f"{alone['seconds']:.1f} s for {alone['frames']} frames, bottleneck {m['bottleneck']} busy "
+                     f"{m['bottleneck_utilisation']}; /segment/mask {t['/segment/mask']} of {m['n_pairs']}, /init/pose "
+                     f"{t['/init/pose']} (+{m['init_refused']} refused), /register/pose {t.get('/register/pose', 0)}, "
+                     f"dropped {m['dropped']}")
+    say(capfd, *lines, f"results: {path}")
+    assert alone["frames"] == modes["in_process"]["topics"]["/init/pose"]
+    for m in modes.values():
+        _check(m)
+    if not judged["goal_met"]:
         pytest.xfail(judged["verdict"])

@@ -16,7 +16,10 @@ nodes run with ``use_sim_time``; the MoCap replay publishes ``/clock`` (100 Hz i
 :data:`FAST_CLOCK_EVERY`-th frame with ``--fast``).
 
 ``--fast`` is credit-paced: the MoCap replay runs at most :data:`FAST_WINDOW_FRAMES` frames ahead of
-what the fluoroscopy replay and the sync report on ``/fluo/progress``, so no reliable queue overflows.
+what the fluoroscopy replay and the sync report on ``/fluo/progress``, so no reliable queue overflows, and
+it holds back while a slow stage (``RoleSpec.fast_backlog``: segmentation, registration) reports more
+frames in hand than its backlog, so every frame is processed at the slowest stage's pace. The replay
+starts once every node of the run has said ``ready`` (:mod:`fluo_common.ros.ready`).
 
 The run ends when the replays are done, the sync node has flushed and no topic has moved for
 ``--drain-s`` seconds; Ctrl-C stops it cleanly (the bag is closed). The summary (printed, and written
@@ -24,9 +27,12 @@ with ``--summary-json``) has: ``topics`` (topic -> messages seen on the graph), 
 pulse index, exposure ns] ...), ``n_pairs``, ``unpaired_images``, ``unpaired_pulses`` (indices),
 ``clock_offset_ms``, ``clock_drift_ppm``, ``real_time_factor``, ``startup_s`` (run start to the first MoCap
 frame), ``dropped`` (messages lost anywhere),
-``nodes`` (each node's own summary), ``skipped`` (roles not available), ``recording``, and ``cpu_s``
-(CPU time of this process during the run: every node in one process, the runner's own with
-``--processes``).
+``nodes`` (each node's own summary), ``skipped`` (roles not available), ``recording``, ``bottleneck``,
+``bottleneck_busy_s`` and ``bottleneck_utilisation`` (the slowest stage and the share of the run it
+worked), ``ended_early`` (why a run stopped before its end, else None), ``supervision`` (``--processes``:
+exits, restarts and the frames each restarted role lost) and ``cpu_s`` (CPU time of this process during
+the run: every node in one process, the runner's own with ``--processes``). ``fluo run`` exits 1 when
+frames were lost (``dropped`` > 0) or the run ended early.
 
 The package: :mod:`.config` (the typed run configuration and the command line), :mod:`.roles` (which
 roles run), :mod:`.params` (each role's parameters), :mod:`.spin` (executor threads, malloc tuning),
