@@ -15,10 +15,10 @@ as its slowest stage can. The summary's own ``bottleneck_utilisation`` (the stag
 graph over the same span) is recorded beside it and asserted (> 0.9). The graph runs twice, in one process
 (recorded, for the inputs of the stage alone) and with ``--processes``; the goal is judged on the latter,
 the one-process figure is reported beside it. Where the goal is not met the JSON says so and the test is an
-expected failure with that sentence. Measured on the 2-core machine (runs of this file and of the same
-commands by hand): in one process 0.78 with utilisation 0.99 (the registration worked 215 s of the 218 s
-span, 1.64 s a frame against 1.30 s alone: it never waited for frames, but its Python shares one GIL with
-every other node); with ``--processes`` 1.09 (157 s span, 1.16 s a frame).
+expected failure with that sentence. Measured on the 2-core machine: with ``--processes`` 0.902 (goal met,
+just: 154.8 s alone against a 171.6 s span), in one process 0.83 (186.4 s; 0.78 in an earlier run); the
+registration was busy 0.99 of the span in both, so it never waited for frames: what the graph loses is
+the CPU the other stages take from it on two cores, and in one process the one GIL it shares with them.
 """
 
 from __future__ import annotations
