@@ -132,8 +132,10 @@ def test_outstanding_counts_waiting_and_busy_items_and_on_finished_follows_each(
     gate = threading.Event()
     done: list[int] = []
     seen: list[int] = []
-    q = WorkQueue(_gated(done, gate), maxsize=10, name="t-outstanding")
-    q._on_finished = lambda: seen.append(q.outstanding())
+    holder: list[WorkQueue] = []
+    q = WorkQueue(_gated(done, gate), maxsize=10, name="t-outstanding",
+                  on_finished=lambda: seen.append(holder[0].outstanding()))
+    holder.append(q)
     for i in range(3):
         q.put(i)
     deadline = time.monotonic() + TIMEOUT_S

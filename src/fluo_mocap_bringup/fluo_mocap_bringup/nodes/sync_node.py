@@ -294,7 +294,7 @@ class SyncNode(Node):
             self.published["/sync/markers"] += 1
             self.published["/sync/image"] += 1
 
-    def _owed(self) -> dict[str, int]:
+    def _progress_counts(self) -> dict[str, int]:
         """The ``/sync/image`` count of a progress report (consumers' backlogs are measured against it)."""
         return {"/sync/image": self.published["/sync/image"]}
 
@@ -311,7 +311,7 @@ class SyncNode(Node):
             if self._reported_ns is None or t > self._reported_ns:
                 self._reported_ns = t
                 # with the /sync/image count: --fast backpressure measures the consumers' backlogs by it
-                self.progress.publish("running", t, self._owed())
+                self.progress.publish("running", t, self._progress_counts())
 
     def _check_end(self) -> None:
         if self.finished or self._inputs_done_wall is None:

@@ -149,33 +149,31 @@ class RegistrationNode(Node):
             return False
         return True
 
-    def _enqueue(self, jobs: list[FrameJob]) -> None:
+    def _enqueue(self, jobs: list[FrameJob], *, report: bool = False) -> None:
         for j in jobs:
             self._queue.put(j)
-        if jobs:
+        if jobs or report:
             self._report_frames()  # at once: a --fast replay must see a burst arrive, not only its end
 
     def _on_image(self, msg: Image) -> None:
-        try:
-            self._take_image(msg)
-        finally:
-            self._report_frames()
+        # reported in any case: a parked or undecodable frame counts as finished with for --fast pacing
+        self._enqueue(self._take_image(msg), report=True)
 
-    def _take_image(self, msg: Image) -> None:
+    def _take_image(self, msg: Image) -> list[FrameJob]:
+        """Count, decode and join one /sync/image; the frames it makes ready."""
         with self._lock:
             self._frames_seen += 1
         try:
             image, stamp_ns, index = msg_to_image(msg)
         except ValueError as exc:
             self.status.error(f"/sync/image not decodable: {exc}")
-            return
+            return []
         with self._lock:
             self.counts["images"] += 1
             if not self._mine(index):
-                return
+                return []
             frame = msg.header.frame_id.partition("#")[0] or "xray_detector"
-            jobs = self.stream.add_image(index, stamp_ns, image, frame)
-        self._enqueue(jobs)
+            return self.stream.add_image(index, stamp_ns, image, frame)
 
     def _on_init(self, msg: PoseStamped) -> None:
         T, _, index = pose_msg_to_transform(msg, child_frame="bone")

@@ -94,6 +94,7 @@ def summarize(monitor_counts: dict, node_summaries: dict, roles, skipped, record
                 lost[f"{topic} (recorder)"] = seen - n
     dropped = int(sum(lost.values()))
     pairs = sync.get("pairs") or []
+    startup = startup_s(mocap, started_epoch_ns)
     return {
         "topics": topics,
         "pairs": pairs,
@@ -107,8 +108,8 @@ def summarize(monitor_counts: dict, node_summaries: dict, roles, skipped, record
         "dropped": dropped,
         "dropped_detail": lost,
         "wall_s": wall_s,
-        "startup_s": startup_s(mocap, started_epoch_ns),
-        **bottleneck(node_summaries, wall_s, startup_s(mocap, started_epoch_ns)),
+        "startup_s": startup,
+        **bottleneck(node_summaries, wall_s, startup),
         "roles": list(roles),
         "skipped": list(skipped),
         "recording": recording,
