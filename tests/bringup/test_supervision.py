@@ -2,8 +2,9 @@
 
 A node process is killed mid-run (after it has published its first outputs, seen by this test's own
 subscription): a consumer role is restarted, rejoins and serves the rest of the stream; the summary lists the
-exit and the restart, and the frames it reports lost are exactly the frames without an output. A replay or the
-sync is not restarted: the run ends early, with its summary written and exit status 1.
+exit and the restart, and the frames it reports lost are exactly the frames without an output. A replay is
+restarted and resumes where its predecessor stopped: every frame is paired once. The sync is not restarted: the
+run ends early, with its summary written and exit status 1.
 """
 
 from __future__ import annotations
@@ -139,6 +140,41 @@ def test_a_killed_consumer_is_restarted_and_its_lost_frames_are_exactly_those_wi
     # the restarted process served the rest of the stream
     served = node["published"]
     assert served > 0
+
+
+@pytest.mark.timeout(400)
+@pytest.mark.parametrize("role,module,topic,after", [
+    ("mocap_replay", "fluo_mocap_bringup.nodes.mocap_replay_node", "/mocap/markers", 120),
+    ("fluoro_replay", "fluo_mocap_bringup.nodes.fluoro_replay_node", "/fluoro/exposure", 12),
+])
+def test_a_killed_replay_resumes_where_it_stopped_and_every_frame_is_paired_once(walk, tmp_path, role, module,
+                                                                                   topic, after):
+    from sensor_msgs.msg import TimeReference
+    from visualization_msgs.msg import MarkerArray
+
+    from fluo_common.io.dicom import read_fluoro
+    from fluo_common.session import load_session
+    from fluo_mocap_bringup.ros.progress import parse_counts
+
+    n_frames = read_fluoro(load_session(walk).fluoro_path).n_frames
+    msg_type = MarkerArray if topic == "/mocap/markers" else TimeReference
+    rc, out = _run(walk, tmp_path, (module, topic, msg_type, after))
+    sup = out["supervision"]
+    assert out["ended_early"] is None, out["ended_early"]
+    assert [e["role"] for e in sup["exits"]] == [role] and sup["exits"][0]["how"] == "killed by SIGKILL"
+    assert [r["role"] for r in sup["restarts"]] == [role]
+    resumed = parse_counts(sup["restarts"][0]["resumed_with"]["resume_counts"])
+    assert resumed[topic] >= after  # killed mid-stream: the successor started past the first frames
+    node = out["nodes"][role]
+    assert "error" not in node and node["resumed_from"] == resumed and node["done"] is True
+    sync = out["nodes"]["sync"]
+    # every image of the session paired exactly once: nothing skipped at the resume, nothing twice
+    images = [p[0] for p in sync["pairs"]]
+    assert sorted(images) == sorted(set(images)) and len(images) == n_frames, (len(images), n_frames)
+    assert sync["unpaired_images"] == [] and sync["unpaired_pulses"] == [] and sync["dropped"] == 0
+    assert sync["published"]["/sync/image"] == n_frames
+    assert out["topics"]["/segment/mask"] == n_frames  # and the consumers saw each once
+    assert sup["lost_frames"] == {} and out["dropped"] == 0 and rc == 0
 
 
 @pytest.mark.timeout(300)

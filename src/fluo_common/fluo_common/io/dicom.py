@@ -173,14 +173,15 @@ class FluoroSeries:
         k, j = self._refs[i]
         return _decode(self._infos[k], j)
 
-    def iter_frames(self, out: Callable[[int], np.ndarray] | None = None) -> Iterator[np.ndarray]:
-        """Every frame in order (compressed multi-frame files are decoded in one pass).
+    def iter_frames(self, out: Callable[[int], np.ndarray] | None = None, start: int = 0) -> Iterator[np.ndarray]:
+        """Every frame in order from frame ``start`` (compressed multi-frame files are decoded in one pass).
 
         ``out(i)``, when given, returns the array frame ``i`` is written into (shape (rows, columns),
         the frame dtype of :meth:`frame`, writable) and that array is yielded: uncompressed pixels are
         read straight into it (the fluoroscopy replay reads them into the message it publishes).
+        ``start`` > 0 skips the frames before it without decoding them (a restarted replay resumes there).
         """
-        i = 0
+        i = max(0, int(start))
         while i < self.n_frames:
             k, j = self._refs[i]
             info = self._infos[k]

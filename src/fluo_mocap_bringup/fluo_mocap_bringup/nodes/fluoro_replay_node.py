@@ -36,7 +36,7 @@ from fluo_common.ros.raw_publish import RawPublisher
 from fluo_common.ros.status import StatusReporter
 from fluo_common.session import load_session
 from fluo_mocap_bringup.replay import FluoroSchedule, due_until
-from fluo_mocap_bringup.ros.progress import ProgressChannel
+from fluo_mocap_bringup.ros.progress import ProgressChannel, parse_counts
 
 __all__ = ["FluoroReplayNode", "main"]
 
@@ -69,6 +69,14 @@ class FluoroReplayNode(Node):
         Report progress on ``/fluo/progress`` at most every n clock ticks unless something was sent.
         The reported ``t_ns`` looks ahead: nothing is published before the next scheduled pulse or
         image, so it is the instant just before that one (a report per sent batch suffices).
+    resume_counts : string, ""
+        A restarted replay (``fluo run --processes``, :mod:`fluo_mocap_bringup.ros.runner.supervise`):
+        ``/fluoro/exposure:P,/fluoro/image:I``, what its dead predecessor had published. The replay
+        starts at pulse ``P`` and image ``I`` (positions in the pulse list and the series), counts from
+        there, and skips the images before ``I`` without decoding them.
+    resume_clock_ns : int, -1
+        With ``resume_counts``: the last ``/clock`` the runner saw, taken as the current instant at once
+        (in ``--fast`` the clock source may be waiting for this replay and tick no more before it reports).
     summary_json : string, ""
     """
 
@@ -78,8 +86,12 @@ class FluoroReplayNode(Node):
         self.declare_parameter("image_latency_ms", 0.0)
         self.declare_parameter("prefetch", 4)
         self.declare_parameter("progress_every", 1)
+        self.declare_parameter("resume_counts", "")
+        self.declare_parameter("resume_clock_ns", -1)
         self.declare_parameter("summary_json", "")
         p = self.get_parameter
+        self.resumed_from = parse_counts(p("resume_counts").value)
+        resume_clock_ns = int(p("resume_clock_ns").value)
         self.session_path = p("session").value
         if not self.session_path:
             raise ValueError("fluoro_replay: parameter 'session' (the session folder) is required")
@@ -123,10 +135,16 @@ class FluoroReplayNode(Node):
         self._info_pub = self.create_publisher(CameraInfo, "/fluoro/camera_info", qos_for("/fluoro/camera_info"))
         self._info_pub.publish(intrinsics_to_camera_info(self.intrinsics, int(t0[0]) if t0.size else 0,
                                                          frame=XRAY_DETECTOR))
-        self.published = {"/fluoro/image": 0, "/fluoro/exposure": 0, "/fluoro/camera_info": 1}
+        self.published = {"/fluoro/image": self.resumed_from.get("/fluoro/image", 0),
+                          "/fluoro/exposure": self.resumed_from.get("/fluoro/exposure", 0),
+                          "/fluoro/camera_info": 1}
+        for topic, n in (("/fluoro/image", self.series.n_frames), ("/fluoro/exposure", pulses.size)):
+            if self.published[topic] > n:
+                raise ValueError(f"fluoro_replay: parameter 'resume_counts' resumes {topic} at "
+                                 f"{self.published[topic]}, but the session has {n}")
         self.publish_wall_ns: dict[int, int] = {}  # acquisition index -> wall time of publish (latency)
         self._cond = threading.Condition()
-        self._now_ns: int | None = None
+        self._now_ns: int | None = resume_clock_ns if self.resumed_from and resume_clock_ns >= 0 else None
         self._clock_done = False
         self._stop = threading.Event()
         self.done = False
@@ -191,10 +209,10 @@ class FluoroReplayNode(Node):
             making.append(ImageCdr(shape, self.series.dtype, int(stamps[k]), frame=XRAY_DETECTOR, index=int(acq[k])))
             return making[-1].pixels
 
-        frames = self.series.iter_frames(out=into if direct else None)
+        jp = self.published["/fluoro/exposure"]  # 0, or where a restarted replay resumes
+        ji = decoded = self.published["/fluoro/image"]
+        frames = self.series.iter_frames(out=into if direct else None, start=ji)
         ready: deque[Future] = deque()
-        jp = ji = 0
-        decoded = 0
         last_now: int | None = None
         ticks = 0
         reported = -1
@@ -280,6 +298,7 @@ class FluoroReplayNode(Node):
             "problems": list(self.problems),
             "skipped_files": list(self.skipped_files),
             "image_publish_wall_ns": {str(k): v for k, v in self.publish_wall_ns.items()},
+            "resumed_from": dict(self.resumed_from) or None,
         }
 
     def close(self) -> None:

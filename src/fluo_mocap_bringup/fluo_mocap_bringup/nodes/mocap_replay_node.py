@@ -25,7 +25,7 @@ from fluo_common.ros.ready import backlog
 from fluo_common.ros.status import StatusReporter
 from fluo_common.session import load_session
 from fluo_mocap_bringup.replay import MocapSchedule, Pacer
-from fluo_mocap_bringup.ros.progress import ProgressChannel, parse_roles
+from fluo_mocap_bringup.ros.progress import ProgressChannel, parse_counts, parse_roles
 
 __all__ = ["MocapReplayNode", "main"]
 
@@ -84,6 +84,11 @@ class MocapReplayNode(Node):
         Wait until ``/mocap/markers`` has this many matched subscriptions.
     start_delay_s : double, 0.0
         Extra settle time before the first frame (discovery across processes).
+    resume_counts : string, ""
+        A restarted replay (``fluo run --processes``, :mod:`fluo_mocap_bringup.ros.runner.supervise`):
+        ``/mocap/markers:K,/clock:C``, what its dead predecessor had published (counted by the runner,
+        delivered in order): the replay starts at frame ``K`` (0-based in the C3D) and its published counts
+        from ``K`` and ``C``, so no frame goes out twice and none is skipped.
     summary_json : string, ""
         Write :meth:`summary` there at exit.
     """
@@ -102,6 +107,7 @@ class MocapReplayNode(Node):
         self.declare_parameter("start_timeout_s", 30.0)
         self.declare_parameter("min_subscribers", 0)
         self.declare_parameter("start_delay_s", 0.0)
+        self.declare_parameter("resume_counts", "")
         self.declare_parameter("summary_json", "")
         p = self.get_parameter
         self.session_path = p("session").value
@@ -120,6 +126,7 @@ class MocapReplayNode(Node):
         self.min_subscribers = int(p("min_subscribers").value)
         self.start_delay_s = float(p("start_delay_s").value)
         self.summary_path = p("summary_json").value
+        self.resumed_from = parse_counts(p("resume_counts").value)
         if not self.rate > 0:
             raise ValueError(f"mocap_replay: parameter 'rate' must be positive, got {self.rate}")
 
@@ -134,7 +141,12 @@ class MocapReplayNode(Node):
                            if self.clock_source else None)
         self.status = StatusReporter(self, ROLE)
         self.progress = ProgressChannel(self, ROLE)
-        self.published = {"/mocap/markers": 0, "/clock": 0}
+        self.published = {"/mocap/markers": self.resumed_from.get("/mocap/markers", 0),
+                          "/clock": self.resumed_from.get("/clock", 0)}
+        self.first_frame = self.published["/mocap/markers"]
+        if self.first_frame > self.schedule.times_ns.size:
+            raise ValueError(f"mocap_replay: parameter 'resume_counts' resumes at frame {self.first_frame}, but "
+                             f"{session.c3d_path} holds {self.schedule.times_ns.size} frames")
         self.done = False
         self.started_wall: float | None = None
         self.started_epoch_ns: int | None = None
@@ -177,11 +189,12 @@ class MocapReplayNode(Node):
     def _replay(self) -> None:
         times = self.schedule.times_ns
         frames = self.schedule.frame_numbers
-        pacer = Pacer(int(times[0]) if times.size else 0, self.rate)
+        k0 = self.first_frame
+        pacer = Pacer(int(times[k0]) if k0 < times.size else 0, self.rate)
         pacer.start()
         self.started_wall = time.monotonic()
         self.started_epoch_ns = time.time_ns()  # comparable with other nodes' (processes') wall stamps
-        for k in range(times.size):
+        for k in range(k0, times.size):
             if self._stop.is_set():
                 return
             t = int(times[k])
@@ -238,6 +251,7 @@ class MocapReplayNode(Node):
             "backpressure_wait_s": self.backlog_wait_s,
             "backlog_by": dict(self.backlog_by),
             "started_epoch_ns": self.started_epoch_ns,
+            "resumed_from": dict(self.resumed_from) or None,
         }
 
     def close(self) -> None:

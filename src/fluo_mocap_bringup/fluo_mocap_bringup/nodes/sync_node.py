@@ -117,6 +117,11 @@ class SyncNode(Node):
         self.received = {"/fluoro/image": 0, "/fluoro/exposure": 0, "/mocap/markers": 0}
         self.published = {"/sync/image": 0, "/sync/markers": 0}
         self.bad_messages = 0
+        # a restarted replay resumes where the runner saw its predecessor stop; a message that reached us
+        # and not the runner comes again: taken once, counted here (never paired twice)
+        self._seen_pulses: set[int] = set()
+        self._seen_images: set[int] = set()
+        self.duplicates = {"/fluoro/exposure": 0, "/fluoro/image": 0}
         self.out_wall_ns: dict[int, int] = {}  # acquisition index -> wall time of /sync/image publish
         self.finished = False
         self._inputs_done_wall: float | None = None
@@ -171,11 +176,16 @@ class SyncNode(Node):
         self._check_end()
 
     def _on_pulse(self, msg: TimeReference) -> None:
-        self.received["/fluoro/exposure"] += 1
         try:
             _, index = split_frame_id(msg.source)
         except ValueError:
             index = None
+        if index is not None and index in self._seen_pulses:
+            self.duplicates["/fluoro/exposure"] += 1
+            return
+        self.received["/fluoro/exposure"] += 1
+        if index is not None:
+            self._seen_pulses.add(index)
         if index is None:
             self.bad_messages += 1
             self.status.warn(f"/fluoro/exposure without a pulse index in source ({msg.source!r})")
@@ -202,6 +212,11 @@ class SyncNode(Node):
             self.status.error(f"/fluoro/image without an acquisition index in frame_id "
                               f"({frame_id!r}): not paired")
             return
+        if index in self._seen_images:
+            self.duplicates["/fluoro/image"] += 1
+            self.received["/fluoro/image"] -= 1  # counted on arrival above; a repeat is not news
+            return
+        self._seen_images.add(index)
         self._handle(self.core.add_image(index, stamp_ns, payload=data))
         if self._watermarks:
             self._apply_watermarks()
@@ -374,6 +389,7 @@ class SyncNode(Node):
             "published": dict(self.published),
             "dropped": self.dropped(),
             "bad_messages": self.bad_messages,
+            "duplicates_ignored": dict(self.duplicates),
             "sync_publish_wall_ns": {str(k): v for k, v in self.out_wall_ns.items()},
         }
 

@@ -34,7 +34,7 @@ from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 
 from fluo_common.ros.ready import PROGRESS_TOPIC, progress_qos
 
-__all__ = ["PROGRESS_TOPIC", "Peer", "ProgressChannel", "drain", "parse_roles"]
+__all__ = ["PROGRESS_TOPIC", "Peer", "ProgressChannel", "drain", "format_counts", "parse_counts", "parse_roles"]
 
 _PUB_QOS = progress_qos(1)
 _SUB_QOS = progress_qos(200)
@@ -64,6 +64,33 @@ def drain(subscription, limit: int = 64):
 def parse_roles(text: str) -> list[str]:
     """``"a, b,c"`` -> ``["a", "b", "c"]`` (string parameters hold comma-separated role lists)."""
     return [r.strip() for r in str(text).split(",") if r.strip()]
+
+
+def parse_counts(text: str, *, what: str = "resume_counts") -> dict[str, int]:
+    """``"/mocap/markers:120, /clock:24"`` -> ``{"/mocap/markers": 120, "/clock": 24}`` (a string parameter
+    holding per-topic counts: where a restarted replay resumes, :mod:`fluo_mocap_bringup.ros.runner.supervise`).
+
+    Raises
+    ------
+    ValueError
+        An item that is not ``name:N`` with ``N >= 0`` (the message names the parameter ``what``).
+    """
+    out = {}
+    for item in parse_roles(text):
+        name, sep, n = item.rpartition(":")
+        try:
+            value = int(n)
+        except ValueError:
+            value = -1
+        if not sep or not name.strip() or value < 0:
+            raise ValueError(f"parameter {what!r}: item {item!r} must be name:N with N >= 0")
+        out[name.strip()] = value
+    return out
+
+
+def format_counts(counts: dict[str, int]) -> str:
+    """The inverse of :func:`parse_counts`."""
+    return ",".join(f"{k}:{int(v)}" for k, v in counts.items())
 
 
 @dataclass

@@ -12,8 +12,8 @@ from fluo_common.ros.ready import backlog
 from fluo_mocap_bringup.plugin import FLUORO_REPLAY, MOCAP_REPLAY, REPLAY_ROLES, RUNNER, SYNC
 from fluo_mocap_bringup.ros.runner.config import RunConfig
 
-__all__ = ["ENDING_ROLES", "READY_STREAMS", "await_recorder", "close_recorder", "finished", "frame_index_of_cdr",
-           "make_monitor", "wait_for_end"]
+__all__ = ["ENDING_ROLES", "READY_STREAMS", "await_recorder", "clock_ns_of_cdr", "close_recorder", "finished",
+           "frame_index_of_cdr", "make_monitor", "wait_for_end"]
 
 #: role -> topics whose writers the monitor must be matched to before it reports ``ready``.
 READY_STREAMS = {MOCAP_REPLAY: ("/mocap/markers", "/clock"),
@@ -37,6 +37,16 @@ def frame_index_of_cdr(raw: bytes) -> int | None:
         return int(idx) if sep else None
     except ValueError:
         return None
+
+
+def clock_ns_of_cdr(raw: bytes) -> int | None:
+    """The instant of a serialised ``rosgraph_msgs/Clock`` (4 bytes of CDR encapsulation, then the
+    ``builtin_interfaces/Time``: int32 seconds, uint32 nanoseconds), without deserialising."""
+    if len(raw) < 12:
+        return None
+    order = "little" if raw[1] == 1 else "big"
+    sec = int.from_bytes(raw[4:8], order, signed=True)
+    return sec * 1_000_000_000 + int.from_bytes(raw[8:12], order)
 
 
 def make_monitor(context, roles: Iterable[str], *, skip: frozenset[str] = frozenset(),
@@ -65,9 +75,9 @@ def make_monitor(context, roles: Iterable[str], *, skip: frozenset[str] = frozen
     Returns
     -------
     rclpy.node.Node
-        With ``counts`` (topic -> messages seen), ``last_change`` (monotonic s of the last message),
-        ``arrivals`` (see ``indexed``), ``ready_ns`` (role -> wall ns of each ``ready`` it announced) and
-        ``progress`` (:class:`fluo_mocap_bringup.ros.progress.ProgressChannel`).
+        With ``counts`` (topic -> messages seen), ``clock_ns`` (the latest ``/clock``), ``last_change``
+        (monotonic s of the last message), ``arrivals`` (see ``indexed``), ``ready_ns`` (role -> wall ns of
+        each ``ready`` it announced) and ``progress`` (:class:`fluo_mocap_bringup.ros.progress.ProgressChannel`).
     """
     from rclpy.node import Node
 
@@ -84,6 +94,7 @@ def make_monitor(context, roles: Iterable[str], *, skip: frozenset[str] = frozen
             super().__init__("fluo_run", context=context, start_parameter_services=False)
             self.counts = {name: 0 for name in TOPICS}
             self.arrivals: dict[str, dict[int, int]] = {t: {} for t in indexed if t not in skip}
+            self.clock_ns: int | None = None  # where a restarted fluoroscopy replay resumes (supervise)
             self.last_change = time.monotonic()
             self._by_topic: dict = {}
             for name, spec in TOPICS.items():
@@ -132,7 +143,16 @@ def make_monitor(context, roles: Iterable[str], *, skip: frozenset[str] = frozen
         def _count(self, name, msg):
             # and whatever else is queued: one executor wake-up per burst, not per message
             keep = self.arrivals.get(name)
-            if keep is None:
+            if name == "/clock":
+                last = msg
+                for raw in drain(self._by_topic[name]):
+                    self.counts[name] += 1
+                    last = raw
+                self.counts[name] += 1
+                t = clock_ns_of_cdr(last)
+                if t is not None and (self.clock_ns is None or t > self.clock_ns):
+                    self.clock_ns = t
+            elif keep is None:
                 self.counts[name] += 1 + sum(1 for _ in drain(self._by_topic[name]))
             else:
                 for raw in (msg, *drain(self._by_topic[name])):

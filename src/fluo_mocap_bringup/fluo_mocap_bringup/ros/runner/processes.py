@@ -14,13 +14,13 @@ from functools import partial
 from pathlib import Path
 
 from fluo_common.plugins import RoleSpec
-from fluo_mocap_bringup.plugin import RECORDER, SYNC
+from fluo_mocap_bringup.plugin import RECORDER, REPLAY_ROLES, SYNC
 from fluo_mocap_bringup.ros.runner.config import RESPAWN_BACKOFF_S, RunConfig
 from fluo_mocap_bringup.ros.runner.monitor import await_recorder, close_recorder, make_monitor, wait_for_end
 from fluo_mocap_bringup.ros.runner.params import node_params, ros_value
 from fluo_mocap_bringup.ros.runner.spin import Spinners, malloc_env
 from fluo_mocap_bringup.ros.runner.summary import add_callback_errors, cpu_s, expected_counts, summarize
-from fluo_mocap_bringup.ros.runner.supervise import RunEndedEarlyError, Supervisor, lost_frames
+from fluo_mocap_bringup.ros.runner.supervise import RunEndedEarlyError, Supervisor, lost_frames, resume_params
 
 __all__ = ["FASTDDS_PROFILE_XML", "dds_env", "run_processes"]
 
@@ -149,10 +149,22 @@ def run_processes(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: lis
             for k, v in params.items():
                 cmd += ["-p", f"{k}:={ros_value(v)}"]
             commands[role] = cmd
+        last_reports: dict[str, dict] = {}  # role -> counts of its last report before it died
+
+        def on_death(role: str) -> None:
+            peer = monitor.progress.peer(role)
+            last_reports[role] = dict(peer.counts) if peer is not None and peer.state != "restarting" else {}
+            # every frame outstanding: a --fast replay waits for the successor (a dead replay stalls the
+            # other replay and the sync by itself)
+            report_state(monitor, role, "restarting", {OUTSTANDING: 1 << 30})
+
+        resume = {role: partial(lambda r: resume_params(r, monitor.counts, last_reports.get(r), monitor.clock_ns,
+                                                        not_monitored), role)
+                  for role in roles if role in REPLAY_ROLES}
         supervisor = Supervisor(commands, env, tmp, respawn=config.respawn, max_restarts=config.max_restarts,
                                 backoff_s=RESPAWN_BACKOFF_S, t0=t0,
                                 ready=lambda role, since: any(t >= since for t in monitor.ready_ns.get(role, ())),
-                                on_death=lambda role: report_state(monitor, role, "restarting", {OUTSTANDING: 1 << 30}))
+                                on_death=on_death, resume=resume)
         supervisor.start_all()
         # the children's queues are out of sight: their progress reports stand in (monitor.consumers_busy)
         wait_for_end(monitor, roles, config, t0, check=supervisor.poll,

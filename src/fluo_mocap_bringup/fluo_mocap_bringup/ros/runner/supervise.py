@@ -1,12 +1,18 @@
 """Supervision of ``fluo run --processes`` (issue 15): a node process that dies is restarted, the others
 keep running, and the summary says what happened and which frames were lost.
 
-* A dead process of a *restartable* role (every role but the replays and the sync: they carry the stream
-  itself and cannot yet resume mid-stream without replaying frames twice) is started again after a
-  back-off (:data:`fluo_mocap_bringup.ros.runner.config.RESPAWN_BACKOFF_S`, doubling with each restart of
-  that role), at most ``RunConfig.max_restarts`` times. The new process builds its node, says ``ready``
-  on ``/fluo/progress`` (:mod:`fluo_common.ros.ready`), rejoins over DDS and takes the stream from there.
-* A dead replay or sync, a role out of restarts, or any death with ``--no-respawn`` ends the run early:
+* A dead process of a *restartable* role (every role but the sync, which holds the clock lock and the
+  images waiting for their markers) is started again after a back-off
+  (:data:`fluo_mocap_bringup.ros.runner.config.RESPAWN_BACKOFF_S`, doubling with each restart of that
+  role), at most ``RunConfig.max_restarts`` times. The new process builds its node, says ``ready`` on
+  ``/fluo/progress`` (:mod:`fluo_common.ros.ready`), rejoins over DDS and takes the stream from there.
+* A replay resumes the stream where its predecessor stopped (:func:`resume_params`): the MoCap replay at
+  the first frame the runner did not see on ``/mocap/markers``, the fluoroscopy replay at the first pulse
+  and image after those the runner counted (and its last progress report announced), at the runner's
+  last ``/clock``. Reliable in-order delivery makes what the runner saw a prefix of what was published;
+  a message that reached the sync and not the runner comes again and the sync takes it once
+  (``duplicates_ignored`` in its summary). Nothing is skipped, nothing is paired twice.
+* A dead sync, a role out of restarts, or any death with ``--no-respawn`` ends the run early:
   the other processes are stopped, the bag is closed and the summary is still written, with
   ``ended_early`` saying why (:class:`RunEndedEarlyError`).
 * Frames lost to a restart (:func:`lost_frames`): for a role that declares
@@ -25,9 +31,12 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from fluo_mocap_bringup.plugin import FLUORO_REPLAY, MOCAP_REPLAY
+from fluo_mocap_bringup.ros.progress import format_counts
 from fluo_mocap_bringup.ros.runner.monitor import ENDING_ROLES
+from fluo_mocap_bringup.ros.runner.params import ros_value
 
-__all__ = ["READY_WAIT_S", "RunEndedEarlyError", "Supervisor", "lost_frames"]
+__all__ = ["READY_WAIT_S", "RunEndedEarlyError", "Supervisor", "lost_frames", "resume_params"]
 
 #: Longest wait for a restarted process to say ``ready`` before the run may end without it.
 READY_WAIT_S = 60.0
@@ -82,10 +91,13 @@ class Supervisor:
     ready : callable(role, since_ns) -> bool, optional
         Whether the role said ``ready`` at or after ``since_ns`` (wall ns): a restarted process is waited
         for (at most :data:`READY_WAIT_S`) before the run may end, so it writes its summary.
+    resume : Mapping[str, callable() -> dict or None], optional
+        Roles of :data:`ENDING_ROLES` that can resume mid-stream -> the extra parameters of their restarted
+        process, asked at the restart (:func:`resume_params`); None refuses the restart.
     """
 
     def __init__(self, commands: Mapping[str, list[str]], env: dict, logs: Path, *, respawn: bool,
-                 max_restarts: int, backoff_s: float, t0: float, ready=None, on_death=None):
+                 max_restarts: int, backoff_s: float, t0: float, ready=None, on_death=None, resume=None):
         self.children = {r: _Child(r, list(c), Path(logs) / f"{r}.log") for r, c in commands.items()}
         self.env = env
         self.respawn = bool(respawn)
@@ -97,6 +109,7 @@ class Supervisor:
         self.stopping = False
         self._ready = ready
         self._on_death = on_death
+        self._resume = dict(resume or {})
 
     @property
     def procs(self) -> dict[str, subprocess.Popen]:
@@ -107,15 +120,17 @@ class Supervisor:
         for child in self.children.values():
             self._start(child)
 
-    def _start(self, child: _Child) -> None:
+    def _start(self, child: _Child, extra: Mapping | None = None) -> None:
+        cmd = list(child.cmd)
+        for k, v in (extra or {}).items():  # after the originals: the last value of a parameter wins
+            cmd += ["-p", f"{k}:={ros_value(v)}"]
         with open(child.log, "ab") as log:  # the child keeps its own descriptor
-            child.proc = subprocess.Popen(child.cmd, env=self.env, stdout=log, stderr=subprocess.STDOUT)
+            child.proc = subprocess.Popen(cmd, env=self.env, stdout=log, stderr=subprocess.STDOUT)
         child.started_ns.append(time.time_ns())
 
-    @staticmethod
-    def restartable(role: str) -> bool:
-        """Roles that can rejoin a running stream (not the replays nor the sync)."""
-        return role not in ENDING_ROLES
+    def restartable(self, role: str) -> bool:
+        """Roles that can rejoin a running stream: the consumers, and the replays that can resume."""
+        return role not in ENDING_ROLES or role in self._resume
 
     def poll(self) -> None:
         """Note dead processes, schedule or start restarts; raise :class:`RunEndedEarlyError` when a death
@@ -132,8 +147,8 @@ class Supervisor:
                 if not self.respawn:
                     raise RunEndedEarlyError(f"node process {child.role} died ({_describe(rc)}); --no-respawn")
                 if not self.restartable(child.role):
-                    raise RunEndedEarlyError(f"node process {child.role} died ({_describe(rc)}); the replays and "
-                                        "the sync are not restarted (they cannot resume mid-stream yet)")
+                    raise RunEndedEarlyError(f"node process {child.role} died ({_describe(rc)}); it is not "
+                                             "restarted (the sync cannot resume mid-stream yet)")
                 if child.restarts >= self.max_restarts:
                     raise RunEndedEarlyError(f"node process {child.role} died ({_describe(rc)}) after "
                                         f"{child.restarts} restart(s); --max-restarts {self.max_restarts}")
@@ -142,11 +157,19 @@ class Supervisor:
                     self._on_death(child.role)
             if child.restart_at is not None and now >= child.restart_at:
                 child.restart_at = None
+                extra = None
+                if child.role in self._resume:
+                    extra = self._resume[child.role]()
+                    if extra is None:
+                        raise RunEndedEarlyError(f"node process {child.role} died; the runner cannot tell where "
+                                                 "its stream stopped, so it is not restarted")
                 child.restarts += 1
-                self._start(child)
-                self.restarts.append({"role": child.role, "attempt": child.restarts,
-                                      "at_s": round(time.monotonic() - self.t0, 3),
-                                      "started_epoch_ns": child.started_ns[-1]})
+                self._start(child, extra)
+                entry = {"role": child.role, "attempt": child.restarts, "at_s": round(time.monotonic() - self.t0, 3),
+                         "started_epoch_ns": child.started_ns[-1]}
+                if extra:
+                    entry["resumed_with"] = dict(extra)
+                self.restarts.append(entry)
 
     def busy(self) -> bool:
         """A restart is pending, or a restarted process has not said ``ready`` yet (for at most
@@ -212,3 +235,49 @@ def lost_frames(restarts: list[dict], frame_topics: Mapping[str, tuple[str, str]
         produced = set(arrivals.get(outp, {}))
         out[role] = sorted(k for k, t in arrivals.get(inp, {}).items() if k not in produced and t <= up)
     return out
+
+
+def resume_params(role: str, counts: Mapping[str, int], last_report: Mapping[str, int] | None,
+                  clock_ns: int | None, not_monitored=frozenset()) -> dict | None:
+    """The parameters that make a restarted replay resume where its predecessor stopped (module docstring).
+
+    Parameters
+    ----------
+    role : str
+        :data:`fluo_mocap_bringup.plugin.MOCAP_REPLAY` or :data:`fluo_mocap_bringup.plugin.FLUORO_REPLAY`.
+    counts : Mapping[str, int]
+        topic -> messages the runner's monitor received (in order from each writer: a prefix of what was
+        published).
+    last_report : Mapping[str, int], optional
+        The counts of the role's last progress report before it died (``/fluoro/image`` is not counted by
+        the runner in ``--fast``; the fluoroscopy replay reports after each batch it sends).
+    clock_ns : int, optional
+        The latest ``/clock`` the runner saw.
+    not_monitored : frozenset of str
+        Topics the monitor does not count (``RunConfig.not_monitored``).
+
+    Returns
+    -------
+    dict or None
+        ``resume_counts`` (and ``resume_clock_ns``) for the role's node; None when the runner cannot know
+        where the stream stopped (then the role is not restarted).
+    """
+    last = dict(last_report or {})
+
+    def seen(topic: str) -> int | None:
+        mine = None if topic in not_monitored else int(counts.get(topic, 0))
+        if mine is None and topic not in last:
+            return None
+        return max(mine or 0, int(last.get(topic, 0)))
+
+    if role == MOCAP_REPLAY:
+        got = {t: seen(t) for t in ("/mocap/markers", "/clock")}
+        if got["/mocap/markers"] is None:
+            return None
+        return {"resume_counts": format_counts({t: n or 0 for t, n in got.items()})}
+    if role == FLUORO_REPLAY:
+        got = {t: seen(t) for t in ("/fluoro/exposure", "/fluoro/image")}
+        if any(n is None for n in got.values()):
+            return None
+        return {"resume_counts": format_counts(got), "resume_clock_ns": int(clock_ns) if clock_ns is not None else -1}
+    return None
