@@ -13,6 +13,29 @@ and analog sample ``j`` (the analog channels start with the first point frame) a
     t_j = first_frame / point_rate_hz + j / analog_rate_hz   [s]
 
 Both are returned as int64 nanoseconds (:meth:`C3DTrial.frame_times_ns`, :meth:`C3DTrial.analog_times_ns`).
+An analog-only trial (no points, POINT:RATE 0, e.g. a force-plate recording) still has C3D frames: its frame
+rate is ``ANALOG:RATE / samples per frame`` (:attr:`C3DTrial.frame_rate_hz`), and ``point_rate_hz`` is 0.
+
+How many frames
+---------------
+A C3D file states its frame count twice: the header's first/last-frame words and POINT:FRAMES. Both are
+read from the file as written (ezc3d rewrites its own copies to the frames it managed to read, which would
+make a truncated file look complete). The bytes of the data section decide between them: with ``B`` bytes
+per frame (``(4 * points + analog samples per frame) * 2`` for integer data, ``* 4`` for float) and the data
+starting at block ``DATA_START``, the file holds::
+
+    frames_in_file = floor((file size - 512 * (DATA_START - 1)) / B)
+
+frames (a C3D file is padded to whole 512-byte blocks, so a few bytes may be left over).
+
+* Header and POINT:FRAMES agree: that count; a file holding fewer frames is truncated and refused.
+* They disagree: the count the bytes support is trusted (of two that both fit, the one that leaves only
+  the padding of the last block); :attr:`C3DTrial.frames_source` says which, :attr:`C3DTrial.warnings` why.
+* Both announce more frames than the file holds, and the data end on a whole frame (nothing after it, or
+  under 512 zero bytes of block padding): the whole frames are read, ``frames_source`` is
+  ``"data section"`` and a warning says what was announced. The Optotrak file of the ezc3d test collection
+  is such a file: header and POINT:FRAMES say 1149, the data stop after exactly 29 frames. A file that
+  ends inside a frame is truncated and refused.
 
 Occlusion
 ---------
@@ -33,10 +56,15 @@ import numpy as np
 
 from fluo_common.constants import NS_PER_S
 
-__all__ = ["C3DTrial", "ChannelNotFoundError", "point_kinds", "read_c3d", "strip_subject_prefix"]
+__all__ = ["AnalogOnlyC3DError", "C3DTrial", "ChannelNotFoundError", "point_kinds", "read_c3d",
+           "strip_subject_prefix"]
 
 # C3D POINT:UNITS -> factor to millimetres.
 _UNIT_TO_MM = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "": 1.0}
+
+
+class AnalogOnlyC3DError(ValueError):
+    """The C3D file holds analog channels only (no points, POINT:RATE 0): not a marker trial."""
 
 
 class ChannelNotFoundError(KeyError):
@@ -63,7 +91,9 @@ class C3DTrial:
         Point labels with subject prefixes stripped (``"P001:LKNE"`` -> ``"LKNE"``). When stripping would make
         two labels equal (a file with several subjects) those keep their full label.
     point_rate_hz : float
+        POINT:RATE; 0.0 for an analog-only trial (``read_c3d(..., allow_analog_only=True)``).
     n_frames : int
+        Frames of data the file holds (see "How many frames" in the module notes).
     first_frame : int
         ezc3d's first frame (counting from 0).
     points_mm : ndarray, shape (F, N, 3), float64
@@ -80,6 +110,16 @@ class C3DTrial:
     analog_labels : list of str
     analog : ndarray, shape (C, S), float64
         Scaled analog samples (ezc3d applies the C3D scale and offset); shape (0, 0) without analog channels.
+    frame_rate_hz : float
+        The rate of C3D frames: ``point_rate_hz``, or for an analog-only trial ``ANALOG:RATE / samples per
+        frame``. Frame and analog times are computed with it.
+    frames_source : str
+        Where :attr:`n_frames` comes from: ``"header and POINT:FRAMES"`` (they agree), ``"POINT:FRAMES"``
+        or ``"header"`` (they disagree and the file's bytes support that one; ``"header"`` also when the
+        file has no POINT:FRAMES), ``"data section"`` (both announce more frames than the file holds, and
+        its data end on a whole frame: the whole frames are read, with a warning).
+    warnings : tuple of str
+        What was odd but readable, each naming the file (e.g. a header frame count the bytes contradict).
 
     Subject names (SUBJECTS:NAMES, label prefixes) are not kept: they may be real names.
     """
@@ -96,6 +136,18 @@ class C3DTrial:
     analog_rate_hz: float | None
     analog_labels: list[str]
     analog: np.ndarray
+    frame_rate_hz: float = 0.0
+    frames_source: str = "header and POINT:FRAMES"
+    warnings: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not self.frame_rate_hz > 0:  # a marker trial: its frames come at the point rate
+            object.__setattr__(self, "frame_rate_hz", float(self.point_rate_hz))
+
+    @property
+    def analog_only(self) -> bool:
+        """True for a trial without points whose frames hold analog samples only (POINT:RATE 0)."""
+        return not self.point_rate_hz > 0
 
     @property
     def marker_labels(self) -> list[str]:
@@ -104,19 +156,20 @@ class C3DTrial:
 
     @property
     def duration_s(self) -> float:
-        return self.n_frames / self.point_rate_hz
+        """``n_frames / frame_rate_hz`` in s."""
+        return self.n_frames / self.frame_rate_hz
 
     def frame_times_ns(self) -> np.ndarray:
-        """MoCap-clock time of every point frame, shape (F,), int64 ns: ``(first_frame + i) / rate``."""
+        """MoCap-clock time of every frame, shape (F,), int64 ns: ``(first_frame + i) / frame_rate_hz``."""
         frames = self.first_frame + np.arange(self.n_frames, dtype=np.float64)
-        return np.round(frames * (NS_PER_S / self.point_rate_hz)).astype(np.int64)
+        return np.round(frames * (NS_PER_S / self.frame_rate_hz)).astype(np.int64)
 
     def analog_times_ns(self) -> np.ndarray:
         """MoCap-clock time of every analog sample, shape (S,), int64 ns."""
         n = self.analog.shape[1] if self.analog.ndim == 2 else 0
         if not self.analog_rate_hz or n == 0:
             return np.zeros(0, dtype=np.int64)
-        t0_ns = round(self.first_frame * 1e9 / self.point_rate_hz)
+        t0_ns = round(self.first_frame * 1e9 / self.frame_rate_hz)
         return t0_ns + np.round(np.arange(n, dtype=np.float64) * (1e9 / self.analog_rate_hz)).astype(np.int64)
 
     def analog_channel(self, name: str) -> np.ndarray:
@@ -189,6 +242,18 @@ class _RawHeader:
     last_frame_1based: int
     data_start_block: int
     float_data: bool
+    param_block: int
+    processor: int  # 1 Intel, 2 DEC, 3 MIPS
+
+    @property
+    def header_frames(self) -> int:
+        """The frame count the header's first/last-frame words imply (<= 0 when they make no sense)."""
+        return self.last_frame_1based - self.first_frame_1based + 1
+
+    @property
+    def frame_bytes(self) -> int:
+        """Bytes of one frame of the data section: 4 words per point and one per analog sample."""
+        return (self.n_points * 4 + self.analog_per_frame) * (4 if self.float_data else 2)
 
 
 def _read_raw_header(path: Path) -> _RawHeader:
@@ -217,21 +282,188 @@ def _read_raw_header(path: Path) -> _RawHeader:
         raise ValueError(f"{path}: not a C3D file (unknown processor type {processor + 83})")
     end = ">" if processor == 3 else "<"
     n_points, analog, first, last = struct.unpack(end + "HHHH", head[2:10])
-    scale_bytes = head[12:16]
+    scale = _c3d_float(head[12:16], processor)
     data_start = struct.unpack(end + "H", head[16:18])[0]
-    if processor == 2:  # DEC float: swap words and divide by 4 to get IEEE; only its sign matters here
-        scale = struct.unpack("<f", scale_bytes[2:4] + scale_bytes[0:2])[0]
+    return _RawHeader(n_points, analog, first, last, data_start, scale < 0, param_block, processor)
+
+
+def _c3d_float(b: bytes, processor: int) -> float:
+    """A 4-byte C3D float: IEEE little- (Intel) or big-endian (MIPS), or DEC F (words swapped, 4x)."""
+    if processor == 2:
+        return struct.unpack("<f", b[2:4] + b[0:2])[0] / 4.0
+    return struct.unpack((">" if processor == 3 else "<") + "f", b)[0]
+
+
+def _written_parameter(path: Path, raw: _RawHeader, group: str, name: str) -> list[float] | None:
+    """The numeric values of parameter ``group:name`` as the file holds them (None when absent).
+
+    ezc3d rewrites POINT:FRAMES to the frames it managed to read, so the count the writer declared is taken
+    from the parameter section here. Each record starts with a signed name length and a signed id (negative:
+    a group; positive: a parameter of group ``-id``), the name, a 2-byte offset to the next record, and for a
+    parameter its type (-1 char, 1 byte, 2 int16, 4 float), its dimensions and its data. A section that
+    does not parse gives None: the caller then has only the header.
+    """
+    end = ">" if raw.processor == 3 else "<"
+    with path.open("rb") as f:
+        f.seek((raw.param_block - 1) * 512)
+        head = f.read(4)
+        section = f.read(max(int(head[2]), 1) * 512 - 4) if len(head) == 4 else b""
+    groups: dict[int, str] = {}
+    params: list[tuple[int, str, bytes, int]] = []  # (group id, name, record bytes after the name, start)
+    pos = 0
+    while pos + 2 <= len(section):
+        n_len, rid = struct.unpack("bb", section[pos:pos + 2])
+        n_len = abs(n_len)
+        if n_len == 0 or pos + 4 + n_len > len(section):
+            break
+        rec_name = section[pos + 2:pos + 2 + n_len].decode("ascii", "replace").strip().upper()
+        off_at = pos + 2 + n_len
+        offset = struct.unpack(end + "h", section[off_at:off_at + 2])[0]
+        if rid < 0:
+            groups[-rid] = rec_name
+        elif rid > 0:
+            params.append((rid, rec_name, section[off_at + 2:off_at + max(offset, 2)], off_at + 2))
+        if offset <= 0:
+            break
+        pos = off_at + offset
+    gid = next((k for k, v in groups.items() if v == group), None)
+    body = next((b for g, n, b, _ in params if g == gid and n == name), None)
+    if gid is None or body is None or len(body) < 2:
+        return None
+    kind, n_dims = struct.unpack("bb", body[:2])
+    if kind not in (1, 2, 4) or n_dims < 0 or len(body) < 2 + n_dims:
+        return None
+    count = int(np.prod(list(body[2:2 + n_dims]))) if n_dims else 1
+    data = body[2 + n_dims:2 + n_dims + count * kind]
+    if len(data) < count * kind:
+        return None
+    if kind == 1:
+        return [float(x) for x in data]
+    if kind == 2:
+        return [float(x) for x in struct.unpack(end + f"{count}h", data)]
+    return [_c3d_float(data[4 * k:4 * k + 4], raw.processor) for k in range(count)]
+
+
+@dataclass(frozen=True)
+class FrameCount:
+    """How many frames a C3D file holds, and which of its two declarations that agrees with.
+
+    Attributes
+    ----------
+    n_frames : int
+        The count to read.
+    source : str
+        ``"header and POINT:FRAMES"``, ``"POINT:FRAMES"``, ``"header"`` or ``"data section"`` (neither
+        declared count fits and the data end on a whole frame, or nothing was declared).
+    warning : str or None
+        Set when header and POINT:FRAMES disagree or the data section decided: what each says, what the bytes
+        hold.
+    """
+
+    n_frames: int
+    source: str
+    warning: str | None = None
+
+
+def decide_frame_count(path: Path | str, *, header_frames: int, param_frames: int | None, frame_bytes: int,
+                       data_bytes: int | None, rest_is_padding: bool = False) -> FrameCount:
+    """The number of frames of a C3D file, decided by the bytes it holds (see the module notes).
+
+    Parameters
+    ----------
+    path : Path or str
+        Named in messages.
+    header_frames : int
+        ``last - first + 1`` from the header (<= 0: no usable count).
+    param_frames : int or None
+        POINT:FRAMES as written in the file (None when absent).
+    frame_bytes : int
+        Bytes per frame in the data section (0: frames without data, nothing to measure).
+    data_bytes : int or None
+        Bytes from the start of the data section to the end of the file (None: unknown).
+    rest_is_padding : bool
+        The ``data_bytes % frame_bytes`` bytes after the last whole frame are block padding (none, or fewer
+        than 512 zero bytes), not part of a frame.
+
+    Returns
+    -------
+    FrameCount
+
+    Raises
+    ------
+    ValueError
+        The file holds fewer frames than it declares (truncated), naming the file, both counts and the bytes.
+
+    Notes
+    -----
+    ``frames_in_file = floor(data_bytes / frame_bytes)``. A declared count ``n`` is supported when
+    ``n <= frames_in_file``; of two supported and different counts the one leaving the fewest bytes over
+    (``data_bytes - n * frame_bytes``, the padding of the last 512-byte block) is trusted. When the data
+    exceed no declared count but end on a whole frame (``rest_is_padding``), the ``frames_in_file`` whole
+    frames are read and the warning says that both declarations were larger: a file cut mid-frame is
+    truncated, one that stops after a whole frame is read for what it holds, never silently.
+    """
+    declared = {}
+    if header_frames > 0:
+        declared["header"] = header_frames
+    if param_frames is not None and param_frames > 0:
+        declared["POINT:FRAMES"] = param_frames
+    measurable = frame_bytes > 0 and data_bytes is not None
+    in_file = data_bytes // frame_bytes if measurable else None
+    if not declared:  # an empty trial, or counts never written: what the data section holds
+        n = in_file or 0
+        return FrameCount(n, "data section", None if n == 0 else
+                          f"{path}: neither the header ({header_frames}) nor POINT:FRAMES ({param_frames}) gives "
+                          f"a frame count; the data section holds {n} frames")
+    if len(declared) == 2 and declared["header"] == declared["POINT:FRAMES"]:
+        said = f"the header and POINT:FRAMES announce {declared['header']} frames"
+    elif len(declared) == 2:
+        said = f"the header announces {declared['header']} frames, POINT:FRAMES {declared['POINT:FRAMES']}"
     else:
-        scale = struct.unpack(end + "f", scale_bytes)[0]
-    return _RawHeader(n_points, analog, first, last, data_start, scale < 0)
+        (key, n), = declared.items()
+        said = f"{'the header' if key == 'header' else key} announces {n} frames"
+    if in_file is None:  # nothing to measure: ezc3d follows the header
+        n = declared.get("header", next(iter(declared.values())))
+        source = _source(declared, n)
+        return FrameCount(n, source, None if len(set(declared.values())) == 1 else
+                          f"{path}: {said}; no data bytes to measure, the header's count was used")
+    fits = {k: v for k, v in declared.items() if v <= in_file}
+    if fits:
+        key = min(fits, key=lambda k: (data_bytes - fits[k] * frame_bytes, k != "header"))
+        n = fits[key]
+        source = _source(declared, n)
+        if source == "header and POINT:FRAMES" or len(declared) == 1:
+            return FrameCount(n, source)
+        return FrameCount(n, source, f"{path}: {said}; the data section holds {in_file} frames' worth of "
+                                     f"bytes, so {source}'s {n} was trusted")
+    if rest_is_padding and in_file > 0:
+        return FrameCount(in_file, "data section",
+                          f"{path}: {said}, but the data section ends after {in_file} whole frames "
+                          f"({data_bytes} bytes at {frame_bytes} per frame): the {in_file} frames it holds "
+                          f"were read (a file cut at a frame boundary, or counts the writer never updated)")
+    need = max(declared.values()) * frame_bytes
+    raise ValueError(f"{path}: truncated C3D file: {said}, the data section holds {in_file} "
+                     f"and part of one more ({data_bytes} bytes, {need} needed)"
+                     if not rest_is_padding else
+                     f"{path}: truncated C3D file: {said}, the data section holds none "
+                     f"({data_bytes} bytes, {need} needed)")
 
 
-def read_c3d(path: str | os.PathLike) -> C3DTrial:
+def _source(declared: dict[str, int], n: int) -> str:
+    keys = [k for k, v in declared.items() if v == n]
+    return "header and POINT:FRAMES" if len(keys) == 2 else keys[0]
+
+
+def read_c3d(path: str | os.PathLike, *, allow_analog_only: bool = False) -> C3DTrial:
     """Read a C3D trial.
 
     Parameters
     ----------
     path : str or PathLike
+    allow_analog_only : bool
+        Accept a file without points whose POINT:RATE is 0 (force plates or EMG alone): its
+        ``point_rate_hz`` is 0.0 and its frames come at :attr:`C3DTrial.frame_rate_hz`. ``fluo info``
+        describes such files; a marker trial for a session must have points, so the default refuses them.
 
     Returns
     -------
@@ -239,8 +471,10 @@ def read_c3d(path: str | os.PathLike) -> C3DTrial:
 
     Raises
     ------
+    AnalogOnlyC3DError (a ValueError)
+        An analog-only file without ``allow_analog_only``.
     ValueError
-        Not a C3D file, truncated, or inconsistent; the message names the file.
+        Not a C3D file, truncated, or inconsistent; the message names the file and the field.
     OSError
         The file cannot be opened.
     """
@@ -250,6 +484,23 @@ def read_c3d(path: str | os.PathLike) -> C3DTrial:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such C3D file")
     raw = _read_raw_header(path)
+    size = path.stat().st_size
+    written = _written_parameter(path, raw, "POINT", "FRAMES")
+    param_frames = None
+    if written:
+        param_frames = round(written[0])
+        if param_frames < 0:  # an int16 that overflowed: writers store counts up to 65535 unsigned
+            param_frames += 65536
+    data_bytes = size - (raw.data_start_block - 1) * 512 if raw.data_start_block >= 2 else None
+    rest_is_padding = False
+    if data_bytes is not None and data_bytes > 0 and raw.frame_bytes > 0:
+        rest = data_bytes % raw.frame_bytes
+        if rest < 512:
+            with path.open("rb") as f:
+                f.seek(size - rest)
+                rest_is_padding = not any(f.read(rest))
+    count = decide_frame_count(path, header_frames=raw.header_frames, param_frames=param_frames,
+                               frame_bytes=raw.frame_bytes, data_bytes=data_bytes, rest_is_padding=rest_is_padding)
     try:
         c = ezc3d.c3d(str(path), extract_forceplat_data=False)
     except (RuntimeError, OSError, ValueError, IndexError, struct.error) as exc:
@@ -262,13 +513,34 @@ def read_c3d(path: str | os.PathLike) -> C3DTrial:
     point = params.get("POINT", {})
 
     rate = float(header["points"]["frame_rate"])
-    if not rate > 0:
-        raise ValueError(f"{path}: POINT:RATE is {rate}, must be positive")
-    first = int(header["points"]["first_frame"])
-
     pts = np.asarray(data["points"], dtype=np.float64)  # (4, N, F)
     n_points = pts.shape[1]
+    an = np.asarray(data["analogs"], dtype=np.float64)  # (1, C, S)
+    n_channels = an.shape[1] if an.ndim == 3 else 0
+    analog_rate = _analog_rate(header, params) if n_channels else 0.0
+    frame_rate = rate
+    if not rate > 0:
+        if n_points or not (n_channels and analog_rate > 0):
+            raise ValueError(f"{path}: POINT:RATE is {rate:g}, must be positive")
+        if not allow_analog_only:
+            raise AnalogOnlyC3DError(f"{path}: an analog-only C3D file ({n_channels} analog channels at "
+                                     f"{analog_rate:g} Hz, no points, POINT:RATE 0): not a marker trial")
+        per_frame = raw.analog_per_frame / n_channels
+        frame_rate = analog_rate / per_frame if per_frame > 0 else 0.0
+        if not frame_rate > 0:
+            raise ValueError(f"{path}: analog-only C3D file with {raw.analog_per_frame} analog samples per frame "
+                             f"in its header: no frame rate")
+    first = int(header["points"]["first_frame"])
+
     n_frames = pts.shape[2]
+    if n_frames < count.n_frames:
+        raise ValueError(f"{path}: truncated C3D file: {count.source} announces {count.n_frames} frames, "
+                         f"the file holds {n_frames}")
+    if n_frames > count.n_frames:  # ezc3d followed the count the bytes contradict: keep what is there
+        pts = pts[:, :, :count.n_frames]
+        if n_channels:
+            an = an[:, :, :count.n_frames * (an.shape[2] // n_frames)]
+        n_frames = count.n_frames
     raw_labels = [str(s) for s in _param_strings(point, "LABELS")]
     # ezc3d concatenates LABELS2, LABELS3 ... only when present; be explicit about a mismatch.
     extra = 2
@@ -279,29 +551,15 @@ def read_c3d(path: str | os.PathLike) -> C3DTrial:
         raise ValueError(f"{path}: POINT:LABELS has {len(raw_labels)} labels for {n_points} points")
     raw_labels = raw_labels[:n_points]
 
-    an = np.asarray(data["analogs"], dtype=np.float64)  # (1, C, S)
-    n_channels = an.shape[1] if an.ndim == 3 else 0
-    analog_rate = float(header["analogs"]["frame_rate"]) if n_channels else 0.0
-
-    file_frames = raw.last_frame_1based - raw.first_frame_1based + 1
-    if file_frames > 0 and n_frames < file_frames:
-        raise ValueError(f"{path}: truncated C3D file: the header announces {file_frames} frames, "
-                         f"the file holds {n_frames}")
-    if raw.data_start_block >= 2 and file_frames > 0:
-        word = 4 if raw.float_data else 2
-        need = (raw.data_start_block - 1) * 512 + file_frames * (raw.n_points * 4 + raw.analog_per_frame) * word
-        have = path.stat().st_size
-        if have < need:
-            raise ValueError(f"{path}: truncated C3D file: {have} bytes, {need} needed for {file_frames} frames")
-
     units = (_param_strings(point, "UNITS") or ["mm"])[0].lower()
     if units not in _UNIT_TO_MM:
         raise ValueError(f"{path}: POINT:UNITS is {units!r}; supported: mm, cm, m")
     xyz = np.transpose(pts[:3], (2, 1, 0)) * _UNIT_TO_MM[units]  # (F, N, 3)
 
     meta = data.get("meta_points", {}) or {}
-    if "residuals" in meta and np.size(meta["residuals"]) == n_frames * n_points:
-        residuals = np.asarray(meta["residuals"], dtype=np.float64).reshape(n_points, n_frames).T.copy()
+    if n_points and "residuals" in meta and np.size(meta["residuals"]) >= n_frames * n_points:
+        res = np.asarray(meta["residuals"], dtype=np.float64).reshape(n_points, -1)[:, :n_frames]
+        residuals = res.T.copy()
     else:
         residuals = np.zeros((n_frames, n_points))
     invalid = (residuals < 0) | ~np.isfinite(xyz).all(axis=2) | (xyz == 0.0).all(axis=2)
@@ -318,7 +576,7 @@ def read_c3d(path: str | os.PathLike) -> C3DTrial:
     return C3DTrial(
         path=path,
         labels=_unique_labels(raw_labels),
-        point_rate_hz=rate,
+        point_rate_hz=rate if rate > 0 else 0.0,
         n_frames=n_frames,
         first_frame=first,
         points_mm=xyz,
@@ -328,4 +586,20 @@ def read_c3d(path: str | os.PathLike) -> C3DTrial:
         analog_rate_hz=analog_rate_hz,
         analog_labels=analog_labels,
         analog=analog,
+        frame_rate_hz=frame_rate,
+        frames_source=count.source,
+        warnings=(count.warning,) if count.warning else (),
     )
+
+
+def _analog_rate(header: dict, params: dict) -> float:
+    """Analog sample rate: ezc3d's header value, else ANALOG:RATE (ezc3d gives 0 when POINT:RATE is 0)."""
+    rate = float(header["analogs"]["frame_rate"])
+    if rate > 0:
+        return rate
+    v = params.get("ANALOG", {}).get("RATE", {})
+    v = v.get("value", []) if isinstance(v, dict) else []
+    try:
+        return float(np.asarray(v, dtype=np.float64).ravel()[0])
+    except (IndexError, TypeError, ValueError):
+        return 0.0

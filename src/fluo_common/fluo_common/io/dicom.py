@@ -24,10 +24,16 @@ What is read, and from where
   PatientID, PatientBirthDate, ...) are never passed on.
 
 Pixel data are read lazily, one frame at a time: native (uncompressed) frames straight from their file
-offset, compressed ones (JPEG baseline, JPEG lossless, ... through pydicom's decoders: Pillow,
-pylibjpeg) with ``pydicom.pixels.pixel_array(path, index=i)``. Files are checked when the series is
-opened: a missing preamble, truncated or wrong-length pixel data, a folder with mixed sizes each raise a
-``ValueError`` naming the file.
+offset, compressed ones through pydicom's decoders with ``pydicom.pixels.pixel_array(path, index=i)``:
+JPEG baseline and extended (12-bit) and lossless (pylibjpeg-libjpeg, Pillow), JPEG-LS, JPEG 2000
+(pylibjpeg-openjpeg, Pillow), RLE. A JPEG frame that every pydicom plugin refuses is given to libjpeg-turbo
+(imagecodecs) before the file is refused: some 12-bit JPEG extended writers emit scan parameters that a
+strict decoder rejects (pydicom's ``JPEG-lossy.dcm``; its corrected copy ``JPGExtended.dcm`` decodes to the
+same pixels within one grey level). Deflated Explicit VR Little Endian files (the whole dataset
+zlib-compressed) have no file offsets to read from: their pixel data are inflated once, when the file is
+opened, and held in memory. Files are checked when the series is opened: a missing preamble, truncated or
+wrong-length pixel data, a folder with mixed sizes each raise a ``ValueError`` naming the file, and a frame
+no decoder can read raises one line naming the file, the transfer syntax and each decoder's reason.
 """
 
 from __future__ import annotations
@@ -76,6 +82,7 @@ class _FileInfo:
     source_to_patient_mm: float | None
     modality: str
     series_uid: str
+    pixel_bytes: bytes | None = None  # the inflated native pixel data of a deflated file
 
     @property
     def frame_bytes(self) -> int:
@@ -274,11 +281,14 @@ def _scan_file(path: Path) -> _FileInfo:
     if syntax is None:
         raise ValueError(f"{path}: file meta information has no TransferSyntaxUID")
     encapsulated = bool(syntax.is_encapsulated)
-    if syntax.is_deflated:
-        raise ValueError(f"{path}: deflated transfer syntax is not supported")
     offset = int(raw.value_tell)
+    pixel_bytes = None
 
-    if encapsulated:
+    if syntax.is_deflated:  # offsets point into the inflated stream, not the file: keep the pixels
+        if encapsulated:
+            raise ValueError(f"{path}: deflated and encapsulated pixel data ({syntax}) is not supported")
+        pixel_bytes = _inflated_pixels(ds, path, rows=rows, cols=cols, n_frames=n_frames, bits=bits)
+    elif encapsulated:
         _check_fragments(path, offset, n_frames, size, little=syntax.is_little_endian)
     else:
         expected = rows * cols * n_frames * bits // 8
@@ -306,7 +316,22 @@ def _scan_file(path: Path) -> _FileInfo:
         pixel_spacing_mm=_spacing(ds),
         source_to_patient_mm=_opt_float(ds.get("DistanceSourceToPatient")),
         modality=str(ds.get("Modality", "")), series_uid=str(ds.get("SeriesInstanceUID", "")),
+        pixel_bytes=pixel_bytes,
     )
+
+
+def _inflated_pixels(ds, path: Path, *, rows: int, cols: int, n_frames: int, bits: int) -> bytes:
+    """The native pixel data of a deflated file (pydicom inflated the dataset while reading it)."""
+    try:
+        data = ds.PixelData
+    except Exception as exc:  # a deferred read of a damaged stream: name the file
+        raise ValueError(f"{path}: unreadable deflated pixel data ({exc.__class__.__name__}: {exc})") from None
+    expected = rows * cols * n_frames * bits // 8
+    if not isinstance(data, bytes) or len(data) not in (expected, expected + 1):
+        got = len(data) if isinstance(data, (bytes, bytearray)) else 0
+        raise ValueError(f"{path}: wrong pixel data length: {got} bytes after inflating, expected {expected} "
+                         f"for {n_frames} frame(s) of {rows}x{cols} at {bits} bits")
+    return data
 
 
 def _check_fragments(path: Path, offset: int, n_frames: int, size: int, *, little: bool) -> None:
@@ -347,18 +372,22 @@ def _check_fragments(path: Path, offset: int, n_frames: int, size: int, *, littl
 
 
 def _decode(info: _FileInfo, j: int, out: np.ndarray | None = None) -> np.ndarray:
-    if out is not None and (info.encapsulated or out.dtype != info.dtype or out.shape != (info.rows, info.columns)):
+    held = info.pixel_bytes is not None
+    if out is not None and (info.encapsulated or held or out.dtype != info.dtype
+                            or out.shape != (info.rows, info.columns)):
         return _copy_into(out, _decode(info, j))
     if info.encapsulated:
         import pydicom.pixels
 
         try:
             arr = pydicom.pixels.pixel_array(info.path, index=j if info.n_frames > 1 else None)
-        except Exception as exc:  # decoder plugins raise many types; say which file and syntax
-            raise ValueError(f"{info.path}: cannot decode frame {j} ({_syntax_name(info.transfer_syntax)}: "
-                             f"{exc.__class__.__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
-                             ) from None
+        except Exception as exc:  # decoder plugins raise many types; say which file, syntax and why
+            arr = _fallback_decode(info, j, _one_line(exc))
         return _finish(info, np.asarray(arr))
+    if held:
+        n = info.rows * info.columns
+        arr = np.frombuffer(info.pixel_bytes, dtype=info.dtype, count=n, offset=j * info.frame_bytes)
+        return _finish(info, arr.reshape(info.rows, info.columns))
     # read into a buffer of our own (writable): for native-order data _finish then works in place
     arr = np.empty((info.rows, info.columns), dtype=info.dtype) if out is None else out
     with info.path.open("rb", buffering=0) as f:
@@ -380,12 +409,48 @@ def _copy_into(out: np.ndarray, arr: np.ndarray) -> np.ndarray:
 def _iter_encapsulated(info: _FileInfo) -> Iterator[np.ndarray]:
     import pydicom.pixels
 
+    done = 0
     try:
         for arr in pydicom.pixels.iter_pixels(info.path):
-            yield _finish(info, np.asarray(arr))
-    except Exception as exc:
-        raise ValueError(f"{info.path}: cannot decode ({_syntax_name(info.transfer_syntax)}: "
-                         f"{exc.__class__.__name__}: {exc})") from None
+            frame = _finish(info, np.asarray(arr))
+            done += 1
+            yield frame
+    except Exception:  # the rest frame by frame: the fallback decoder, or one line saying why not
+        for j in range(done, info.n_frames):
+            yield _decode(info, j)
+
+
+# JPEG processes libjpeg-turbo (imagecodecs) also decodes: baseline, extended (12-bit), lossless.
+_JPEG_SYNTAXES = {"1.2.840.10008.1.2.4.50": "jpeg8", "1.2.840.10008.1.2.4.51": "jpeg8",
+                  "1.2.840.10008.1.2.4.57": "ljpeg", "1.2.840.10008.1.2.4.70": "ljpeg"}
+
+
+def _fallback_decode(info: _FileInfo, j: int, why: str) -> np.ndarray:
+    """Frame ``j`` of a JPEG file every pydicom plugin refused, by libjpeg-turbo; else one-line ValueError."""
+    name = _syntax_name(info.transfer_syntax)
+    codec = _JPEG_SYNTAXES.get(info.transfer_syntax)
+    if codec is not None:
+        try:
+            import imagecodecs
+            from pydicom.encaps import get_frame
+
+            with info.path.open("rb") as f:
+                f.seek(info.pixel_offset)
+                fragment = get_frame(f, j, number_of_frames=info.n_frames,
+                                     endianness=">" if info.big_endian else "<")
+            decode = imagecodecs.jpeg8_decode if codec == "jpeg8" else imagecodecs.ljpeg_decode
+            return np.asarray(decode(fragment))
+        except Exception as exc:
+            why = f"{why}; imagecodecs: {_one_line(exc)}"
+    raise ValueError(f"{info.path}: cannot decode frame {j} ({name}): {why}") from None
+
+
+def _one_line(exc: BaseException) -> str:
+    """pydicom lists each plugin's reason on its own line: join them, the header line dropped."""
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    if len(lines) > 1 and lines[0].endswith(":"):
+        lines = lines[1:]
+    return "; ".join(ln[:200] for ln in lines) or exc.__class__.__name__
 
 
 def _finish(info: _FileInfo, arr: np.ndarray, *, owned: bool = False) -> np.ndarray:

@@ -3,6 +3,7 @@
 Examples::
 
     fluo info trial.c3d                                   markers, rates, occlusion, analog channels
+    fluo info forceplates.c3d    (analog only, no points)  analog channels, rate, frames
     fluo info trial.c3d --pulse-channel XRAY_SYNC --json  also the exposure pulses found on that channel
     fluo info fluoro/            (or one multi-frame .dcm) frames, size, timing, SID, pixel spacing
     fluo info bone/femur.nii.gz  (or a DICOM CT folder)    shape, spacing, extent in the bone frame
@@ -11,11 +12,16 @@ Examples::
 
 With ``--json`` one JSON object is printed. Its keys, by ``kind``:
 
-* ``"c3d"``: ``point_rate_hz``, ``frames``, ``first_frame``, ``labels``, ``marker_labels``,
-  ``analog_rate_hz`` (null without analog data), ``analog_labels``, ``start_s``, ``duration_s``,
-  ``occluded_fraction``; with ``--pulse-channel`` a ``pulses`` object: ``channel``, ``count``,
-  ``times_s`` (MoCap clock, s), ``mean_interval_ms``.
-* ``"dicom"``: ``frames``, ``rows``, ``columns``, ``frame_time_ms``, ``sid_mm``, ``pixel_spacing_mm``
+* ``"c3d"``: ``point_rate_hz`` (0 for an analog-only file), ``frame_rate_hz`` (the C3D frame rate:
+  the point rate, or ANALOG:RATE / samples per frame without points), ``analog_only``, ``frames``,
+  ``frames_source`` (which declared count the file's bytes support: ``"header and POINT:FRAMES"``,
+  ``"header"``, ``"POINT:FRAMES"`` or ``"data section"`` when both announce more frames than the file holds
+  and it ends on a whole frame), ``first_frame``, ``labels``, ``marker_labels``, ``analog_rate_hz`` (null
+  without analog data), ``analog_labels``, ``start_s``, ``duration_s``, ``occluded_fraction`` and
+  ``warnings`` (e.g. a header frame count the bytes contradict); with ``--pulse-channel`` a ``pulses``
+  object: ``channel``, ``count``, ``times_s`` (MoCap clock, s), ``mean_interval_ms``.
+* ``"dicom"`` (native, deflated, RLE, JPEG baseline/extended 12-bit/lossless, JPEG-LS, JPEG 2000):
+  ``frames``, ``rows``, ``columns``, ``frame_time_ms``, ``sid_mm``, ``pixel_spacing_mm``
   ([row, col] mm), ``source_to_patient_mm`` (each null when the file does not say), ``timing_source``,
   ``bits_stored``, ``transfer_syntax``, ``modality``, ``missing_frames`` (acquisition indices absent).
 * ``"volume"``: ``shape``, ``spacing_mm``, ``dtype``, ``extent_mm``, ``value_range``, ``nonzero_voxels``.
@@ -25,7 +31,8 @@ With ``--json`` one JSON object is printed. Its keys, by ``kind``:
 * ``"session"``: the validated session.yaml fields, ``has_truth``, ``files`` (the summaries above under
   ``c3d``, ``fluoro``, ``bone`` (a volume or a mesh summary) and, when the session names them,
   ``bone_mesh`` (mesh) and ``bone_ct`` (volume)), the pulses of the session's pulse channel (or
-  ``--pulse-channel``) and ``warnings`` (e.g. pulses vs frames, SID in the yaml vs the DICOM).
+  ``--pulse-channel``) and ``warnings`` (e.g. pulses vs frames, SID in the yaml vs the DICOM, the C3D's own
+  warnings). A session's C3D must hold markers: an analog-only one is refused.
 
 Units: times in seconds (``_s``) or milliseconds (``_ms``), lengths in mm. Patient tags are never shown.
 A bad file (a mesh that is open, non-manifold, degenerate or inconsistently wound included) exits with
@@ -140,26 +147,51 @@ def _dicom_modality(p: Path) -> str:
         return ""
 
 
-def c3d_summary(path: Path, *, pulse_channel: str | None = None) -> dict[str, Any]:
+def c3d_summary(path: Path, *, pulse_channel: str | None = None, marker_trial: bool = False) -> dict[str, Any]:
+    """The ``"c3d"`` summary of ``fluo info`` (keys in the module docstring).
+
+    Parameters
+    ----------
+    path : Path
+        The C3D file.
+    pulse_channel : str, optional
+        Analog channel to detect exposure pulses on (adds ``pulses``).
+    marker_trial : bool
+        Refuse an analog-only file (no points, POINT:RATE 0): a session's C3D must hold markers.
+
+    Returns
+    -------
+    dict
+        JSON-ready.
+
+    Raises
+    ------
+    ValueError
+        The reader's one-line reasons (truncated, not a C3D file, analog-only with ``marker_trial``).
+    """
     from fluo_common.io.c3d import read_c3d
     from fluo_common.io.pulses import pulse_times_from_c3d
 
-    trial = read_c3d(path)
+    trial = read_c3d(path, allow_analog_only=not marker_trial)
     markers = [n for n, k in enumerate(trial.kinds) if k == "marker"]
     occluded = float(1.0 - trial.visible[:, markers].mean()) if markers and trial.n_frames else 0.0
     out: dict[str, Any] = {
         "kind": "c3d",
         "path": str(path),
         "point_rate_hz": trial.point_rate_hz,
+        "frame_rate_hz": trial.frame_rate_hz,
+        "analog_only": trial.analog_only,
         "frames": trial.n_frames,
+        "frames_source": trial.frames_source,
         "first_frame": trial.first_frame,
-        "start_s": round(trial.first_frame / trial.point_rate_hz, 9),
+        "start_s": round(trial.first_frame / trial.frame_rate_hz, 9),
         "duration_s": round(trial.duration_s, 6),
         "labels": trial.labels,
         "marker_labels": trial.marker_labels,
         "occluded_fraction": round(occluded, 6),
         "analog_rate_hz": trial.analog_rate_hz,
         "analog_labels": trial.analog_labels,
+        "warnings": list(trial.warnings),
     }
     if pulse_channel is not None:
         times = pulse_times_from_c3d(trial, pulse_channel)
@@ -245,7 +277,7 @@ def session_summary(path: Path, *, pulse_channel: str | None = None) -> dict[str
 
     s = load_session(path)
     channel = pulse_channel or s.pulse_channel
-    c3d = c3d_summary(s.c3d_path, pulse_channel=channel)
+    c3d = c3d_summary(s.c3d_path, pulse_channel=channel, marker_trial=True)
     fluoro = dicom_summary(s.fluoro_path)
     files: dict[str, Any] = {"c3d": c3d, "fluoro": fluoro}
     if s.bone_path is not None:
@@ -254,7 +286,7 @@ def session_summary(path: Path, *, pulse_channel: str | None = None) -> dict[str
         files["bone_mesh"] = mesh_summary(s.bone_mesh_path)
     if s.bone_ct_path is not None:
         files["bone_ct"] = volume_summary(s.bone_ct_path)
-    warnings = []
+    warnings = list(c3d["warnings"])
     n_pulses = c3d["pulses"]["count"]
     n_expected = fluoro["frames"] + len(fluoro["missing_frames"])
     if n_pulses != n_expected:
@@ -309,21 +341,7 @@ def _text(info: dict[str, Any], indent: str = "") -> str:
     k = info["kind"]
     lines = []
     if k == "c3d":
-        lines += [
-            f"{info['path']}: C3D trial",
-            f"  points: {len(info['labels'])} ({len(info['marker_labels'])} markers) at {info['point_rate_hz']:g} Hz,"
-            f" {info['frames']} frames from frame {info['first_frame']} (t = {info['start_s']:.3f} s),"
-            f" {info['duration_s']:.3f} s",
-            f"  markers: {_short_list(info['marker_labels'])}",
-            f"  occluded: {100 * info['occluded_fraction']:.1f} % of marker samples",
-        ]
-        if info["analog_rate_hz"] is None:
-            lines.append("  analog: none")
-        else:
-            lines.append(f"  analog: {len(info['analog_labels'])} channels at {info['analog_rate_hz']:g} Hz: "
-                         f"{_short_list(info['analog_labels'])}")
-        if "pulses" in info:
-            lines.append(_pulse_line(info["pulses"]))
+        lines += _c3d_lines(info)
     elif k == "dicom":
         sp = info["pixel_spacing_mm"]
         lines += [
@@ -369,6 +387,34 @@ def _text(info: dict[str, Any], indent: str = "") -> str:
                 lines.append(_text(info["files"][key], "  "))
         lines += [f"  warning: {w}" for w in info["warnings"]]
     return "\n".join(indent + line for line in lines)
+
+
+def _c3d_lines(info: dict[str, Any]) -> list[str]:
+    lines = []
+    if info["analog_only"]:
+        lines += [
+            f"{info['path']}: C3D file, analog only (no points, POINT:RATE 0)",
+            f"  frames: {info['frames']} at {info['frame_rate_hz']:g} Hz from frame {info['first_frame']}"
+            f" (t = {info['start_s']:.3f} s), {info['duration_s']:.3f} s; frame count from "
+            f"{info['frames_source']}",
+        ]
+    else:
+        lines += [
+            f"{info['path']}: C3D trial",
+            f"  points: {len(info['labels'])} ({len(info['marker_labels'])} markers) at {info['point_rate_hz']:g} Hz,"
+            f" {info['frames']} frames from frame {info['first_frame']} (t = {info['start_s']:.3f} s),"
+            f" {info['duration_s']:.3f} s; frame count from {info['frames_source']}",
+            f"  markers: {_short_list(info['marker_labels'])}",
+            f"  occluded: {100 * info['occluded_fraction']:.1f} % of marker samples",
+        ]
+    if info["analog_rate_hz"] is None:
+        lines.append("  analog: none")
+    else:
+        lines.append(f"  analog: {len(info['analog_labels'])} channels at {info['analog_rate_hz']:g} Hz: "
+                     f"{_short_list(info['analog_labels'])}")
+    if "pulses" in info:
+        lines.append(_pulse_line(info["pulses"]))
+    return lines + [f"  warning: {w}" for w in info["warnings"]]
 
 
 def _pulse_line(p: dict[str, Any]) -> str:
