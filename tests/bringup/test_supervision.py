@@ -3,8 +3,9 @@
 A node process is killed mid-run (after it has published its first outputs, seen by this test's own
 subscription): a consumer role is restarted, rejoins and serves the rest of the stream; the summary lists the
 exit and the restart, and the frames it reports lost are exactly the frames without an output. A replay is
-restarted and resumes where its predecessor stopped: every frame is paired once. The sync is not restarted: the
-run ends early, with its summary written and exit status 1.
+restarted and resumes where its predecessor stopped: every frame is paired once. A restarted sync locks its clock
+anew; the frames its predecessor held are named as lost. With ``--no-respawn`` the run ends early, with its
+summary written and exit status 1.
 """
 
 from __future__ import annotations
@@ -109,7 +110,12 @@ def _run(walk, tmp_path, killer_args, *extra):
                "--timeout", "240", *extra])
     killer.join()
     assert killer.killed, "the fault was not injected (the node never published)"
-    return rc, json.loads(out.read_text())
+    summary = json.loads(out.read_text())
+    sup = summary.get("supervision", {})
+    print("supervision:", json.dumps({"exits": sup.get("exits"), "restarts": sup.get("restarts"),
+                                      "lost_frames": sup.get("lost_frames"), "dropped": summary.get("dropped"),
+                                      "wall_s": summary.get("wall_s")}))  # the figures (pytest -s)
+    return rc, summary
 
 
 @pytest.mark.timeout(400)
@@ -177,15 +183,34 @@ def test_a_killed_replay_resumes_where_it_stopped_and_every_frame_is_paired_once
     assert sup["lost_frames"] == {} and out["dropped"] == 0 and rc == 0
 
 
-@pytest.mark.timeout(300)
-def test_a_killed_sync_ends_the_run_early_with_its_summary_and_exit_status_1(walk, tmp_path):
-    from visualization_msgs.msg import MarkerArray
+@pytest.mark.timeout(400)
+def test_a_killed_sync_is_restarted_locks_anew_and_the_frames_it_lost_are_named(walk, tmp_path):
+    from sensor_msgs.msg import Image
 
-    rc, out = _run(walk, tmp_path, ("fluo_mocap_bringup.nodes.sync_node", "/sync/markers", MarkerArray, 2))
-    assert rc == 1
-    assert out["ended_early"] and "sync" in out["ended_early"] and "not restarted" in out["ended_early"]
-    assert out["supervision"]["exits"][0]["role"] == "sync" and out["supervision"]["restarts"] == []
-    assert out["nodes"]["mocap_replay"].get("error") is None  # the others were stopped cleanly, summaries kept
+    from fluo_common.io.dicom import read_fluoro
+    from fluo_common.session import load_session
+
+    n_frames = read_fluoro(load_session(walk).fluoro_path).n_frames
+    # killed on a mask, i.e. anywhere in the sync's loop (a kill on its own /sync/markers would always land
+    # between two of its publish calls)
+    rc, out = _run(walk, tmp_path, ("fluo_mocap_bringup.nodes.sync_node", "/segment/mask", Image, 3))
+    sup = out["supervision"]
+    assert out["ended_early"] is None, out["ended_early"]
+    assert [e["role"] for e in sup["exits"]] == ["sync"] and sup["exits"][0]["how"] == "killed by SIGKILL"
+    assert [r["role"] for r in sup["restarts"]] == ["sync"] and "resume_counts" in sup["restarts"][0]["resumed_with"]
+    sync = out["nodes"]["sync"]
+    assert "error" not in sync and sync["done"] is True and sync["resumed_from"]
+    lost = sup["lost_frames"]["sync"]
+    mine = {p[0] for p in sync["pairs"]}  # the restarted process's pairs
+    assert not (set(lost) & mine) and not (set(lost) & set(sync["unpaired_images"]))
+    # every image of the session is paired (by either process: /sync/markers goes out with each pair), lost and
+    # named, or unpaired with a reason by the successor; no image twice
+    paired = out["topics"]["/sync/markers"]
+    assert paired + len(lost) + len(sync["unpaired_images"]) == n_frames, (paired, lost, sync["unpaired_images"])
+    assert len(mine) > 0 and paired > len(mine)  # both processes paired frames
+    assert out["topics"]["/segment/mask"] == paired  # the consumers served every pair
+    assert out["dropped_detail"].get("sync (restart)", 0) == len(lost)
+    assert rc == (1 if out["dropped"] else 0)
 
 
 @pytest.mark.timeout(300)

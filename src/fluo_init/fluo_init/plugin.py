@@ -15,6 +15,9 @@ INITIALIZER_ROLE = RoleSpec(
     node="fluo_init.nodes.initializer_node:InitializerNode",
     order=ORDER_INITIALIZER,
     help="MoCap-based initial femur pose (/init/pose)",
+    # a frame refused for a stated reason (no markers) has no /init/pose: after a restart such a frame
+    # before the successor was up counts as lost too
+    frame_topics=("/sync/markers", "/init/pose"),
 )
 
 #: ``fluo eval init SESSION``.

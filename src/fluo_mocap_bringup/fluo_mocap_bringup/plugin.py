@@ -59,6 +59,8 @@ SYNC_ROLE = RoleSpec(
     order=ORDER_SYNC,
     help="pairs images with exposure pulses, markers at the exposure instant (/sync/*)",
     reads_mocap=True,
+    # /sync/markers goes out with every /sync/image and is cheap for the runner to follow
+    frame_topics=("/fluoro/image", "/sync/markers"),
 )
 RECORDER_ROLE = RoleSpec(
     node="fluo_mocap_bringup.ros.recorder:RecorderNode",

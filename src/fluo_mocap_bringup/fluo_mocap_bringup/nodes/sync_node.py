@@ -36,7 +36,7 @@ from fluo_common.ros.qos import deep_qos, qos_for
 from fluo_common.ros.raw_publish import RawPublisher
 from fluo_common.ros.raw_take import RawReader
 from fluo_common.ros.status import StatusReporter
-from fluo_mocap_bringup.ros.progress import ProgressChannel, drain, parse_roles
+from fluo_mocap_bringup.ros.progress import ProgressChannel, drain, parse_counts, parse_roles
 from fluo_mocap_bringup.sync import (
     MarkerBuffer,
     Paired,
@@ -82,6 +82,16 @@ class SyncNode(Node):
     end_grace_s : double, 2.0
     progress_step_ms : double, 0.0
         Report progress on ``/fluo/progress`` only when it advanced this much (lighter ``--fast`` runs).
+    resume_counts : string, ""
+        A restarted sync (``fluo run --processes``, :mod:`fluo_mocap_bringup.ros.runner.supervise`):
+        ``/fluoro/exposure:P,/fluoro/image:I,/mocap/markers:M``, what the replays had published before it
+        (counted by the runner; in ``--fast`` the replays wait while no sync is up). The counts of what it
+        receives start there, so the fluoroscopy replay's watermarks (cumulative counts) stay true. It
+        locks the clock anew on the images it receives; what its predecessor held is lost and the
+        runner names those frames.
+    resume_clock_ns : int, -1
+        With ``resume_counts``: the last ``/clock`` the runner saw; the sync's progress starts there
+        before its first MoCap frame (the ``--fast`` MoCap replay waits for that progress).
     summary_json : string, ""
     """
 
@@ -93,8 +103,13 @@ class SyncNode(Node):
         self.declare_parameter("inputs", "mocap_replay,fluoro_replay")
         self.declare_parameter("end_grace_s", 2.0)
         self.declare_parameter("progress_step_ms", 0.0)
+        self.declare_parameter("resume_counts", "")
+        self.declare_parameter("resume_clock_ns", -1)
         self.declare_parameter("summary_json", "")
         p = self.get_parameter
+        self.resumed_from = parse_counts(p("resume_counts").value)
+        clock_ns = int(p("resume_clock_ns").value)
+        self._resume_ns = clock_ns if self.resumed_from and clock_ns >= 0 else None
         period_ms = float(p("frame_period_ms").value)
         # every pairing default lives in SyncConfig (the node once declared lock_images 8 /
         # max_pending_images 32 beside the dataclass's 16 / 64)
@@ -114,7 +129,8 @@ class SyncNode(Node):
         self.pairs: list[tuple[int, int, int]] = []
         self.unpaired_images: list[int] = []
         self.unpaired_pulses: list[int] = []
-        self.received = {"/fluoro/image": 0, "/fluoro/exposure": 0, "/mocap/markers": 0}
+        self.received = {t: self.resumed_from.get(t, 0)
+                         for t in ("/fluoro/image", "/fluoro/exposure", "/mocap/markers")}
         self.published = {"/sync/image": 0, "/sync/markers": 0}
         self.bad_messages = 0
         # a restarted replay resumes where the runner saw its predecessor stop; a message that reached us
@@ -173,6 +189,10 @@ class SyncNode(Node):
         if not self._ready and all(sub.get_publisher_count() > 0 for sub in self._wait_match):
             self._ready = True
             self.progress.publish("ready")
+            # a report made before "ready" (a restarted sync hears the replays' last reports at once) is
+            # overwritten by it: say it again, or a --fast replay waiting for our progress never moves
+            self._reported_ns = None
+            self._report_progress()
         self._check_end()
 
     def _on_pulse(self, msg: TimeReference) -> None:
@@ -303,8 +323,10 @@ class SyncNode(Node):
                 m.header.stamp = ns_to_time(ev.exposure_ns)
                 m.header.frame_id = join_frame_id(MOCAP, ev.image_index)
                 mk.markers.append(m)
-            self._markers_pub.publish(mk)
+            # the image first: its /sync/markers completes the pair (the runner follows /sync/markers to name
+            # the frames a restarted sync lost; an image out without its markers counts as lost)
             self._image_pub.publish(img)
+            self._markers_pub.publish(mk)
             self.out_wall_ns[ev.image_index] = time.time_ns()
             self.published["/sync/markers"] += 1
             self.published["/sync/image"] += 1
@@ -317,6 +339,8 @@ class SyncNode(Node):
         if self.finished:
             return
         t = self.markers.latest_ns
+        if t is None:
+            t = self._resume_ns  # a restarted sync before its first MoCap frame
         f = self.progress.peer("fluoro_replay")
         if f is not None and t is not None and f.state not in ("done", "stopped"):
             if self._fluoro_ns is None:
@@ -391,6 +415,7 @@ class SyncNode(Node):
             "bad_messages": self.bad_messages,
             "duplicates_ignored": dict(self.duplicates),
             "sync_publish_wall_ns": {str(k): v for k, v in self.out_wall_ns.items()},
+            "resumed_from": dict(self.resumed_from) or None,
         }
 
     def close(self) -> None:

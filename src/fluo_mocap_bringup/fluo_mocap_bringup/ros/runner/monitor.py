@@ -13,7 +13,7 @@ from fluo_mocap_bringup.plugin import FLUORO_REPLAY, MOCAP_REPLAY, REPLAY_ROLES,
 from fluo_mocap_bringup.ros.runner.config import RunConfig
 
 __all__ = ["ENDING_ROLES", "READY_STREAMS", "await_recorder", "clock_ns_of_cdr", "close_recorder", "finished",
-           "frame_index_of_cdr", "make_monitor", "wait_for_end"]
+           "frame_index_of_cdr", "make_monitor", "marker_array_index_of_cdr", "wait_for_end"]
 
 #: role -> topics whose writers the monitor must be matched to before it reports ``ready``.
 READY_STREAMS = {MOCAP_REPLAY: ("/mocap/markers", "/clock"),
@@ -23,20 +23,29 @@ READY_STREAMS = {MOCAP_REPLAY: ("/mocap/markers", "/clock"),
 ENDING_ROLES = (*REPLAY_ROLES, SYNC)
 
 
-def frame_index_of_cdr(raw: bytes) -> int | None:
+def frame_index_of_cdr(raw: bytes, at: int = 4) -> int | None:
     """The acquisition index of a serialised message that starts with a ``std_msgs/Header`` whose
     ``frame_id`` is ``"<frame>#<index>"`` (Image, PoseStamped), read from the bytes without deserialising:
-    4 bytes of CDR encapsulation, 8 of stamp, then the string's length (uint32) and its characters."""
-    if len(raw) < 16:
+    4 bytes of CDR encapsulation, 8 of stamp, then the string's length (uint32) and its characters.
+    ``at``: where the header starts (4; 8 in a ``MarkerArray``, :func:`marker_array_index_of_cdr`)."""
+    if len(raw) < at + 12:
         return None
     little = raw[1] == 1
-    n = int.from_bytes(raw[12:16], "little" if little else "big")
-    text = bytes(raw[16:16 + max(n - 1, 0)]).decode("utf-8", "replace")
+    n = int.from_bytes(raw[at + 8:at + 12], "little" if little else "big")
+    text = bytes(raw[at + 12:at + 12 + max(n - 1, 0)]).decode("utf-8", "replace")
     _, sep, idx = text.rpartition("#")
     try:
         return int(idx) if sep else None
     except ValueError:
         return None
+
+
+def marker_array_index_of_cdr(raw: bytes) -> int | None:
+    """The acquisition index of a serialised ``visualization_msgs/MarkerArray`` of ``/sync/markers``: the
+    ``frame_id`` of its first Marker (after the uint32 length of the sequence); None for an empty array."""
+    if len(raw) < 8 or int.from_bytes(raw[4:8], "little" if raw[1] == 1 else "big") == 0:
+        return None
+    return frame_index_of_cdr(raw, at=8)
 
 
 def clock_ns_of_cdr(raw: bytes) -> int | None:
@@ -97,9 +106,12 @@ def make_monitor(context, roles: Iterable[str], *, skip: frozenset[str] = frozen
             self.clock_ns: int | None = None  # where a restarted fluoroscopy replay resumes (supervise)
             self.last_change = time.monotonic()
             self._by_topic: dict = {}
+            self._index_of = {}
             for name, spec in TOPICS.items():
                 if name in skip:
                     continue
+                self._index_of[name] = (marker_array_index_of_cdr if spec.type_name.endswith("/MarkerArray")
+                                        else frame_index_of_cdr)
                 try:
                     cls = import_message_type(spec.type_name)
                 except ImportError:
@@ -155,9 +167,10 @@ def make_monitor(context, roles: Iterable[str], *, skip: frozenset[str] = frozen
             elif keep is None:
                 self.counts[name] += 1 + sum(1 for _ in drain(self._by_topic[name]))
             else:
+                index_of = self._index_of[name]
                 for raw in (msg, *drain(self._by_topic[name])):
                     self.counts[name] += 1
-                    k = frame_index_of_cdr(raw)
+                    k = index_of(raw)
                     if k is not None:
                         keep.setdefault(k, time.time_ns())
             self.last_change = time.monotonic()

@@ -14,7 +14,7 @@ from functools import partial
 from pathlib import Path
 
 from fluo_common.plugins import RoleSpec
-from fluo_mocap_bringup.plugin import RECORDER, REPLAY_ROLES, SYNC
+from fluo_mocap_bringup.plugin import FLUORO_REPLAY, RECORDER, REPLAY_ROLES, SYNC
 from fluo_mocap_bringup.ros.runner.config import RESPAWN_BACKOFF_S, RunConfig
 from fluo_mocap_bringup.ros.runner.monitor import await_recorder, close_recorder, make_monitor, wait_for_end
 from fluo_mocap_bringup.ros.runner.params import node_params, ros_value
@@ -158,13 +158,17 @@ def run_processes(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: lis
             # other replay and the sync by itself)
             report_state(monitor, role, "restarting", {OUTSTANDING: 1 << 30})
 
-        resume = {role: partial(lambda r: resume_params(r, monitor.counts, last_reports.get(r), monitor.clock_ns,
-                                                        not_monitored), role)
-                  for role in roles if role in REPLAY_ROLES}
+        def resume(role: str) -> dict | None:
+            peers = dict(monitor.progress.peers)  # (a copy: the executor thread updates it)
+            reports = {r: dict(p.counts) for r, p in peers.items() if p.state != "restarting"}
+            reports[role] = last_reports.get(role, {})  # the dead one's last word, not the runner's
+            return resume_params(role, monitor.counts, reports, monitor.clock_ns, not_monitored)
+
+        resumable = {role: partial(resume, role) for role in roles if role in (*REPLAY_ROLES, SYNC)}
         supervisor = Supervisor(commands, env, tmp, respawn=config.respawn, max_restarts=config.max_restarts,
                                 backoff_s=RESPAWN_BACKOFF_S, t0=t0,
                                 ready=lambda role, since: any(t >= since for t in monitor.ready_ns.get(role, ())),
-                                on_death=on_death, resume=resume)
+                                on_death=on_death, resume=resumable)
         supervisor.start_all()
         # the children's queues are out of sight: their progress reports stand in (monitor.consumers_busy)
         wait_for_end(monitor, roles, config, t0, check=supervisor.poll,
@@ -201,12 +205,16 @@ def run_processes(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: lis
     add_callback_errors(out, spinners.errors)
     if supervisor is not None:
         sup = supervisor.report()
-        sup["lost_frames"] = lost_frames(
-            supervisor.restarts, frame_topics,
-            {**(monitor.arrivals if monitor is not None else {}),
-             "/sync/image": {int(k): int(v) for k, v in
-                             ((summaries.get(SYNC) or {}).get("sync_publish_wall_ns") or {}).items()}},
-            monitor.ready_ns if monitor is not None else {})
+        arrivals = dict(monitor.arrivals if monitor is not None else {})
+        # the image topics are not counted in --fast: /sync/markers goes out with each /sync/image (from
+        # every sync process, a restarted one's predecessor too), the replay says when it sent each image
+        for topic, stand_in, key, role in (("/sync/image", "/sync/markers", "sync_publish_wall_ns", SYNC),
+                                           ("/fluoro/image", None, "image_publish_wall_ns", FLUORO_REPLAY)):
+            if topic not in arrivals:
+                arrivals[topic] = arrivals.get(stand_in) or {
+                    int(k): int(v) for k, v in ((summaries.get(role) or {}).get(key) or {}).items()}
+        sup["lost_frames"] = lost_frames(supervisor.restarts, frame_topics, arrivals,
+                                         monitor.ready_ns if monitor is not None else {})
         for role, idx in sup["lost_frames"].items():
             if idx:
                 out["dropped_detail"][f"{role} (restart)"] = len(idx)

@@ -1,8 +1,7 @@
 """Supervision of ``fluo run --processes`` (issue 15): a node process that dies is restarted, the others
 keep running, and the summary says what happened and which frames were lost.
 
-* A dead process of a *restartable* role (every role but the sync, which holds the clock lock and the
-  images waiting for their markers) is started again after a back-off
+* A dead process of any role is started again after a back-off
   (:data:`fluo_mocap_bringup.ros.runner.config.RESPAWN_BACKOFF_S`, doubling with each restart of that
   role), at most ``RunConfig.max_restarts`` times. The new process builds its node, says ``ready`` on
   ``/fluo/progress`` (:mod:`fluo_common.ros.ready`), rejoins over DDS and takes the stream from there.
@@ -12,7 +11,12 @@ keep running, and the summary says what happened and which frames were lost.
   last ``/clock``. Reliable in-order delivery makes what the runner saw a prefix of what was published;
   a message that reached the sync and not the runner comes again and the sync takes it once
   (``duplicates_ignored`` in its summary). Nothing is skipped, nothing is paired twice.
-* A dead sync, a role out of restarts, or any death with ``--no-respawn`` ends the run early:
+* A restarted sync counts what it receives from the replays' counts at its restart (a ``--fast`` replay
+  stops as soon as the runner says ``restarting`` for the sync: the sync's progress paces it), starts its
+  progress at the runner's last ``/clock`` and locks the clock anew on the images it receives. The images
+  its predecessor held (for its lock, or waiting for markers) and those sent while no sync was up are
+  lost, and named (its frame topics are ``/fluoro/image`` -> ``/sync/markers``).
+* A role out of restarts, or any death with ``--no-respawn`` ends the run early:
   the other processes are stopped, the bag is closed and the summary is still written, with
   ``ended_early`` saying why (:class:`RunEndedEarlyError`).
 * Frames lost to a restart (:func:`lost_frames`): for a role that declares
@@ -31,7 +35,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from fluo_mocap_bringup.plugin import FLUORO_REPLAY, MOCAP_REPLAY
+from fluo_mocap_bringup.plugin import FLUORO_REPLAY, MOCAP_REPLAY, SYNC
 from fluo_mocap_bringup.ros.progress import format_counts
 from fluo_mocap_bringup.ros.runner.monitor import ENDING_ROLES
 from fluo_mocap_bringup.ros.runner.params import ros_value
@@ -147,8 +151,8 @@ class Supervisor:
                 if not self.respawn:
                     raise RunEndedEarlyError(f"node process {child.role} died ({_describe(rc)}); --no-respawn")
                 if not self.restartable(child.role):
-                    raise RunEndedEarlyError(f"node process {child.role} died ({_describe(rc)}); it is not "
-                                             "restarted (the sync cannot resume mid-stream yet)")
+                    raise RunEndedEarlyError(f"node process {child.role} died ({_describe(rc)}); it cannot "
+                                             "rejoin a running stream, so it is not restarted")
                 if child.restarts >= self.max_restarts:
                     raise RunEndedEarlyError(f"node process {child.role} died ({_describe(rc)}) after "
                                         f"{child.restarts} restart(s); --max-restarts {self.max_restarts}")
@@ -237,20 +241,23 @@ def lost_frames(restarts: list[dict], frame_topics: Mapping[str, tuple[str, str]
     return out
 
 
-def resume_params(role: str, counts: Mapping[str, int], last_report: Mapping[str, int] | None,
+def resume_params(role: str, counts: Mapping[str, int], reports: Mapping[str, Mapping[str, int]],
                   clock_ns: int | None, not_monitored=frozenset()) -> dict | None:
-    """The parameters that make a restarted replay resume where its predecessor stopped (module docstring).
+    """The parameters that make a restarted replay or sync resume where its predecessor stopped (module
+    docstring).
 
     Parameters
     ----------
     role : str
-        :data:`fluo_mocap_bringup.plugin.MOCAP_REPLAY` or :data:`fluo_mocap_bringup.plugin.FLUORO_REPLAY`.
+        :data:`~fluo_mocap_bringup.plugin.MOCAP_REPLAY`, :data:`~fluo_mocap_bringup.plugin.FLUORO_REPLAY` or
+        :data:`~fluo_mocap_bringup.plugin.SYNC`.
     counts : Mapping[str, int]
         topic -> messages the runner's monitor received (in order from each writer: a prefix of what was
         published).
-    last_report : Mapping[str, int], optional
-        The counts of the role's last progress report before it died (``/fluoro/image`` is not counted by
-        the runner in ``--fast``; the fluoroscopy replay reports after each batch it sends).
+    reports : Mapping[str, Mapping[str, int]]
+        role -> the counts of its last progress report (the dead role's: its last before it died). The
+        runner does not count ``/fluoro/image`` in ``--fast``; the fluoroscopy replay reports after each
+        batch it sends.
     clock_ns : int, optional
         The latest ``/clock`` the runner saw.
     not_monitored : frozenset of str
@@ -262,22 +269,25 @@ def resume_params(role: str, counts: Mapping[str, int], last_report: Mapping[str
         ``resume_counts`` (and ``resume_clock_ns``) for the role's node; None when the runner cannot know
         where the stream stopped (then the role is not restarted).
     """
-    last = dict(last_report or {})
+    fluoro = dict(reports.get(FLUORO_REPLAY) or {})
 
-    def seen(topic: str) -> int | None:
+    def seen(topic: str, report: Mapping[str, int]) -> int | None:
         mine = None if topic in not_monitored else int(counts.get(topic, 0))
-        if mine is None and topic not in last:
+        if mine is None and topic not in report:
             return None
-        return max(mine or 0, int(last.get(topic, 0)))
+        return max(mine or 0, int(report.get(topic, 0)))
 
+    clock = {"resume_clock_ns": int(clock_ns) if clock_ns is not None else -1}
     if role == MOCAP_REPLAY:
-        got = {t: seen(t) for t in ("/mocap/markers", "/clock")}
+        got = {t: seen(t, {}) for t in ("/mocap/markers", "/clock")}
         if got["/mocap/markers"] is None:
             return None
         return {"resume_counts": format_counts({t: n or 0 for t, n in got.items()})}
-    if role == FLUORO_REPLAY:
-        got = {t: seen(t) for t in ("/fluoro/exposure", "/fluoro/image")}
+    if role in (FLUORO_REPLAY, SYNC):
+        got = {t: seen(t, fluoro) for t in ("/fluoro/exposure", "/fluoro/image")}
+        if role == SYNC:
+            got["/mocap/markers"] = seen("/mocap/markers", {})
         if any(n is None for n in got.values()):
             return None
-        return {"resume_counts": format_counts(got), "resume_clock_ns": int(clock_ns) if clock_ns is not None else -1}
+        return {"resume_counts": format_counts(got), **clock}
     return None
