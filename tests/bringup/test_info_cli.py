@@ -234,3 +234,118 @@ def test_console_script_subprocess(tmp_path):
     r = subprocess.run([exe, "info", str(bad)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 2
     assert r.stderr.strip().count("\n") == 0 and "junk.c3d" in r.stderr and "Traceback" not in r.stderr
+
+
+# --- pulses: --pulse-polarity, pulse_polarity and files.pulses ---------------------------------------------
+
+
+def _active_low_c3d(path: Path) -> Path:
+    """tiny_walk.c3d with its XRAY_SYNC channel turned upside down (an active-low pulse train), written with
+    the phantom's C3D writer (rewriting a read file with ezc3d aborted in a long test session)."""
+    from fluo_common.io.c3d import read_c3d
+    from fluo_mocap_bringup.phantom.writers import write_c3d
+
+    t = read_c3d(FIX / "tiny_walk.c3d")
+    analog = np.array(t.analog, dtype=np.float64)
+    i = t.analog_labels.index("XRAY_SYNC")
+    analog[i] = analog[i].max() - analog[i]
+    return write_c3d(path, labels=t.labels, prefix="", points_mm=np.nan_to_num(t.points_mm), visible=t.visible,
+                     rate_hz=t.point_rate_hz, first_frame=t.first_frame, analog=analog, analog_labels=t.analog_labels,
+                     analog_units=["V"] * len(t.analog_labels), analog_rate_hz=float(t.analog_rate_hz), subject="P001")
+
+
+def test_pulse_polarity_for_an_active_low_channel(capsys, tmp_path):
+    low = _active_low_c3d(tmp_path / "active_low.c3d")
+    line = _error(capsys, low, "--pulse-channel", "XRAY_SYNC")
+    assert "active_low.c3d: analog channel 'XRAY_SYNC'" in line and "--pulse-polarity" in line
+    assert "polarity='negative'" in line
+    d = _json(capsys, low, "--pulse-channel", "XRAY_SYNC", "--pulse-polarity", "negative")
+    want = _json(capsys, FIX / "tiny_walk.c3d", "--pulse-channel", "XRAY_SYNC")["pulses"]
+    assert d["pulses"]["polarity"] == "negative" and d["pulses"]["source"] == "channel"
+    assert d["pulses"]["times_s"] == want["times_s"] and d["pulses"]["count"] == 22
+    assert fluo(["info", str(low), "--pulse-channel", "XRAY_SYNC", "--pulse-polarity", "negative"]) == 0
+    assert "pulses on 'XRAY_SYNC' (negative polarity): 22" in capsys.readouterr().out
+
+
+def test_session_pulse_polarity_field_and_override(capsys, tmp_path):
+    low = _active_low_c3d(tmp_path / "active_low.c3d")
+    session = _mesh_session(tmp_path, c3d=str(low), bone=str(FIX / "tiny_femur.nii.gz"))
+    assert "--pulse-polarity" in _error(capsys, session)
+    d = _json(capsys, session, "--pulse-polarity", "negative")
+    assert (d["pulse_channel"], d["pulse_polarity"], d["pulses_file"]) == ("XRAY_SYNC", "negative", None)
+    raw = (session / "session.yaml").read_text() + "pulse_polarity: negative\n"
+    (session / "session.yaml").write_text(raw)
+    d = _json(capsys, session)
+    assert d["pulses"]["count"] == 22 and d["pulses"]["polarity"] == "negative" and d["warnings"] == []
+    (session / "session.yaml").write_text(raw.replace("pulse_polarity: negative", "pulse_polarity: low"))
+    line = _error(capsys, session)
+    assert "session.yaml: field 'pulse_polarity': must be one of positive, negative; got 'low'" in line
+
+
+def _csv_session(tmp_path: Path, csv_text: str) -> Path:
+    import yaml
+
+    session = _mesh_session(tmp_path, bone=str(FIX / "tiny_femur.nii.gz"), pulses="pulses.csv")
+    raw = yaml.safe_load((session / "session.yaml").read_text())
+    del raw["pulse_channel"]
+    (session / "session.yaml").write_text(yaml.safe_dump(raw))
+    (session / "pulses.csv").write_text(csv_text)
+    return session
+
+
+def test_session_with_a_pulse_file(capsys, tmp_path):
+    times = 2.53 + np.arange(22) / 15.0
+    session = _csv_session(tmp_path, "time_s\n" + "".join(f"{t:.6f}\n" for t in times))
+    d = _json(capsys, session)
+    p = d["pulses"]
+    assert (p["source"], p["channel"], p["polarity"]) == ("file", None, None)
+    assert p["file"] == d["pulses_file"] == str((session / "pulses.csv").resolve())
+    assert d["pulse_channel"] is None and d["pulse_polarity"] is None
+    assert p["count"] == 22 and p["times_s"] == [round(t, 6) for t in times]
+    assert "pulses" not in d["files"]["c3d"] and d["warnings"] == []
+    assert fluo(["info", str(session)]) == 0
+    out = capsys.readouterr().out
+    assert "pulses from file" in out and "exposure times in the file: 22, first at 2.5300 s" in out
+    # --pulse-channel overrides the file; --pulse-polarity alone does not apply to a file
+    assert _json(capsys, session, "--pulse-channel", "XRAY_SYNC")["pulses"]["source"] == "channel"
+    assert "a polarity applies to an analog pulse channel only" in _error(capsys, session, "--pulse-polarity",
+                                                                          "negative")
+
+
+def test_pulse_file_outside_the_c3d_and_frame_count_warned(capsys, tmp_path):
+    session = _csv_session(tmp_path, "time_s\n" + "".join(f"{0.1 + i / 15.0:.6f}\n" for i in range(20)))
+    w = _json(capsys, session)["warnings"]
+    assert "20 pulses in pulses.csv but 22 acquired frames (22 present)" in w
+    assert any(x.startswith("20 of 20 exposure times in pulses.csv are outside the C3D's time range "
+                            "(2.5000 to 3.9900 s)") for x in w), w
+
+
+def test_bad_pulse_file_one_line(capsys, tmp_path):
+    session = _csv_session(tmp_path, "time_s\n2.6\n2.7\n2.65\n")
+    line = _error(capsys, session)
+    assert "pulses.csv: line 4: time_s 2.65 is earlier than the time on line 3" in line
+    # a decimal comma splits the row: time_s reads "2", earlier than 2.6, and the line is named
+    (session / "pulses.csv").write_text("time_s\n2.6\n2,7\n")
+    assert "pulses.csv: line 3: time_s 2 is earlier than the time on line 2" in _error(capsys, session)
+    (session / "pulses.csv").write_text("time_s\n2.6\n2.7 s\n")
+    assert "pulses.csv: line 3: time_s must be a finite number of seconds, got '2.7 s'" in _error(capsys, session)
+
+
+def test_pulse_polarity_misuse(capsys, tmp_path):
+    assert "--pulse-polarity needs --pulse-channel" in _error(capsys, FIX / "tiny_walk.c3d", "--pulse-polarity",
+                                                              "negative")
+    assert "--pulse-polarity applies to a C3D file or a session" in _error(capsys, FIX / "tiny_fluoro.dcm",
+                                                                           "--pulse-polarity", "positive")
+    with pytest.raises(SystemExit) as exc:
+        fluo(["info", str(FIX / "tiny_walk.c3d"), "--pulse-channel", "XRAY_SYNC", "--pulse-polarity", "low"])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert "argument --pulse-polarity: invalid choice: 'low'" in err and "positive" in err and "negative" in err
+
+
+def test_help_documents_the_pulse_sources(capsys):
+    with pytest.raises(SystemExit):
+        fluo(["info", "--help"])
+    out = capsys.readouterr().out
+    assert "--pulse-polarity {positive,negative}" in out and "files.pulses" in out and "time_s" in out
+    assert "pulse_polarity: negative" in out

@@ -7,7 +7,14 @@ import pytest
 from conftest import REPO_ROOT, shared_file
 
 from fluo_common.io.c3d import read_c3d
-from fluo_common.io.pulses import detect_pulses, pulse_levels, pulse_times_from_c3d
+from fluo_common.io.pulses import (
+    PulseCsvError,
+    detect_pulses,
+    pulse_levels,
+    pulse_times_from_c3d,
+    read_pulse_csv,
+    session_pulse_times,
+)
 
 FIXTURE = REPO_ROOT / "bags" / "fixtures" / "tiny_walk.c3d"
 
@@ -165,3 +172,105 @@ def test_real_file_channels(shared_data):
     # a real channel without pulses is refused with the file and the channel named
     with pytest.raises(ValueError, match=r"pyCGM_Movement_trial\.c3d: analog channel 'Raw.Pin 1': flat"):
         pulse_times_from_c3d(tr, "Raw.Pin 1")
+
+
+# --- a pulse CSV file (files.pulses) and the session's source -----------------------------------------------
+
+
+def _csv(tmp_path, text: str):
+    p = tmp_path / "pulses.csv"
+    p.write_text(text)
+    return p
+
+
+def test_pulse_csv_reads_seconds_to_exact_ns(tmp_path):
+    p = _csv(tmp_path, "# exposure log of the X-ray system\nframe,time_s,note\n1,2.530000001,first\n"
+                       "2, 2.596667 ,\n\n3,1234567.123456789,x\n")
+    got = read_pulse_csv(p)
+    assert got.dtype == np.int64
+    assert got.tolist() == [2_530_000_001, 2_596_667_000, 1_234_567_123_456_789]
+
+
+@pytest.mark.parametrize(
+    ("text", "line", "message"),
+    [
+        ("time_s\n2.5\nabc\n", 3, "time_s must be a finite number of seconds, got 'abc'"),
+        ("time_s\n2.5\nnan\n", 3, "got 'nan'"),
+        ("time_s,frame\n2.5,1\n,2\n", 3, "got ''"),
+        ("frame,t\n1,2.5\n", 1, "the header row must name a column 'time_s'"),
+        ("time_s\n2.5\n2.6\n2.55\n", 4, "2.55 is earlier than the time on line 3"),
+        ("time_s\n2.5\n2.5\n", 3, "2.5 repeats the time on line 2"),
+    ],
+)
+def test_bad_pulse_csv_names_the_file_and_the_line(tmp_path, text, line, message):
+    p = _csv(tmp_path, text)
+    with pytest.raises(PulseCsvError) as exc:
+        read_pulse_csv(p)
+    assert isinstance(exc.value, ValueError)
+    assert f"{p}: line {line}: " in str(exc.value) and message in str(exc.value), str(exc.value)
+
+
+def test_empty_pulse_csv_refused(tmp_path):
+    with pytest.raises(PulseCsvError, match="empty pulse file"):
+        read_pulse_csv(_csv(tmp_path, "\n# nothing\n"))
+    with pytest.raises(PulseCsvError, match="no exposure times below the header row"):
+        read_pulse_csv(_csv(tmp_path, "time_s\n"))
+    with pytest.raises(PulseCsvError, match="cannot read the pulse file"):
+        read_pulse_csv(tmp_path / "absent.csv")
+
+
+def _session(tmp_path, **fields):
+    import yaml
+
+    from fluo_common.session import load_session
+
+    raw = yaml.safe_load((REPO_ROOT / "bags" / "fixtures" / "session" / "session.yaml").read_text())
+    raw["files"] = {k: str((REPO_ROOT / "bags" / "fixtures" / "session" / v).resolve())
+                    for k, v in raw["files"].items()}
+    for key, value in fields.items():
+        if key == "pulses":
+            del raw["pulse_channel"]
+            raw["files"]["pulses"] = value
+        else:
+            raw[key] = value
+    (tmp_path / "session.yaml").write_text(yaml.safe_dump(raw))
+    return load_session(tmp_path)
+
+
+def test_session_pulse_times_from_either_source(tmp_path):
+    tr = read_c3d(FIXTURE)
+    from_channel = session_pulse_times(_session(tmp_path), tr)
+    assert np.array_equal(from_channel, pulse_times_from_c3d(tr, "XRAY_SYNC"))
+    assert np.array_equal(session_pulse_times(_session(tmp_path)), from_channel)  # reads the C3D itself
+    _csv(tmp_path, "time_s\n" + "".join(f"{t / 1e9:.9f}\n" for t in from_channel))
+    s = _session(tmp_path, pulses="pulses.csv")
+    assert np.array_equal(session_pulse_times(s, tr), from_channel)
+    with pytest.raises(ValueError, match="a polarity applies to an analog pulse channel only"):
+        session_pulse_times(s, tr, polarity="negative")
+    # an explicit channel overrides the file (fluo info --pulse-channel)
+    assert np.array_equal(session_pulse_times(s, tr, channel="XRAY_SYNC"), from_channel)
+
+
+def test_session_pulse_polarity_reaches_the_detector(tmp_path):
+    tr = read_c3d(FIXTURE)
+    inverted = tr.analog_channel("XRAY_SYNC")
+    inverted = float(inverted.max()) - inverted
+    s = _session(tmp_path, pulse_polarity="negative")
+    want = pulse_times_from_c3d(tr, "XRAY_SYNC")
+    got = detect_pulses(inverted, float(tr.analog_rate_hz), int(tr.analog_times_ns()[0]), polarity=s.pulse_polarity)
+    assert np.array_equal(got, want)
+    assert s.pulse_source == "C3D channel 'XRAY_SYNC' (negative)"
+    # the fixture's active-high pulses read as active-low: refused, not the pulses' ends 8 ms late
+    with pytest.raises(ValueError, match=r"tiny_walk\.c3d: analog channel 'XRAY_SYNC': the signal is at its "
+                                         r"pulse level for \d+ % .* set polarity='positive'"):
+        session_pulse_times(s, tr)
+
+
+def test_wrong_polarity_is_refused_not_shifted_by_the_pulse_width():
+    x = _pulse_train(_edges(n=20), width_s=0.008)
+    with pytest.raises(ValueError, match="set polarity='negative'"):
+        detect_pulses(float(x.max()) - x, 1000.0)
+    with pytest.raises(ValueError, match="set polarity='positive'"):
+        detect_pulses(x, 1000.0, polarity="negative")
+    # given thresholds are taken as they are
+    assert detect_pulses(x, 1000.0, polarity="negative", high=2.0, low=4.0).size == 20

@@ -230,3 +230,57 @@ def test_missing_bone_names_the_accepted_kinds(session_dir):
     del raw["files"]["bone"]
     _fails(session_dir, raw, "files.bone", "is missing: a walk session needs the bone model, a NIfTI, DICOM "
                                            "folder or STL/PLY/OBJ mesh")
+
+
+# --- the pulse source: pulse_channel (+ pulse_polarity) or files.pulses ---------------------------------
+
+
+def test_pulse_polarity_defaults_to_positive_and_accepts_negative(session_dir):
+    s = load_session(_write(session_dir, _base()))
+    assert (s.pulse_channel, s.pulse_polarity, s.pulses_path) == ("XRAY_SYNC", "positive", None)
+    assert s.pulse_source == "C3D channel 'XRAY_SYNC' (positive)"
+    s = load_session(_write(session_dir, _base() | {"pulse_polarity": "negative"}))
+    assert s.pulse_polarity == "negative"
+
+
+@pytest.mark.parametrize("value", ["low", "Negative", "active-low", 1, True])
+def test_pulse_polarity_accepts_nothing_else(session_dir, value):
+    message = "must be one of positive, negative" if isinstance(value, str) else "must be a non-empty string"
+    _fails(session_dir, _base() | {"pulse_polarity": value}, "pulse_polarity", message)
+
+
+def _with_pulse_file(raw: dict, rel: str = "pulses.csv") -> dict:
+    raw = dict(raw)
+    del raw["pulse_channel"]
+    raw["files"] = raw["files"] | {"pulses": rel}
+    return raw
+
+
+def test_pulse_file_instead_of_a_channel(session_dir):
+    (session_dir / "pulses.csv").write_text("time_s\n2.6\n2.7\n")
+    s = load_session(_write(session_dir, _with_pulse_file(_base())))
+    assert s.pulse_channel is None and s.pulses_path == (session_dir / "pulses.csv").resolve()
+    assert s.pulse_source == f"file {s.pulses_path}"
+
+
+def test_pulse_file_missing_or_a_folder(session_dir):
+    _fails(session_dir, _with_pulse_file(_base()), "files.pulses", "which does not exist")
+    (session_dir / "pulses").mkdir()
+    _fails(session_dir, _with_pulse_file(_base(), "pulses"), "files.pulses", "is a folder")
+
+
+def test_exactly_one_pulse_source(session_dir):
+    (session_dir / "pulses.csv").write_text("time_s\n2.6\n")
+    raw = _base()
+    raw["files"] = raw["files"] | {"pulses": "pulses.csv"}
+    _fails(session_dir, raw, "files.pulses", "and pulse_channel are both given; give exactly one")
+    raw = _base()
+    del raw["pulse_channel"]
+    _fails(session_dir, raw, "pulse_channel", "is missing: give the C3D analog channel with one pulse per "
+                                              "exposure, or files.pulses")
+
+
+def test_polarity_with_a_pulse_file_is_refused(session_dir):
+    (session_dir / "pulses.csv").write_text("time_s\n2.6\n")
+    _fails(session_dir, _with_pulse_file(_base()) | {"pulse_polarity": "negative"}, "pulse_polarity",
+           "applies to pulse_channel only")

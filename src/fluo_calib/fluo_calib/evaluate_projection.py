@@ -43,14 +43,14 @@ def run_check(session, *, calibration: str | None = None, offset_ms: float = 0.0
     from fluo_calib.temporal import pair_frames_to_pulses
     from fluo_common.io.c3d import read_c3d
     from fluo_common.io.dicom import read_fluoro
-    from fluo_common.io.pulses import pulse_times_from_c3d
+    from fluo_common.io.pulses import session_pulse_times
 
     trial = read_c3d(session.c3d_path)
     cal_path, notes = (Path(calibration), []) if calibration else find_calibration_file(session)
     cam = camera_for_session(session, trial, calibration=load_calibration(cal_path), sid_model=sid_model,
                              notes=notes)
     series = read_fluoro(session.fluoro_path)
-    pulses = pulse_times_from_c3d(trial, session.pulse_channel)
+    pulses = session_pulse_times(session, trial)
     pf = pair_frames_to_pulses(np.asarray(series.frame_times_ns, np.int64), pulses)
     pos = [i for i in range(series.n_frames) if pf[i] >= 0]
     if max_frames is not None:

@@ -73,11 +73,11 @@ def assess_session(session, *, marker: str | None = None, max_lag_ms: float = 50
     )
     from fluo_common.io.c3d import read_c3d
     from fluo_common.io.dicom import read_fluoro
-    from fluo_common.io.pulses import pulse_times_from_c3d
+    from fluo_common.io.pulses import session_pulse_times
 
     trial = read_c3d(session.c3d_path)
     label = pendulum_marker(session, trial, marker)
-    pulses = pulse_times_from_c3d(trial, session.pulse_channel)
+    pulses = session_pulse_times(session, trial)
     series = read_fluoro(session.fluoro_path)
     ftimes = np.asarray(series.frame_times_ns, np.int64)
     pf = pair_frames_to_pulses(ftimes, pulses)

@@ -10,7 +10,8 @@ Example (every key documented in ``bags/README.md``)::
     view: lateral               # lateral | ap
     sid_mm: 1400.0              # nominal source-to-image distance, as the system reports it
     pixel_spacing_mm: 0.32      # detector pixel spacing (a number or [row, column])
-    pulse_channel: XRAY_SYNC    # C3D analog channel carrying one pulse per exposure
+    pulse_channel: XRAY_SYNC    # C3D analog channel carrying one pulse per exposure ...
+    pulse_polarity: positive    # optional: positive (active-high, the default) | negative (active-low)
     files:
       c3d: trial.c3d            # paths relative to the session folder
       fluoro: fluoro            # a folder of per-frame DICOM files or one multi-frame file
@@ -19,10 +20,14 @@ Example (every key documented in ``bags/README.md``)::
       bone_mesh: bone/femur.stl # optional: a surface mesh of the same bone, in the same scanner
                                 # coordinates as the volume (STL/PLY/OBJ)
       bone_ct: bone/ct.nii.gz   # optional: a CT-like intensity volume of the bone (NIfTI or DICOM folder)
+      # pulses: pulses.csv      # ... or, instead of pulse_channel, a CSV of exposure times (s, MoCap clock)
     calibration:
       file: ../box/calibration.yaml   # written by `fluo calibrate`, optional
       box_session: ../box             # optional
       tube_markers: [TUBE1, TUBE2, TUBE3, TUBE4]
+
+Exactly one pulse source: ``pulse_channel`` (with ``pulse_polarity``) or ``files.pulses`` (the CSV format
+is in :mod:`fluo_common.io.pulses`; :func:`fluo_common.io.pulses.session_pulse_times` reads either).
 
 Validation errors name the file and the field (:class:`SessionError`). A bone model given as a mesh
 is voxelised on reading (:func:`fluo_common.io.volume.read_volume`); its bone frame is the mesh's
@@ -36,6 +41,8 @@ from pathlib import Path
 from typing import Any
 
 import yaml
+
+from fluo_common.io.pulses import POLARITIES
 
 __all__ = ["FORMAT", "KINDS", "LEGS", "MESH_SUFFIXES", "VIEWS", "VOLUME_SUFFIXES", "Session", "SessionError",
            "load_session"]
@@ -72,7 +79,8 @@ class Session:
         Nominal SID (mm).
     pixel_spacing_mm : tuple[float, float]
         (row, column) spacing in mm.
-    pulse_channel : str
+    pulse_channel : str or None
+        The C3D analog channel with the exposure pulses; None when ``files.pulses`` is given.
     c3d_path, fluoro_path : Path
     bone_path : Path or None
         The bone model: NIfTI file, DICOM folder or STL/PLY/OBJ mesh.
@@ -80,6 +88,10 @@ class Session:
         ``files.bone_mesh``: a surface mesh of the same bone (same scanner coordinates as the volume).
     bone_ct_path : Path or None
         ``files.bone_ct``: a CT-like intensity volume (NIfTI file or DICOM folder).
+    pulse_polarity : {"positive", "negative"}
+        Of the pulse channel: ``"negative"`` for an active-low channel (default ``"positive"``).
+    pulses_path : Path or None
+        ``files.pulses``: a CSV of exposure times (s, MoCap clock), instead of a pulse channel.
     calibration_file, box_session : Path or None
     tube_markers : tuple[str, ...]
     truth_dir : Path
@@ -96,7 +108,7 @@ class Session:
     view: str
     sid_mm: float
     pixel_spacing_mm: tuple[float, float]
-    pulse_channel: str
+    pulse_channel: str | None
     c3d_path: Path
     fluoro_path: Path
     bone_path: Path | None
@@ -106,6 +118,15 @@ class Session:
     raw: dict[str, Any] = field(repr=False, compare=False)
     bone_mesh_path: Path | None = None
     bone_ct_path: Path | None = None
+    pulse_polarity: str = POLARITIES[0]
+    pulses_path: Path | None = None
+
+    @property
+    def pulse_source(self) -> str:
+        """The pulse source in words: ``"C3D channel 'XRAY_SYNC' (positive)"`` or ``"file /.../pulses.csv"``."""
+        if self.pulses_path is not None:
+            return f"file {self.pulses_path}"
+        return f"C3D channel {self.pulse_channel!r} ({self.pulse_polarity})"
 
     @property
     def truth_dir(self) -> Path:
@@ -211,11 +232,11 @@ def load_session(path: str | Path) -> Session:
     else:
         v = _positive(sp_raw, path, "pixel_spacing_mm")
         sp = (v, v)
-    pulse = _str(raw, "pulse_channel", path)
     files = _req(raw, "files", path)
     if not isinstance(files, dict):
         raise SessionError(path, "files", "must be a mapping with c3d, fluoro and (for walk) bone "
                            "(a NIfTI, DICOM folder or STL/PLY/OBJ mesh)")
+    pulse, polarity, pulses = _pulse_source(raw, files, root, path)
     c3d = _file(root, _req(files, "c3d", path, "files."), path, "files.c3d")
     fluoro = _file(root, _req(files, "fluoro", path, "files."), path, "files.fluoro")
     bone = None
@@ -246,5 +267,28 @@ def load_session(path: str | Path) -> Session:
         root=root, kind=kind, subject=subject, trial=trial, leg=leg, view=view, sid_mm=sid,
         pixel_spacing_mm=sp, pulse_channel=pulse, c3d_path=c3d, fluoro_path=fluoro, bone_path=bone,
         calibration_file=cal_file, box_session=box, tube_markers=tuple(tube), raw=raw,
-        bone_mesh_path=bone_mesh, bone_ct_path=bone_ct,
+        bone_mesh_path=bone_mesh, bone_ct_path=bone_ct, pulse_polarity=polarity, pulses_path=pulses,
     )
+
+
+def _pulse_source(raw: dict, files: dict, root: Path, path: Path) -> tuple[str | None, str, Path | None]:
+    """``pulse_channel`` + ``pulse_polarity`` or ``files.pulses``: exactly one source of exposure times."""
+    has_channel = raw.get("pulse_channel") is not None
+    has_file = files.get("pulses") is not None
+    if has_channel and has_file:
+        raise SessionError(path, "files.pulses", "and pulse_channel are both given; give exactly one source of "
+                           "exposure times: pulse_channel (a C3D analog channel) or files.pulses (a CSV file)")
+    if not has_channel and not has_file:
+        raise SessionError(path, "pulse_channel", "is missing: give the C3D analog channel with one pulse per "
+                           "exposure, or files.pulses (a CSV file of exposure times, s on the MoCap clock)")
+    if has_file:
+        if raw.get("pulse_polarity") is not None:
+            raise SessionError(path, "pulse_polarity", "applies to pulse_channel only; the exposure times come "
+                               "from files.pulses")
+        pulses = _file(root, files["pulses"], path, "files.pulses")
+        if not pulses.is_file():
+            raise SessionError(path, "files.pulses", f"must be a CSV file of exposure times; {pulses} is a folder")
+        return None, POLARITIES[0], pulses
+    channel = _str(raw, "pulse_channel", path)
+    polarity = _str(raw, "pulse_polarity", path, choices=POLARITIES, required=False) or POLARITIES[0]
+    return channel, polarity, None

@@ -198,10 +198,10 @@ def _paired_instants(session: Session, trial) -> tuple[np.ndarray, np.ndarray, l
     """Acquisition index and paired pulse time (MoCap clock, ns) of every DICOM frame; -1 where none."""
     from fluo_calib.temporal import pair_frames_to_pulses
     from fluo_common.io.dicom import read_fluoro
-    from fluo_common.io.pulses import pulse_times_from_c3d
+    from fluo_common.io.pulses import session_pulse_times
 
     series = read_fluoro(session.fluoro_path)
-    pulses = pulse_times_from_c3d(trial, session.pulse_channel)
+    pulses = session_pulse_times(session, trial)
     pf = pair_frames_to_pulses(np.asarray(series.frame_times_ns, np.int64), pulses)
     acq = np.asarray(series.acquisition_indices, dtype=int)
     t = np.array([pulses[j] if j >= 0 else -1 for j in pf], dtype=np.int64)

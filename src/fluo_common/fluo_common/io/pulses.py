@@ -23,21 +23,66 @@ Detection, for a signal ``x`` sampled at ``rate_hz``:
    per sample adds an error of about ``s / g`` samples.
 4. Minimum spacing. An edge closer than ``min_spacing_s`` to the previous accepted one is a bounce or a
    glitch and is dropped (15 Hz exposures are 66.7 ms apart; the default is 20 ms).
+5. Polarity check. An exposure pulse is short beside the gap between two exposures (a few ms of every
+   66.7 ms at 15 Hz). With estimated thresholds, a channel that sits at its pulse level for more than
+   ``MAX_ACTIVE_FRACTION`` of its samples is refused: read with the wrong polarity, an active-low pulse
+   train looks like wide pulses whose "rising edges" are the ends of the real pulses, off by the pulse
+   width, and nothing else would show it.
 
 Times are ``t0_ns + round(t / rate_hz * NS_PER_S)`` in int64 ns, ``t0_ns`` being the time of sample 0.
+
+A pulse file
+------------
+Some labs log the exposure times apart from the C3D (the X-ray system's trigger log, a data logger on the
+MoCap's sync output). A session then names a CSV file instead of an analog channel (``files.pulses``,
+read by :func:`read_pulse_csv`)::
+
+    time_s
+    2.5012
+    2.5679
+
+* one header row naming the columns; the column ``time_s`` holds the exposure times, other columns
+  (a frame number, a comment) are allowed and ignored; comma-separated, UTF-8;
+* ``time_s``: seconds on the MoCap clock, the time base of the C3D frame times (frame ``i`` of the file
+  is at ``(first_frame + i) / frame_rate_hz`` s, ``first_frame`` counting from 0 as
+  :meth:`C3DTrial.frame_times_ns` does), one row per exposure, strictly increasing;
+* blank lines and lines starting with ``#`` are skipped.
+
+A row that is not a finite number, a time not greater than the one before (duplicates included: the
+file is never reordered) or a file without a single time is refused with the file and the line.
 """
 
 from __future__ import annotations
+
+import csv
+from decimal import Decimal, InvalidOperation
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from fluo_common.constants import MAD_TO_SIGMA, NS_PER_S
 
-from .c3d import C3DTrial
+from .c3d import C3DTrial, read_c3d
 
-__all__ = ["detect_pulses", "pulse_levels", "pulse_times_from_c3d"]
+if TYPE_CHECKING:
+    from fluo_common.session import Session
 
-_POLARITIES = ("positive", "negative")
+__all__ = ["MAX_ACTIVE_FRACTION", "POLARITIES", "PULSE_CSV_COLUMN", "PulseCsvError", "detect_pulses", "pulse_levels",
+           "pulse_times_from_c3d", "read_pulse_csv", "session_pulse_times"]
+
+#: Pulse polarities: ``"positive"`` (active-high, the rising edge is the exposure; the default) and
+#: ``"negative"`` (active-low, e.g. a foot-switch style digital input: the falling edge).
+POLARITIES = ("positive", "negative")
+#: Largest fraction of the samples at the pulse level (at or above the 50 % level) for a channel read with
+#: estimated thresholds; more is refused as a likely wrong polarity (module notes, 5).
+MAX_ACTIVE_FRACTION = 0.5
+#: The column of a pulse CSV file that holds the exposure times (s, MoCap clock).
+PULSE_CSV_COLUMN = "time_s"
+
+
+class PulseCsvError(ValueError):
+    """A pulse CSV file that cannot be read; the message names the file and the line."""
 
 
 def pulse_levels(signal: np.ndarray, *, polarity: str = "positive") -> tuple[float, float, float]:
@@ -60,7 +105,11 @@ def pulse_levels(signal: np.ndarray, *, polarity: str = "positive") -> tuple[flo
     ValueError
         A flat channel, or one without a plateau clearly above the baseline noise.
     """
-    x = _as_signal(signal, polarity)
+    return _levels(_as_signal(signal, polarity), polarity)
+
+
+def _levels(x: np.ndarray, polarity: str) -> tuple[float, float, float]:
+    """:func:`pulse_levels` of ``x``, already flipped for ``polarity`` (named in the hint)."""
     if float(np.ptp(x)) == 0.0:
         raise ValueError(f"flat channel: every sample is {x[0]:g}; no pulses can be detected")
     lo, hi = float(np.median(x)), float(np.max(x))
@@ -77,7 +126,10 @@ def pulse_levels(signal: np.ndarray, *, polarity: str = "positive") -> tuple[flo
     if not hi - lo > max(10.0 * noise, 1e-12 * max(abs(lo), abs(hi), 1.0)):
         hint = ""
         if float(np.median(x)) - float(np.min(x)) > 10.0 * max(noise, 1e-12):
-            hint = "; the signal is mostly high: an active-low pulse (polarity='negative')?"
+            other = _other(polarity)
+            kind = "an active-low" if other == "negative" else "an active-high"
+            hint = (f"; the signal is mostly at its pulse level: {kind} pulse? set polarity='{other}' "
+                    f"(pulse_polarity: {other} in session.yaml, --pulse-polarity {other} for fluo info)")
         raise ValueError(f"flat channel: no pulse level stands out of the noise (baseline {lo:g}, "
                          f"plateau {hi:g}, noise {noise:g}){hint}")
     return lo, hi, noise
@@ -120,7 +172,8 @@ def detect_pulses(
     Raises
     ------
     ValueError
-        Bad arguments or a flat channel.
+        Bad arguments, a flat channel, or (estimated thresholds) a channel at its pulse level for more than
+        ``MAX_ACTIVE_FRACTION`` of the time: likely the wrong polarity (module notes, 5).
     """
     x = _as_signal(signal, polarity)
     if not rate_hz > 0:
@@ -130,7 +183,7 @@ def detect_pulses(
     if (high is None) != (low is None):
         raise ValueError("give both high and low thresholds, or neither")
     if high is None:
-        lo_level, hi_level, _ = pulse_levels(x)
+        lo_level, hi_level, _ = _levels(x, polarity)
         span = hi_level - lo_level
         hi_thr, lo_thr = lo_level + 0.7 * span, lo_level + 0.3 * span
     else:
@@ -141,6 +194,13 @@ def detect_pulses(
             raise ValueError(f"the high threshold must exceed the low one (in the pulse direction); "
                              f"got high={high!r}, low={low!r}")
     mid = 0.5 * (hi_thr + lo_thr)
+    if high is None:
+        active = float(np.mean(x >= mid))
+        if active > MAX_ACTIVE_FRACTION:
+            raise ValueError(f"the signal is at its pulse level for {100 * active:.0f} % of the samples: pulses "
+                             f"longer than the gaps between them, as an active-low channel read as active-high "
+                             f"(or the reverse) looks; set polarity='{_other(polarity)}' (pulse_polarity in "
+                             f"session.yaml, --pulse-polarity for fluo info) or give the thresholds")
 
     # State per sample: 1 above high, 0 below low, carried forward through the band between.
     state = np.full(x.shape, -1, dtype=np.int8)
@@ -193,9 +253,120 @@ def pulse_times_from_c3d(trial: C3DTrial, channel: str, **kwargs) -> np.ndarray:
         raise ValueError(f"{trial.path}: analog channel {channel!r}: {exc}") from None
 
 
+def read_pulse_csv(path: str | Path) -> np.ndarray:
+    """Exposure times from a pulse CSV file (format in the module notes).
+
+    Parameters
+    ----------
+    path : str or Path
+        The CSV file: a header row with a ``time_s`` column, then one exposure per row.
+
+    Returns
+    -------
+    ndarray, shape (P,), int64
+        Exposure times in ns on the MoCap clock, in file order (strictly increasing, P >= 1).
+
+    Raises
+    ------
+    PulseCsvError
+        A missing or unreadable file, no ``time_s`` column, a row without a finite number in it, a time not
+        greater than the previous one, or no time at all; the message names the file and the line.
+
+    Notes
+    -----
+    Seconds are converted with decimal arithmetic, ``round(time_s * 10**9)`` ns, so a time written with up
+    to nine decimals is kept to the nanosecond however large it is.
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise PulseCsvError(f"{path}: cannot read the pulse file ({exc.__class__.__name__}: {exc})") from None
+    column: int | None = None
+    times: list[int] = []
+    prev_line = 0
+    for line_no, line in enumerate(text.splitlines(), start=1):
+        stripped = line.strip()
+        if not stripped or stripped.startswith("#"):
+            continue
+        row = [cell.strip() for cell in next(csv.reader([line]))]
+        where = f"{path}: line {line_no}"
+        if column is None:
+            if PULSE_CSV_COLUMN not in row:
+                raise PulseCsvError(f"{where}: the header row must name a column {PULSE_CSV_COLUMN!r} "
+                                    f"(exposure times, s on the MoCap clock); got {', '.join(map(repr, row))}")
+            column = row.index(PULSE_CSV_COLUMN)
+            continue
+        cell = row[column] if column < len(row) else ""
+        try:
+            value = Decimal(cell)
+        except InvalidOperation:
+            value = None
+        if value is None or not value.is_finite():
+            raise PulseCsvError(f"{where}: {PULSE_CSV_COLUMN} must be a finite number of seconds, got {cell!r}")
+        t_ns = int((value * NS_PER_S).to_integral_value())
+        if times and t_ns <= times[-1]:
+            what = "repeats" if t_ns == times[-1] else "is earlier than"
+            raise PulseCsvError(f"{where}: {PULSE_CSV_COLUMN} {cell} {what} the time on line {prev_line}; "
+                                f"exposure times must be strictly increasing (the file is never reordered)")
+        times.append(t_ns)
+        prev_line = line_no
+    if column is None:
+        raise PulseCsvError(f"{path}: empty pulse file; expected a header row with a column "
+                            f"{PULSE_CSV_COLUMN!r} and one exposure time (s) per row")
+    if not times:
+        raise PulseCsvError(f"{path}: no exposure times below the header row")
+    return np.asarray(times, dtype=np.int64)
+
+
+def session_pulse_times(session: Session, trial: C3DTrial | None = None, *, channel: str | None = None,
+                        polarity: str | None = None) -> np.ndarray:
+    """The exposure times of a session, from whichever source it names.
+
+    The one place that decides where a session's pulses come from: ``files.pulses`` (a CSV file,
+    :func:`read_pulse_csv`) or the C3D analog channel ``pulse_channel`` with ``pulse_polarity``
+    (:func:`pulse_times_from_c3d`). The fluoroscopy replay, ``fluo info`` and the evaluations call it.
+
+    Parameters
+    ----------
+    session : Session
+    trial : C3DTrial, optional
+        The session's C3D, if already read (read on demand for a channel source).
+    channel : str, optional
+        Detect on this analog channel instead of the session's source (``fluo info --pulse-channel``).
+    polarity : {"positive", "negative"}, optional
+        Override the session's ``pulse_polarity`` (applies to a channel only).
+
+    Returns
+    -------
+    ndarray, shape (P,), int64
+        Exposure times in ns on the MoCap clock.
+
+    Raises
+    ------
+    KeyError
+        The channel does not exist in the C3D.
+    ValueError
+        A flat channel, a bad pulse file (:class:`PulseCsvError`) or a polarity given for a pulse file.
+    """
+    if channel is None and session.pulses_path is not None:
+        if polarity is not None:
+            raise ValueError(f"{session.root / 'session.yaml'}: the pulses come from files.pulses "
+                             f"({session.pulses_path}); a polarity applies to an analog pulse channel only")
+        return read_pulse_csv(session.pulses_path)
+    channel = channel if channel is not None else session.pulse_channel
+    if trial is None:
+        trial = read_c3d(session.c3d_path)
+    return pulse_times_from_c3d(trial, channel, polarity=polarity or session.pulse_polarity)
+
+
+def _other(polarity: str) -> str:
+    return POLARITIES[1 - POLARITIES.index(polarity)]
+
+
 def _as_signal(signal: np.ndarray, polarity: str) -> np.ndarray:
-    if polarity not in _POLARITIES:
-        raise ValueError(f"polarity must be one of {', '.join(_POLARITIES)}; got {polarity!r}")
+    if polarity not in POLARITIES:
+        raise ValueError(f"polarity must be one of {', '.join(POLARITIES)}; got {polarity!r}")
     x = np.asarray(signal, dtype=np.float64)
     if x.ndim != 1:
         raise ValueError(f"signal must be one-dimensional, got shape {x.shape}")

@@ -5,6 +5,7 @@ Examples::
     fluo info trial.c3d                                   markers, rates, occlusion, analog channels
     fluo info forceplates.c3d    (analog only, no points)  analog channels, rate, frames
     fluo info trial.c3d --pulse-channel XRAY_SYNC --json  also the exposure pulses found on that channel
+    fluo info trial.c3d --pulse-channel FSW --pulse-polarity negative   an active-low channel: falling edges
     fluo info fluoro/            (or one multi-frame .dcm) frames, size, timing, SID, pixel spacing
     fluo info bone/femur.nii.gz  (or a DICOM CT folder)    shape, spacing, extent in the bone frame
     fluo info bone/femur.stl     (or .ply, .obj)           vertices, faces, volume, area, extent, centre
@@ -19,7 +20,8 @@ With ``--json`` one JSON object is printed. Its keys, by ``kind``:
   and it ends on a whole frame), ``first_frame``, ``labels``, ``marker_labels``, ``analog_rate_hz`` (null
   without analog data), ``analog_labels``, ``start_s``, ``duration_s``, ``occluded_fraction`` and
   ``warnings`` (e.g. a header frame count the bytes contradict); with ``--pulse-channel`` a ``pulses``
-  object: ``channel``, ``count``, ``times_s`` (MoCap clock, s), ``mean_interval_ms``.
+  object: ``source`` (``"channel"`` or ``"file"``), ``channel``, ``polarity`` (both null for a file),
+  ``file`` (null for a channel), ``count``, ``times_s`` (MoCap clock, s), ``mean_interval_ms``.
 * ``"dicom"`` (native, deflated, RLE, JPEG baseline/extended 12-bit/lossless, JPEG-LS, JPEG 2000):
   ``frames``, ``rows``, ``columns``, ``frame_time_ms``, ``sid_mm``, ``pixel_spacing_mm``
   ([row, col] mm), ``source_to_patient_mm`` (each null when the file does not say), ``timing_source``,
@@ -28,11 +30,26 @@ With ``--json`` one JSON object is printed. Its keys, by ``kind``:
 * ``"mesh"`` (a closed STL/PLY/OBJ bone surface, mm): ``vertices``, ``faces``, ``watertight``,
   ``volume_mm3``, ``volume_cm3``, ``area_mm2``, ``extent_mm``, ``bounds_mm`` ([min, max] corners),
   ``centre_mm`` (AABB centre: the bone-frame origin of the mesh), ``sha256`` (of the file).
-* ``"session"``: the validated session.yaml fields, ``has_truth``, ``files`` (the summaries above under
+* ``"session"``: the validated session.yaml fields (``pulse_channel``, ``pulse_polarity`` and
+  ``pulses_file`` among them, null where not used), ``has_truth``, ``files`` (the summaries above under
   ``c3d``, ``fluoro``, ``bone`` (a volume or a mesh summary) and, when the session names them,
-  ``bone_mesh`` (mesh) and ``bone_ct`` (volume)), the pulses of the session's pulse channel (or
-  ``--pulse-channel``) and ``warnings`` (e.g. pulses vs frames, SID in the yaml vs the DICOM, the C3D's own
-  warnings). A session's C3D must hold markers: an analog-only one is refused.
+  ``bone_mesh`` (mesh) and ``bone_ct`` (volume)), the ``pulses`` of the session's source (or of
+  ``--pulse-channel``) and ``warnings`` (e.g. pulses vs frames, exposure times outside the C3D's time
+  range, SID in the yaml vs the DICOM, the C3D's own warnings). A session's C3D must hold markers: an
+  analog-only one is refused.
+
+Pulses: a session names exactly one source of exposure times, ``pulse_channel`` (a C3D analog channel; with
+``pulse_polarity: negative`` for an active-low one, default ``positive``) or ``files.pulses``, a CSV file::
+
+    time_s
+    2.5012
+    2.5679
+
+a header row with a ``time_s`` column (other columns are ignored), then one exposure per row in seconds on
+the MoCap clock (the C3D's: frame i is at (first frame + i) / rate, as ``start_s`` shows), strictly
+increasing; ``#`` lines and blank lines are skipped. A bad row is refused with the file and the line.
+``--pulse-polarity`` (``positive`` or ``negative``) applies to ``--pulse-channel`` or to the session's
+channel; ``--pulse-channel`` on a session overrides its source. See bags/README.md.
 
 Units: times in seconds (``_s``) or milliseconds (``_ms``), lengths in mm. Patient tags are never shown.
 A bad file (a mesh that is open, non-manifold, degenerate or inconsistently wound included) exits with
@@ -50,6 +67,7 @@ from typing import Any
 import numpy as np
 
 from fluo_common.constants import NS_PER_MS, NS_PER_S
+from fluo_common.io.pulses import POLARITIES
 
 __all__ = ["describe", "main"]
 
@@ -69,13 +87,17 @@ def build_parser(prog: str = "fluo info") -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     p.add_argument("--pulse-channel", metavar="NAME", default=None,
                    help="C3D analog channel with the exposure pulses (default for a session: its "
-                        "pulse_channel; for a C3D file: none, no pulse detection)")
+                        "pulse_channel or files.pulses; for a C3D file: none, no pulse detection)")
+    p.add_argument("--pulse-polarity", choices=POLARITIES, default=None,
+                   help="polarity of the pulse channel: positive (active-high, rising edges) or negative "
+                        "(active-low, falling edges); default for a session: its pulse_polarity, else "
+                        "positive")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    info = describe(args.path, pulse_channel=args.pulse_channel)
+    info = describe(args.path, pulse_channel=args.pulse_channel, pulse_polarity=args.pulse_polarity)
     if args.json:
         print(json.dumps(info, indent=2))
     else:
@@ -83,23 +105,36 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def describe(path: str | Path, *, pulse_channel: str | None = None) -> dict[str, Any]:
-    """The summary ``fluo info --json`` prints (a JSON-ready dict)."""
+def describe(path: str | Path, *, pulse_channel: str | None = None,
+             pulse_polarity: str | None = None) -> dict[str, Any]:
+    """The summary ``fluo info --json`` prints (a JSON-ready dict).
+
+    Parameters
+    ----------
+    path : str or Path
+    pulse_channel : str, optional
+        ``--pulse-channel``.
+    pulse_polarity : {"positive", "negative"}, optional
+        ``--pulse-polarity``.
+    """
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such file or folder")
     kind = _kind(path)
-    if pulse_channel is not None and kind not in ("c3d", "session"):
-        raise ValueError(f"{path}: --pulse-channel applies to a C3D file or a session, not to a {kind}")
+    for flag, value in (("--pulse-channel", pulse_channel), ("--pulse-polarity", pulse_polarity)):
+        if value is not None and kind not in ("c3d", "session"):
+            raise ValueError(f"{path}: {flag} applies to a C3D file or a session, not to a {kind}")
     if kind == "c3d":
-        return c3d_summary(path, pulse_channel=pulse_channel)
+        if pulse_polarity is not None and pulse_channel is None:
+            raise ValueError(f"{path}: --pulse-polarity needs --pulse-channel (the channel it applies to)")
+        return c3d_summary(path, pulse_channel=pulse_channel, pulse_polarity=pulse_polarity or POLARITIES[0])
     if kind == "dicom":
         return dicom_summary(path)
     if kind == "volume":
         return volume_summary(path)
     if kind == "mesh":
         return mesh_summary(path)
-    return session_summary(path, pulse_channel=pulse_channel)
+    return session_summary(path, pulse_channel=pulse_channel, pulse_polarity=pulse_polarity)
 
 
 def _kind(path: Path) -> str:
@@ -147,7 +182,8 @@ def _dicom_modality(p: Path) -> str:
         return ""
 
 
-def c3d_summary(path: Path, *, pulse_channel: str | None = None, marker_trial: bool = False) -> dict[str, Any]:
+def c3d_summary(path: Path, *, pulse_channel: str | None = None, pulse_polarity: str = POLARITIES[0],
+                marker_trial: bool = False) -> dict[str, Any]:
     """The ``"c3d"`` summary of ``fluo info`` (keys in the module docstring).
 
     Parameters
@@ -156,6 +192,8 @@ def c3d_summary(path: Path, *, pulse_channel: str | None = None, marker_trial: b
         The C3D file.
     pulse_channel : str, optional
         Analog channel to detect exposure pulses on (adds ``pulses``).
+    pulse_polarity : {"positive", "negative"}
+        Of ``pulse_channel``: ``"negative"`` for an active-low channel.
     marker_trial : bool
         Refuse an analog-only file (no points, POINT:RATE 0): a session's C3D must hold markers.
 
@@ -173,11 +211,19 @@ def c3d_summary(path: Path, *, pulse_channel: str | None = None, marker_trial: b
     from fluo_common.io.pulses import pulse_times_from_c3d
 
     trial = read_c3d(path, allow_analog_only=not marker_trial)
+    out = _trial_summary(trial)
+    if pulse_channel is not None:
+        times = pulse_times_from_c3d(trial, pulse_channel, polarity=pulse_polarity)
+        out["pulses"] = _pulses(times, channel=pulse_channel, polarity=pulse_polarity)
+    return out
+
+
+def _trial_summary(trial) -> dict[str, Any]:
     markers = [n for n, k in enumerate(trial.kinds) if k == "marker"]
     occluded = float(1.0 - trial.visible[:, markers].mean()) if markers and trial.n_frames else 0.0
     out: dict[str, Any] = {
         "kind": "c3d",
-        "path": str(path),
+        "path": str(trial.path),
         "point_rate_hz": trial.point_rate_hz,
         "frame_rate_hz": trial.frame_rate_hz,
         "analog_only": trial.analog_only,
@@ -193,16 +239,18 @@ def c3d_summary(path: Path, *, pulse_channel: str | None = None, marker_trial: b
         "analog_labels": trial.analog_labels,
         "warnings": list(trial.warnings),
     }
-    if pulse_channel is not None:
-        times = pulse_times_from_c3d(trial, pulse_channel)
-        out["pulses"] = _pulses(pulse_channel, times)
     return out
 
 
-def _pulses(channel: str, times_ns: np.ndarray) -> dict[str, Any]:
+def _pulses(times_ns: np.ndarray, *, channel: str | None = None, polarity: str | None = None,
+            file: Path | None = None) -> dict[str, Any]:
+    """The ``pulses`` object: from an analog ``channel`` (with its ``polarity``) or a pulse ``file``."""
     d = np.diff(times_ns) / NS_PER_MS
     return {
+        "source": "file" if file is not None else "channel",
         "channel": channel,
+        "polarity": polarity if file is None else None,
+        "file": str(file) if file is not None else None,
         "count": int(times_ns.size),
         "times_s": [round(float(t) / NS_PER_S, 9) for t in times_ns],
         "mean_interval_ms": round(float(d.mean()), 4) if d.size else None,
@@ -272,12 +320,25 @@ def _bone_summary(path: Path) -> dict[str, Any]:
     return mesh_summary(path) if path.name.lower().endswith(_MESH_SUFFIXES) else volume_summary(path)
 
 
-def session_summary(path: Path, *, pulse_channel: str | None = None) -> dict[str, Any]:
+def session_summary(path: Path, *, pulse_channel: str | None = None,
+                    pulse_polarity: str | None = None) -> dict[str, Any]:
+    """The ``"session"`` summary; ``pulse_channel``/``pulse_polarity`` override the session's pulse source."""
+    from fluo_common.io.c3d import read_c3d
+    from fluo_common.io.pulses import session_pulse_times
     from fluo_common.session import load_session
 
     s = load_session(path)
-    channel = pulse_channel or s.pulse_channel
-    c3d = c3d_summary(s.c3d_path, pulse_channel=channel, marker_trial=True)
+    trial = read_c3d(s.c3d_path)  # a marker trial: an analog-only C3D is refused
+    c3d = _trial_summary(trial)
+    times = session_pulse_times(s, trial, channel=pulse_channel, polarity=pulse_polarity)
+    if pulse_channel is None and s.pulses_path is not None:
+        channel, polarity = None, None
+        pulses = _pulses(times, file=s.pulses_path)
+        source = f"{s.pulses_path.name}"
+    else:
+        channel, polarity = pulse_channel or s.pulse_channel, pulse_polarity or s.pulse_polarity
+        pulses = c3d["pulses"] = _pulses(times, channel=channel, polarity=polarity)
+        source = repr(channel)
     fluoro = dicom_summary(s.fluoro_path)
     files: dict[str, Any] = {"c3d": c3d, "fluoro": fluoro}
     if s.bone_path is not None:
@@ -287,11 +348,18 @@ def session_summary(path: Path, *, pulse_channel: str | None = None) -> dict[str
     if s.bone_ct_path is not None:
         files["bone_ct"] = volume_summary(s.bone_ct_path)
     warnings = list(c3d["warnings"])
-    n_pulses = c3d["pulses"]["count"]
+    n_pulses = pulses["count"]
     n_expected = fluoro["frames"] + len(fluoro["missing_frames"])
     if n_pulses != n_expected:
-        warnings.append(f"{n_pulses} pulses on {channel!r} but {n_expected} acquired frames "
+        warnings.append(f"{n_pulses} pulses in {source} but {n_expected} acquired frames "
                         f"({fluoro['frames']} present)")
+    frame_ns = trial.frame_times_ns()
+    if times.size and frame_ns.size:
+        outside = int(np.count_nonzero((times < frame_ns[0]) | (times > frame_ns[-1])))
+        if outside:
+            warnings.append(f"{outside} of {n_pulses} exposure times in {source} are outside the C3D's time "
+                            f"range ({frame_ns[0] / NS_PER_S:.4f} to {frame_ns[-1] / NS_PER_S:.4f} s): no "
+                            f"markers to pair them with")
     if fluoro["sid_mm"] is not None and abs(fluoro["sid_mm"] - s.sid_mm) > 0.5:
         warnings.append(f"sid_mm is {s.sid_mm:g} in session.yaml, {fluoro['sid_mm']:g} in the DICOM")
     if fluoro["pixel_spacing_mm"] is not None and not np.allclose(fluoro["pixel_spacing_mm"],
@@ -312,11 +380,13 @@ def session_summary(path: Path, *, pulse_channel: str | None = None) -> dict[str
         "sid_mm": s.sid_mm,
         "pixel_spacing_mm": list(s.pixel_spacing_mm),
         "pulse_channel": channel,
+        "pulse_polarity": polarity,
+        "pulses_file": str(s.pulses_path) if channel is None else None,
         "calibration_file": str(s.calibration_file) if s.calibration_file else None,
         "box_session": str(s.box_session) if s.box_session else None,
         "tube_markers": list(s.tube_markers),
         "has_truth": s.has_truth,
-        "pulses": c3d["pulses"],
+        "pulses": pulses,
         "files": files,
         "warnings": warnings,
     }
@@ -378,10 +448,12 @@ def _text(info: dict[str, Any], indent: str = "") -> str:
         lines += [
             f"{info['path']}: {info['session_kind']} session, subject {info['subject']}, trial {info['trial']}, "
             f"{info['leg']} leg, {info['view']} view",
-            f"  SID {info['sid_mm']:g} mm, pixel spacing {info['pixel_spacing_mm']} mm, pulses on "
-            f"{info['pulse_channel']!r}; calibration: {info['calibration_file'] or 'none'}; "
+            f"  SID {info['sid_mm']:g} mm, pixel spacing {info['pixel_spacing_mm']} mm, pulses "
+            f"{_pulse_source(info['pulses'])}; calibration: {info['calibration_file'] or 'none'}; "
             f"truth: {'yes' if info['has_truth'] else 'no'}",
         ]
+        if info["pulses_file"] is not None:
+            lines.append(_pulse_line(info["pulses"]))
         for key in ("c3d", "fluoro", "bone", "bone_mesh", "bone_ct"):
             if key in info["files"]:
                 lines.append(_text(info["files"][key], "  "))
@@ -417,10 +489,17 @@ def _c3d_lines(info: dict[str, Any]) -> list[str]:
     return lines + [f"  warning: {w}" for w in info["warnings"]]
 
 
+def _pulse_source(p: dict[str, Any]) -> str:
+    if p["source"] == "file":
+        return f"from file {p['file']}"
+    return f"on {p['channel']!r}" + (" (negative polarity)" if p["polarity"] == "negative" else "")
+
+
 def _pulse_line(p: dict[str, Any]) -> str:
     first = f", first at {p['times_s'][0]:.4f} s" if p["count"] else ""
     mean = f", mean interval {p['mean_interval_ms']:.2f} ms" if p["mean_interval_ms"] is not None else ""
-    return f"  pulses on {p['channel']!r}: {p['count']}{first}{mean}"
+    where = "exposure times in the file" if p["source"] == "file" else f"pulses {_pulse_source(p)}"
+    return f"  {where}: {p['count']}{first}{mean}"
 
 
 def _opt(v, unit: str) -> str:

@@ -22,7 +22,7 @@ from fluo_common.camera import Intrinsics
 from fluo_common.frames import MOCAP, XRAY_DETECTOR, join_frame_id
 from fluo_common.io.c3d import read_c3d
 from fluo_common.io.dicom import read_fluoro
-from fluo_common.io.pulses import pulse_times_from_c3d
+from fluo_common.io.pulses import session_pulse_times
 from fluo_common.ros.messages import (
     ImageCdr,
     image_to_cdr,
@@ -51,12 +51,13 @@ class FluoroReplayNode(Node):
     * ``/fluoro/image``: frames in acquisition order, stamped on the fluoroscope clock, ``frame_id``
       ``xray_detector#<acquisition index>``; sent when the simulated clock passes the image's schedule
       time (first image at the first pulse + ``image_latency_ms``, then the fluoroscope's spacing).
-    * ``/fluoro/exposure``: one TimeReference per pulse detected in the session's pulse channel,
-      stamped on the MoCap clock, ``source`` = ``pulse#<index in the pulse list>``.
+    * ``/fluoro/exposure``: one TimeReference per exposure of the session's pulse source (the pulses
+      detected in its pulse channel, or the times of its ``files.pulses``), stamped on the MoCap clock,
+      ``source`` = ``pulse#<index in the pulse list>``.
     * ``/fluoro/camera_info`` (latched): nominal intrinsics from the session's SID and pixel spacing.
 
-    A missing pulse channel or dropped frames are reported (``/fluo/status``, summary); the images keep
-    flowing. When the MoCap replay reports done, everything not yet sent goes out.
+    A missing pulse channel, a bad pulse file or dropped frames are reported (``/fluo/status``, summary);
+    the images keep flowing. When the MoCap replay reports done, everything not yet sent goes out.
 
     Parameters
     ----------
@@ -111,7 +112,7 @@ class FluoroReplayNode(Node):
         self.skipped_files = list(self.series.skipped)
         trial = read_c3d(session.c3d_path)
         try:
-            pulses = pulse_times_from_c3d(trial, session.pulse_channel)
+            pulses = session_pulse_times(session, trial)
         except (KeyError, ValueError) as exc:
             pulses = np.zeros(0, dtype=np.int64)
             self._problem("error", f"no exposure pulses: {str(exc).strip(chr(39))}")
