@@ -112,9 +112,11 @@ def _run(walk, tmp_path, killer_args, *extra):
     assert killer.killed, "the fault was not injected (the node never published)"
     summary = json.loads(out.read_text())
     sup = summary.get("supervision", {})
+    sync = summary.get("nodes", {}).get("sync", {})
     print("supervision:", json.dumps({"exits": sup.get("exits"), "restarts": sup.get("restarts"),
                                       "lost_frames": sup.get("lost_frames"), "dropped": summary.get("dropped"),
-                                      "wall_s": summary.get("wall_s")}))  # the figures (pytest -s)
+                                      "wall_s": summary.get("wall_s"),
+                                      "sync_held_s": sync.get("held_for_restart_s")}))  # the figures (pytest -s)
     return rc, summary
 
 
@@ -122,6 +124,7 @@ def _run(walk, tmp_path, killer_args, *extra):
 @pytest.mark.parametrize("role,module,topic,in_topic", [
     ("segmentation", "fluo_segment.nodes.segmentation_node", "/segment/mask", "/sync/image"),
     ("registration", "fluo_register.nodes.registration_node", "/register/pose", "/init/pose"),
+    ("initializer", "fluo_init.nodes.initializer_node", "/init/pose", "/sync/markers"),
 ])
 def test_a_killed_consumer_is_restarted_and_its_lost_frames_are_exactly_those_without_output(
         walk, tmp_path, role, module, topic, in_topic):
@@ -138,13 +141,15 @@ def test_a_killed_consumer_is_restarted_and_its_lost_frames_are_exactly_those_wi
     assert "error" not in node, node  # the restarted process wrote its summary at the end
     topics = out["topics"]
     lost = sup["lost_frames"][role]
-    # every input frame got an output or is reported lost, none both (the counts of the whole run)
+    # every input frame got an output, is reported lost, or was refused for a stated reason by the successor
+    # (the initializer: a frame without the thigh markers), none twice (the counts of the whole run)
     n_in = topics[in_topic]
-    assert topics[topic] + len(lost) == n_in
+    refused = len(node.get("refused_frames", {}))
+    assert topics[topic] + len(lost) + refused == n_in
     assert out["dropped_detail"].get(f"{role} (restart)", 0) == len(lost) and out["dropped"] == len(lost)
     assert rc == (1 if lost else 0)
     # the restarted process served the rest of the stream
-    served = node["published"]
+    served = node["published"] if "published" in node else node["counts"].get("published", 0)
     assert served > 0
 
 
@@ -211,6 +216,22 @@ def test_a_killed_sync_is_restarted_locks_anew_and_the_frames_it_lost_are_named(
     assert out["topics"]["/segment/mask"] == paired  # the consumers served every pair
     assert out["dropped_detail"].get("sync (restart)", 0) == len(lost)
     assert rc == (1 if out["dropped"] else 0)
+
+
+@pytest.mark.timeout(400)
+def test_a_killed_calibration_is_restarted_and_publishes_the_camera_again(walk, tmp_path):
+    from geometry_msgs.msg import TransformStamped
+
+    rc, out = _run(walk, tmp_path, ("fluo_calib.nodes.calibration_node", "/calib/camera", TransformStamped, 1))
+    sup = out["supervision"]
+    assert out["ended_early"] is None, out["ended_early"]
+    assert [e["role"] for e in sup["exits"]] == ["calibration"] and [r["role"] for r in sup["restarts"]] == [
+        "calibration"]
+    assert "error" not in out["nodes"]["calibration"]
+    assert out["topics"]["/calib/camera"] >= 2  # the predecessor's and the successor's
+    # the camera is latched: no frame waits for it in vain, nothing is lost
+    assert "calibration" not in sup["lost_frames"] and out["dropped"] == 0 and rc == 0
+    assert out["topics"]["/segment/mask"] == out["topics"]["/sync/markers"]
 
 
 @pytest.mark.timeout(300)

@@ -18,6 +18,9 @@ INITIALIZER_ROLE = RoleSpec(
     # a frame refused for a stated reason (no markers) has no /init/pose: after a restart such a frame
     # before the successor was up counts as lost too
     frame_topics=("/sync/markers", "/init/pose"),
+    # --fast: it finishes each frame on receipt (reports 0 outstanding), so this holds the replay back only
+    # while it is restarting after a crash (the runner reports every frame outstanding for it meanwhile)
+    fast_backlog=1,
 )
 
 #: ``fluo eval init SESSION``.

@@ -116,6 +116,7 @@ class InitStream:
         self.keep_raw = int(config.keep_raw)
         self.counts: Counter[str] = Counter()
         self.missing_counts: Counter[str] = Counter()
+        self.refused: dict[int, str] = {}  # acquisition index -> why it got no pose
 
     # ---------------------------------------------------------------- inputs
     def set_camera(self, T_cam_from_mocap: RigidTransform) -> list[FrameOutput]:
@@ -136,10 +137,12 @@ class InitStream:
         if self.T_cam_from_mocap is None:
             if self.pending_max == 0:
                 self.counts["dropped_no_camera"] += 1
+                self._refuse(index, "no camera pose (/calib/camera) yet")
                 return FrameOutput(index, stamp_ns, False, reason="no camera pose (/calib/camera) yet")
             if len(self._pending) >= self.pending_max:
-                self._pending.popleft()
+                old = self._pending.popleft()
                 self.counts["dropped_no_camera"] += 1
+                self._refuse(old[0], f"no camera pose (/calib/camera) while {self.pending_max} frames waited")
             self._pending.append((index, stamp_ns, markers_mm))
             return None
         return self._process(index, stamp_ns, markers_mm)
@@ -162,12 +165,17 @@ class InitStream:
     def pending(self) -> int:
         return len(self._pending)
 
+    def _refuse(self, index: int | None, reason: str) -> None:
+        if index is not None:
+            self.refused[int(index)] = reason
+
     # ---------------------------------------------------------------- work
     def _process(self, index, stamp_ns, markers_mm) -> FrameOutput:
         res = self.initializer.estimate(markers_mm, self.T_cam_from_mocap)
         if not res.ok:
             self.counts["refused"] += 1
             self.missing_counts.update(res.missing)
+            self._refuse(index, res.reason)
             where = f"frame {index}" if index is not None else "frame (no index)"
             return FrameOutput(index, stamp_ns, False, reason=f"{where}: refused, {res.reason}",
                                missing=res.missing)
@@ -189,6 +197,8 @@ class InitStream:
             "counts": dict(self.counts),
             "missing_markers": dict(self.missing_counts),
             "pending": self.pending,
+            # the frames without a pose and why (a --processes run does not count them as lost)
+            "refused_frames": {str(k): v for k, v in sorted(self.refused.items())},
             "camera": self.T_cam_from_mocap is not None,
             "bias_offset_cam_mm": None if est is None else [float(v) for v in est.offset_cam_mm],
             "bias_pairs": 0 if est is None else est.n_pairs,

@@ -26,6 +26,7 @@ from fluo_common.ros.messages import (
 from fluo_common.ros.node_main import run_node
 from fluo_common.ros.params import declare_config
 from fluo_common.ros.qos import deep_qos, qos_for
+from fluo_common.ros.ready import report_frames
 from fluo_common.ros.status import StatusReporter
 from fluo_common.session import load_session
 from fluo_init.pose import BoneModel, InitConfig, Initializer
@@ -88,12 +89,22 @@ class InitializerNode(Node):
             self.get_logger().info(f"bone shaft axis: RAS superior ({bone.shaft.reason})")
         # flow control (issue 4, replay graph): the sync releases up to ~25 sets at once after its clock
         # lock, and --fast bursts; a depth-10 reader queue loses the oldest silently. Depth is not matched.
+        self._frames_seen = 0
         self.create_subscription(MarkerArray, "/sync/markers", self._on_markers, deep_qos("/sync/markers", 64))
         self.create_subscription(TransformStamped, "/calib/camera", self._on_camera, qos_for("/calib/camera"))
         self.create_subscription(PoseStamped, "/register/pose", self._on_registered, qos_for("/register/pose"))
 
     # ------------------------------------------------------------ callbacks: convert, call, publish
     def _on_markers(self, msg: MarkerArray) -> None:
+        self._frames_seen += 1
+        try:
+            self._handle_markers(msg)
+        finally:
+            # done with it on receipt (a frame parked until the camera comes counts as finished): in --fast
+            # this tells the replay we keep up, and lets it wait for our successor after a crash (issue 15)
+            report_frames(self, self._frames_seen, 0)
+
+    def _handle_markers(self, msg: MarkerArray) -> None:
         markers, stamp_ns, index = msg_to_markers(msg)
         if stamp_ns is None:
             self.status.increment("refused")

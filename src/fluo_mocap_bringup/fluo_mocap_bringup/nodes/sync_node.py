@@ -92,6 +92,11 @@ class SyncNode(Node):
     resume_clock_ns : int, -1
         With ``resume_counts``: the last ``/clock`` the runner saw; the sync's progress starts there
         before its first MoCap frame (the ``--fast`` MoCap replay waits for that progress).
+    restart_settle_s : double, 1.0
+        While a node of the graph is being restarted (``restarting`` on ``/fluo/progress``, said by the
+        ``--processes`` runner), pairs are held back, and for this long after its successor said ``ready``
+        (its readers need that to match our writers): the successor gets them, not nobody. The end of the
+        streams releases everything.
     summary_json : string, ""
     """
 
@@ -103,6 +108,7 @@ class SyncNode(Node):
         self.declare_parameter("inputs", "mocap_replay,fluoro_replay")
         self.declare_parameter("end_grace_s", 2.0)
         self.declare_parameter("progress_step_ms", 0.0)
+        self.declare_parameter("restart_settle_s", 1.0)
         self.declare_parameter("resume_counts", "")
         self.declare_parameter("resume_clock_ns", -1)
         self.declare_parameter("summary_json", "")
@@ -142,6 +148,11 @@ class SyncNode(Node):
         self.finished = False
         self._inputs_done_wall: float | None = None
         self._markers_ended = False
+        self.restart_settle_s = float(p("restart_settle_s").value)
+        self._restarting: set[str] = set()  # roles the runner is restarting: pairs wait for their successor
+        self._release_at: float | None = None
+        self.held_for_restart_s = 0.0
+        self._held_since: float | None = None
 
         # the fluoroscopy reader's thread and the executor's callbacks take turns (RawReader); held until
         # the end of __init__, so no callback runs on a half-built node
@@ -185,7 +196,24 @@ class SyncNode(Node):
         self.bad_messages += 1
         self.status.error(f"fluoroscopy reader: {exc.__class__.__name__}: {exc}")
 
+    def _held(self) -> bool:
+        """Pairs wait: a node is restarting, or its successor said ``ready`` less than ``restart_settle_s``
+        ago (the end of the streams releases everything)."""
+        if self._markers_ended:
+            return False
+        held = bool(self._restarting) or (self._release_at is not None and time.monotonic() < self._release_at)
+        now = time.monotonic()
+        if held and self._held_since is None:
+            self._held_since = now
+        elif not held and self._held_since is not None:
+            self.held_for_restart_s += now - self._held_since
+            self._held_since = None
+        return held
+
     def _tick(self) -> None:
+        if self._pending and (self._restarting or self._release_at is not None) and not self._held():
+            self._release_at = None
+            self._emit()
         if not self._ready and all(sub.get_publisher_count() > 0 for sub in self._wait_match):
             self._ready = True
             self.progress.publish("ready")
@@ -258,6 +286,11 @@ class SyncNode(Node):
         self._report_progress()
 
     def _on_progress(self, role: str, peer) -> None:
+        if peer.state == "restarting":
+            self._restarting.add(role)
+        elif role in self._restarting:
+            self._restarting.discard(role)
+            self._release_at = time.monotonic() + self.restart_settle_s
         if role == "fluoro_replay" and peer.t_ns is not None and not self.finished:
             # the fluoroscopy replay has published every pulse up to t_ns (the first n of them)
             self._watermarks.append((peer.counts.get("/fluoro/exposure"), peer.counts.get("/fluoro/image"),
@@ -311,6 +344,8 @@ class SyncNode(Node):
         self._emit()
 
     def _emit(self) -> None:
+        if self._pending and self._held():
+            return
         while self._pending and (self._markers_ended or self.markers.covers(self._pending[0].exposure_ns)):
             ev = self._pending.popleft()
             img = image_cdr_restamp(ev.payload, ev.exposure_ns, join_frame_id(XRAY_DETECTOR, ev.image_index))
@@ -414,6 +449,7 @@ class SyncNode(Node):
             "dropped": self.dropped(),
             "bad_messages": self.bad_messages,
             "duplicates_ignored": dict(self.duplicates),
+            "held_for_restart_s": round(self.held_for_restart_s, 3),
             "sync_publish_wall_ns": {str(k): v for k, v in self.out_wall_ns.items()},
             "resumed_from": dict(self.resumed_from) or None,
         }

@@ -213,8 +213,9 @@ def run_processes(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: lis
             if topic not in arrivals:
                 arrivals[topic] = arrivals.get(stand_in) or {
                     int(k): int(v) for k, v in ((summaries.get(role) or {}).get(key) or {}).items()}
+        answered = {r: (v.get("refused_frames") or {}) for r, v in summaries.items()}
         sup["lost_frames"] = lost_frames(supervisor.restarts, frame_topics, arrivals,
-                                         monitor.ready_ns if monitor is not None else {})
+                                         monitor.ready_ns if monitor is not None else {}, answered)
         for role, idx in sup["lost_frames"].items():
             if idx:
                 out["dropped_detail"][f"{role} (restart)"] = len(idx)

@@ -31,7 +31,7 @@ from __future__ import annotations
 import signal
 import subprocess
 import time
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -209,7 +209,8 @@ class Supervisor:
 
 
 def lost_frames(restarts: list[dict], frame_topics: Mapping[str, tuple[str, str]], arrivals: Mapping[str, dict],
-                ready_ns: Mapping[str, list[int]]) -> dict[str, list[int]]:
+                ready_ns: Mapping[str, list[int]], accounted: Mapping[str, Iterable[int]] | None = None
+                ) -> dict[str, list[int]]:
     """The frames each restarted role lost (module docstring).
 
     Parameters
@@ -222,6 +223,9 @@ def lost_frames(restarts: list[dict], frame_topics: Mapping[str, tuple[str, str]
         topic -> {acquisition index: wall ns it arrived (or was published)}.
     ready_ns : Mapping[str, list of int]
         role -> wall ns of each ``ready`` it announced on ``/fluo/progress``.
+    accounted : Mapping[str, iterable of int], optional
+        role -> frames its last process received and answered without an output, with a reason in its
+        summary (the initializer's ``refused_frames``): not lost, even when they came before its ``ready``.
 
     Returns
     -------
@@ -236,7 +240,7 @@ def lost_frames(restarts: list[dict], frame_topics: Mapping[str, tuple[str, str]
         last_start = max(r["started_epoch_ns"] for r in restarts if r["role"] == role)
         ready_after = [t for t in ready_ns.get(role, []) if t >= last_start]
         up = min(ready_after) if ready_after else 2**63
-        produced = set(arrivals.get(outp, {}))
+        produced = set(arrivals.get(outp, {})) | {int(k) for k in (accounted or {}).get(role, ())}
         out[role] = sorted(k for k, t in arrivals.get(inp, {}).items() if k not in produced and t <= up)
     return out
 
