@@ -11,11 +11,13 @@ calibration node says so and publishes nothing, the initializer holds every fram
 the registration never gets an initial pose or calibrated intrinsics; the segmentation (classical
 baseline) masks every frame it receives.
 
-Every frame is accounted for: paired, reported unpaired, or counted lost in the summary (``dropped_detail``,
-the run's exit status 1). Lost frames are what this session shows that the phantoms do not: a 30 Hz cine of
-512 x 512 frames loses some images between the fluoroscopy replay and the sync even with ``--fast``
-(measured on the 2-core development machine: 0 to 12 of 96 in --fast, in one and in several processes; 34 to
-42 in real time), so the test asserts the accounting, not the absence of losses.
+Every frame is paired with its own exposure, none lost. This session showed what the phantoms did not: a
+30 Hz cine of 512 x 512 frames sends up to 45 images in a ``--fast`` credit window (1.25 s of 120 Hz MoCap),
+more than the image reader's history of 30 then: 0 to 15 of 96 images were lost between the fluoroscopy
+replay and the sync, and a 48-deep segmentation queue overflowed by 4 with ``--processes``
+(``fluo_common.ros.qos.IMAGE_BURST_DEPTH`` and ``fluo_segment.plugin.GRAPH_QUEUE_SIZE`` since). Real time
+in one process still loses a few images at the sync (3-7 of 96 measured, counted as ``sync inputs`` and
+exit status 1), a stall not yet understood; this test runs ``--fast``.
 """
 
 from __future__ import annotations
@@ -108,16 +110,16 @@ def test_real_files_replay_through_every_default_node(real_session, tmp_path):
     assert out["nodes"]["fluoro_replay"]["problems"] == []
     paired = [p[0] for p in out["pairs"]]
     assert all(p[1] == p[0] and p[2] == exposures[p[0]] for p in out["pairs"]), out["pairs"]
-    n_lost = lost.get("sync inputs", 0)
-    assert out["nodes"]["sync"]["received"]["/fluoro/image"] == 96 - n_lost
-    assert len(paired) + len(out["unpaired_images"]) + n_lost == 96
+    assert lost == {} and out["dropped"] == 0  # nothing lost on the way (issue 17: 0-15 were, before)
+    assert out["nodes"]["sync"]["received"]["/fluoro/image"] == 96
+    assert sorted(paired) == list(range(96)) and out["unpaired_images"] == []
     assert not set(paired) & set(out["unpaired_images"])
     assert out["n_pairs"] == len(paired) > 0
     assert out["clock_offset_ms"] == pytest.approx((694 / 120.0 + FIRST_EXPOSURE_AFTER_S) * 1e3, abs=1e-3)
     assert out["clock_drift_ppm"] == pytest.approx(0.0, abs=1.0)
     # per topic: the pairs, a mask per pair (or counted lost); nothing from the stages that need a calibration
     assert topics["/sync/image"] == topics["/sync/markers"] == out["n_pairs"]
-    assert topics["/segment/mask"] + lost.get("segmentation", 0) == out["n_pairs"]
+    assert topics["/segment/mask"] == out["n_pairs"] == 96
     assert topics["/fluoro/camera_info"] == 1
     for topic in ("/calib/camera_info", "/calib/camera", "/init/pose", "/register/pose", "/register/overlay"):
         assert topics[topic] == 0, topic

@@ -12,12 +12,13 @@ from fluo_common.plugins import ORDER_SEGMENTATION, CommandSpec, RoleSpec
 __all__ = ["FAST_BACKLOG", "GRAPH_QUEUE_SIZE", "SEGMENTATION_ROLE", "SEGMENT_EVAL", "SEGMENT_VERB"]
 
 #: Frames the node's worker queue holds in the graph: the sync releases the images that waited for its
-#: clock lock (up to ~1.6 s of 15 Hz frames) in one burst; a 4-deep queue would drop half of them in
-#: every real-time run.
-GRAPH_QUEUE_SIZE = 48
-#: ``fluo run --fast``: frames that may wait here before the MoCap replay holds back (issue 15). The
-#: replay's own window (1.5 s, ~22 frames of 15 Hz) and the sync's lock burst come on top: 28 frames
-#: waited at most in a 2 s walk paced by the registration, hence the queue of 48.
+#: clock lock (up to ~1.6 s of frames) in one burst; a 4-deep queue would drop half of them in every
+#: real-time run. In ``--fast`` the replay's window (1.25-1.5 s of MoCap: ~22 frames of a 15 Hz phantom,
+#: up to 45 of a 30 Hz cine) and that burst come on top of :data:`FAST_BACKLOG`: 28 frames waited at most
+#: in a 2 s phantom walk paced by the registration; a real 30 Hz cine (issue 17) overflowed a 48-deep
+#: queue by 4 frames with ``--processes``, hence 96 (the reader's history matches it).
+GRAPH_QUEUE_SIZE = 96
+#: ``fluo run --fast``: frames that may wait here before the MoCap replay holds back (issue 15).
 FAST_BACKLOG = 4
 
 #: Role ``segmentation``: the femur mask of every synchronised image (/segment/mask).

@@ -6,7 +6,12 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 
 from fluo_common.topics import QosSpec, topic
 
-__all__ = ["deep_qos", "qos_for", "qos_profile"]
+__all__ = ["IMAGE_BURST_DEPTH", "deep_qos", "qos_for", "qos_profile"]
+
+#: History of the fluoroscopy image writer and of the sync's image reader: a ``fluo run --fast`` credit
+#: window (150 MoCap frames: 1.25-1.5 s at 100-120 Hz) of a 30 Hz cine is up to 45 images sent in a few
+#: ticks, plus the images of one tick. With 30, a real 30 Hz cine lost 15 of 96 images in --fast (issue 17).
+IMAGE_BURST_DEPTH = 64
 
 
 def qos_profile(spec: QosSpec) -> QoSProfile:

@@ -31,7 +31,7 @@ from fluo_common.ros.messages import (
     time_to_ns,
 )
 from fluo_common.ros.node_main import run_node
-from fluo_common.ros.qos import deep_qos, qos_for
+from fluo_common.ros.qos import IMAGE_BURST_DEPTH, deep_qos, qos_for
 from fluo_common.ros.raw_publish import RawPublisher
 from fluo_common.ros.status import StatusReporter
 from fluo_common.session import load_session
@@ -131,7 +131,8 @@ class FluoroReplayNode(Node):
         # deeper writer queues than the contract's 10 (depth is not matched): the images of a --fast
         # burst stay until a slow reader (another process) has them
         # RawPublisher: one copy of the serialised frame, made with the GIL released
-        self._image_pub = RawPublisher(self.create_publisher(Image, "/fluoro/image", deep_qos("/fluoro/image", 30)))
+        self._image_pub = RawPublisher(self.create_publisher(Image, "/fluoro/image",
+                                                            deep_qos("/fluoro/image", IMAGE_BURST_DEPTH)))
         self._pulse_pub = self.create_publisher(TimeReference, "/fluoro/exposure", deep_qos("/fluoro/exposure", 100))
         self._info_pub = self.create_publisher(CameraInfo, "/fluoro/camera_info", qos_for("/fluoro/camera_info"))
         self._info_pub.publish(intrinsics_to_camera_info(self.intrinsics, int(t0[0]) if t0.size else 0,

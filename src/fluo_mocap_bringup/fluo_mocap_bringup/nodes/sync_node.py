@@ -32,7 +32,7 @@ from fluo_common.ros.messages import (
 )
 from fluo_common.ros.node_main import run_node
 from fluo_common.ros.params import declare_config
-from fluo_common.ros.qos import deep_qos, qos_for
+from fluo_common.ros.qos import IMAGE_BURST_DEPTH, deep_qos, qos_for
 from fluo_common.ros.raw_publish import RawPublisher
 from fluo_common.ros.raw_take import RawReader
 from fluo_common.ros.status import StatusReporter
@@ -166,7 +166,7 @@ class SyncNode(Node):
         # made without the GIL, and re-stamped in their CDR bytes (no deserialise + serialise)
         self._fluoro_reader = RawReader(self, [
             (TimeReference, "/fluoro/exposure", deep_qos("/fluoro/exposure", 100), self._on_pulse, False),
-            (Image, "/fluoro/image", deep_qos("/fluoro/image", 30), self._on_image, True),
+            (Image, "/fluoro/image", deep_qos("/fluoro/image", IMAGE_BURST_DEPTH), self._on_image, True),
         ], lock=self._lock, on_error=self._reader_failed)
         subs = {
             **self._fluoro_reader.subscriptions,

@@ -137,7 +137,9 @@ class SegmentationNode(Node):
         self._mask_pub = self.create_publisher(Image, "/segment/mask", qos_for("/segment/mask"))
         # flow control (issue 4, replay graph): the sync releases up to ~25 frames at once after its clock
         # lock, and --fast bursts; a depth-10 reader queue loses the oldest silently. Depth is not matched.
-        self.create_subscription(Image, "/sync/image", self._on_image, deep_qos("/sync/image", 64))
+        # the reader holds what the worker queue may (a burst waits in one or the other, never lost between)
+        self.create_subscription(Image, "/sync/image", self._on_image,
+                                 deep_qos("/sync/image", max(64, self.queue_size)))
         self.create_subscription(MarkerArray, "/sync/markers", self._on_markers, deep_qos("/sync/markers", 64))
         self.create_subscription(TransformStamped, "/calib/camera", self._on_camera, qos_for("/calib/camera"))
         self.create_subscription(CameraInfo, "/calib/camera_info", self._on_camera_info,
