@@ -48,14 +48,17 @@ EARLIER_TARGET_MS = 150.0  # docs/segmentation.md; reported, not judged
 FRAME_PERIOD_MS = 1000.0 / topic("/segment/mask").rate_hz  # 66.7 ms at 15 Hz
 KEEPS_UP_MAX = 1.0  # goal: median ms per frame / frame period
 VS_STOCK_MAX = 1.0  # reported: single-model path / nnU-Net's stock predictor, median ms
+LIGHT_FEATURES = 16  # the light plan's first-stage features (nnU-Net plans 32)
+ISSUE15_TARGET_MS = 150.0  # issue 15: per 256x256 frame on the development machine
 
 
-def _tiny_model(root: Path, *, dataset_id: int, target_spacing_mm) -> Path:
+def _tiny_model(root: Path, *, dataset_id: int, target_spacing_mm, features_base: int | None = None) -> Path:
     frames = synthetic_frames(8, SIZE, seed=11, markers=True)
     cases = [Case(f"femur_B{i % 2}_t_{i:04d}", f"B{i % 2}", "t", f.image, f.mask, (SPACING_MM, SPACING_MM), i)
              for i, f in enumerate(frames)]
     d = export_dataset(cases, root / "nnUNet_raw", dataset_id=dataset_id, overwrite=True)
-    return train(TrainConfig(d, fold=0, epochs=1, iterations=2, target_spacing_mm=target_spacing_mm))
+    return train(TrainConfig(d, fold=0, epochs=1, iterations=2, target_spacing_mm=target_spacing_mm,
+                             features_base=features_base))
 
 
 def _frames() -> list[np.ndarray]:
@@ -116,6 +119,10 @@ def test_bench_inference_ms_per_256_frame(tmp_path, repo_root, capfd):
         seg = FemurSegmenter(fastm, cfg)
         results["fast_plan"] = _time(seg)
         fast = results["fast_plan"]
+        # issue 15: the fast plan with half the features per stage (fluo segment train --features-base 16)
+        lightm = _tiny_model(tmp_path, dataset_id=973, target_spacing_mm=(2 * SPACING_MM, 2 * SPACING_MM),
+                             features_base=LIGHT_FEATURES)
+        results["light_plan"] = {**_time(FemurSegmenter(lightm, cfg)), "features_base": LIGHT_FEATURES}
     plan = "given_model" if env_model else "fast_plan"
     results["stock_nnunet"] = {**_time_stock(seg.model_dir), "plan": plan}
     ms = fast["median_ms"]
@@ -127,7 +134,17 @@ def test_bench_inference_ms_per_256_frame(tmp_path, repo_root, capfd):
                        f"FemurSegmenter's median time per frame / nnU-Net's stock predictor's, same model, frames "
                        f"and run, < {VS_STOCK_MAX:g}", ms / results["stock_nnunet"]["median_ms"], VS_STOCK_MAX,
                        below=True, what="single-model / stock median ms per frame")
+    light = None
+    if "light_plan" in results:
+        lms = results["light_plan"]["median_ms"]
+        light = verdict("segmentation light plan (issue 15)", f"median time per 256x256 frame of the light plan "
+                        f"(--features-base {LIGHT_FEATURES}) / the {ISSUE15_TARGET_MS:.0f} ms of issue 15 < 1",
+                        lms / ISSUE15_TARGET_MS, 1.0, below=True,
+                        what=f"{lms:.0f} ms per frame / {ISSUE15_TARGET_MS:.0f} ms")
+        light["vs_fast_plan"] = lms / ms  # the ratio to the current path, same run
+        light["keeps_up_ratio"] = lms / FRAME_PERIOD_MS
     results = {**judged, "frame_period_ms": FRAME_PERIOD_MS, "ms_per_frame": ms, "vs_stock": vs_stock,
+               "light": light,
                "earlier_target": {"ms": EARLIER_TARGET_MS, "met": ms <= EARLIER_TARGET_MS,
                                   "note": "absolute target of docs/segmentation.md, machine-dependent; not judged"},
                **results}
@@ -135,7 +152,8 @@ def test_bench_inference_ms_per_256_frame(tmp_path, repo_root, capfd):
     out.mkdir(parents=True, exist_ok=True)
     (out / "segment_inference.json").write_text(json.dumps(results, indent=2))
     print(json.dumps(results, indent=2))
-    say(capfd, judged["verdict"], vs_stock["verdict"],
+    say(capfd, judged["verdict"], vs_stock["verdict"], *([light["verdict"], f"  light / fast plan "
+        f"{light['vs_fast_plan']:.2f}"] if light else []),
         f"  earlier absolute target {EARLIER_TARGET_MS:.0f} ms: {'met' if ms <= EARLIER_TARGET_MS else 'not met'} "
         f"({ms:.0f} ms), not judged", f"results: {out / 'segment_inference.json'}")
     if not judged["goal_met"]:

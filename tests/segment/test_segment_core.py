@@ -163,6 +163,26 @@ def test_train_config_validation_and_model_folder(tmp_path):
     assert gpu.trainer_name == "nnUNetTrainer"
     assert TrainConfig(d, device="cuda", epochs=50).trainer_name == "nnUNetTrainerFluoEpochs"
     assert TrainConfig(d, target_spacing_mm=(1.0, 1.0)).plans_name == "nnUNetPlans_sp1x1"
+    light = TrainConfig(d, target_spacing_mm=(1.0, 1.0), features_base=16)
+    assert light.plans_name == "nnUNetPlans_sp1x1_f16" and light.base_plans_name == "nnUNetPlans_sp1x1"
+    with pytest.raises(ValueError, match="features_base"):
+        TrainConfig(d, features_base=0)
+
+
+def test_lighter_plans_scale_every_stage_and_keep_the_data():
+    from fluo_segment.train import lighter_plans
+
+    plans = {"plans_name": "nnUNetPlans", "configurations": {"2d": {
+        "data_identifier": "nnUNetPlans_2d",
+        "architecture": {"arch_kwargs": {"features_per_stage": [32, 64, 128, 256, 512, 512], "n_stages": 6}}}}}
+    out = lighter_plans(plans, 16, "nnUNetPlans_f16")
+    kw = out["configurations"]["2d"]["architecture"]["arch_kwargs"]
+    assert kw["features_per_stage"] == [16, 32, 64, 128, 256, 256] and kw["n_stages"] == 6
+    assert out["plans_name"] == "nnUNetPlans_f16"
+    assert out["configurations"]["2d"]["data_identifier"] == "nnUNetPlans_2d"
+    assert plans["configurations"]["2d"]["architecture"]["arch_kwargs"]["features_per_stage"][0] == 32  # a copy
+    with pytest.raises(ValueError, match="features_per_stage"):
+        lighter_plans({"configurations": {}}, 16, "x")
 
 
 def test_nnunet_finds_our_trainers_by_name():

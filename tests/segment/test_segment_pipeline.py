@@ -43,6 +43,27 @@ def test_training_writes_nnuners_standard_folders(tiny_model):
     assert int(debug["num_epochs"]) == 1 and int(debug["num_iterations_per_epoch"]) == 3
 
 
+def test_a_lighter_plan_trains_on_the_same_data_with_a_quarter_of_the_weights(tiny_model):
+    """``--features-base 16`` (issue 15): nnU-Net's network with half the features per stage, trained by
+    nnU-Net from the same preprocessed data, loaded and run by the predictor."""
+    from fluo_segment.predict import FemurSegmenter, PredictorConfig
+    from fluo_segment.train import TrainConfig, train
+
+    light = train(TrainConfig(tiny_model["dataset"], fold=0, epochs=1, iterations=3, features_base=16))
+    assert light.name == "nnUNetTrainerFluoCPU__nnUNetPlans_f16__2d"
+    plans = json.loads((light / "plans.json").read_text())
+    full = json.loads((tiny_model["model"] / "plans.json").read_text())
+    feats = plans["configurations"]["2d"]["architecture"]["arch_kwargs"]["features_per_stage"]
+    assert feats == [f // 2 for f in full["configurations"]["2d"]["architecture"]["arch_kwargs"]["features_per_stage"]]
+    # the same preprocessed data (nnU-Net did not preprocess again)
+    assert plans["configurations"]["2d"]["data_identifier"] == full["configurations"]["2d"]["data_identifier"]
+    segs = [FemurSegmenter(m, PredictorConfig(threads=2)) for m in (tiny_model["model"], light)]
+    n_weights = [sum(p.numel() for p in s._predictor.network.parameters()) for s in segs]
+    assert 0.2 < n_weights[1] / n_weights[0] < 0.3, n_weights  # ~1/4: weights go with in x out features
+    img = synthetic_frames(1, SIZE, seed=5)[0].image
+    assert segs[1].predict(img).shape == (SIZE, SIZE)
+
+
 def test_predictor_loads_once_and_predicts_any_size(tiny_model):
     from fluo_segment.predict import FemurSegmenter, PredictorConfig, find_model_folder
 

@@ -6,6 +6,7 @@ per epoch: losses, pseudo Dice, epoch time)::
     nnUNetv2_extract_fingerprint -d NNN -np 1 --verify_dataset_integrity
     nnUNetv2_plan_experiment -d NNN [-overwrite_target_spacing ... -overwrite_plans_name ...]
     nnUNetv2_preprocess -d NNN -plans_name PLANS -c 2d -np 1
+    [PLANS_fN.json: PLANS with N features in the first stage (--features-base), the same data]
     cp DatasetNNN_X/splits_final.json $nnUNet_preprocessed/DatasetNNN_X/    (our folds, thesis 2.3.2)
     nnUNetv2_train NNN 2d FOLD -tr TRAINER -p PLANS -device cpu|cuda
 
@@ -42,7 +43,7 @@ import numpy as np
 
 from fluo_segment.env import NnunetFolders, nnunet_env
 
-__all__ = ["TrainConfig", "main", "model_folder", "plan_and_preprocess", "train"]
+__all__ = ["TrainConfig", "lighter_plans", "main", "model_folder", "plan_and_preprocess", "train"]
 
 CPU_TRAINER = "nnUNetTrainerFluoCPU"
 GPU_TRAINER = "nnUNetTrainer"
@@ -70,6 +71,11 @@ class TrainConfig:
     target_spacing_mm : (row, col) or None
         nnU-Net's ``-overwrite_target_spacing``: the network works at this pixel size and nnU-Net
         resamples inputs and outputs (a coarser spacing makes inference faster).
+    features_base : int or None
+        Features of the network's first stage; every stage's count is scaled by the same factor
+        (:func:`lighter_plans`; nnU-Net plans 32, doubling per stage up to 512). 16 halves the width: about
+        a quarter of the multiply-adds, for a CPU that must keep pace with the stream (issue 15). None =
+        nnU-Net's plan.
     replan : bool
         Run planning/preprocessing again even when plans exist.
     resume : bool
@@ -89,6 +95,7 @@ class TrainConfig:
     device: str = "cpu"
     plans: str = "nnUNetPlans"
     target_spacing_mm: tuple[float, float] | None = None
+    features_base: int | None = None
     replan: bool = False
     resume: bool = False
     threads: int = 2
@@ -105,7 +112,7 @@ class TrainConfig:
             raise ValueError(f"device must be 'cpu' or 'cuda', got {self.device!r}")
         if self.fold != "all" and (not isinstance(self.fold, int) or self.fold < 0):
             raise ValueError(f"fold must be a non-negative integer or 'all', got {self.fold!r}")
-        for name in ("epochs", "iterations", "batch_size"):
+        for name in ("epochs", "iterations", "batch_size", "features_base"):
             v = getattr(self, name)
             if v is not None and (not isinstance(v, int) or v < 1):
                 raise ValueError(f"{name} must be a positive integer, got {v!r}")
@@ -127,11 +134,17 @@ class TrainConfig:
         return t
 
     @property
-    def plans_name(self) -> str:
+    def base_plans_name(self) -> str:
+        """The plans nnU-Net's planner writes (and preprocesses for)."""
         if self.target_spacing_mm is None:
             return self.plans
         r, c = self.target_spacing_mm
         return f"{self.plans}_sp{r:g}x{c:g}".replace(".", "p")
+
+    @property
+    def plans_name(self) -> str:
+        """The plans trained with: :attr:`base_plans_name`, ``_f<features_base>`` for a lighter network."""
+        return self.base_plans_name + ("" if self.features_base is None else f"_f{self.features_base}")
 
 
 def _tool(name: str) -> str:
@@ -172,8 +185,8 @@ def plan_and_preprocess(cfg: TrainConfig, *, log=None) -> Path:
     then our ``splits_final.json`` goes next to the plans. Returns the preprocessed dataset folder."""
     folders = cfg.folders
     pre = folders.preprocessed / Path(cfg.dataset_dir).name
-    plans_file = pre / f"{cfg.plans_name}.json"
-    if cfg.replan or not (plans_file.is_file() and (pre / f"{cfg.plans_name}_2d").is_dir()):
+    plans_file = pre / f"{cfg.base_plans_name}.json"
+    if cfg.replan or not (plans_file.is_file() and (pre / f"{cfg.base_plans_name}_2d").is_dir()):
         env = nnunet_env(folders, device=cfg.device, training=False, threads=cfg.threads)
         d = str(cfg.dataset_id)
         t0 = time.monotonic()
@@ -187,15 +200,62 @@ def plan_and_preprocess(cfg: TrainConfig, *, log=None) -> Path:
             first = float(np.median([s[0] for s in fp["spacings"]]))
             r, c = cfg.target_spacing_mm
             plan_cmd += ["-overwrite_target_spacing", repr(first), str(float(r)), str(float(c)),
-                         "-overwrite_plans_name", cfg.plans_name]
+                         "-overwrite_plans_name", cfg.base_plans_name]
         _run(plan_cmd, env, log=log)
-        _run([_tool("nnUNetv2_preprocess"), "-d", d, "-plans_name", cfg.plans_name, "-c", "2d", "-np", "1"],
+        _run([_tool("nnUNetv2_preprocess"), "-d", d, "-plans_name", cfg.base_plans_name, "-c", "2d", "-np", "1"],
              env, log=log)
         print(f"planning and preprocessing took {time.monotonic() - t0:.0f} s", flush=True)
+    if cfg.features_base is not None:  # the same preprocessed data, a narrower network
+        plans = lighter_plans(json.loads(plans_file.read_text()), cfg.features_base, cfg.plans_name)
+        (pre / f"{cfg.plans_name}.json").write_text(json.dumps(plans, indent=2))
     splits = Path(cfg.dataset_dir) / "splits_final.json"
     if splits.is_file():
         shutil.copyfile(splits, pre / "splits_final.json")
     return pre
+
+
+def lighter_plans(plans: dict, features_base: int, plans_name: str) -> dict:
+    """nnU-Net plans whose 2-D network has ``features_base`` features in its first stage.
+
+    Every stage's count is scaled by ``features_base`` / the plan's first count (rounded, at least 1), so
+    the shape of the network (stages, kernels, strides, convolutions per stage) stays nnU-Net's; the
+    preprocessed data are shared with the original plans (same ``data_identifier``). A convolution's
+    multiply-adds go with the product of its in and out features: half the width, about a quarter of
+    the work.
+
+    Parameters
+    ----------
+    plans : dict
+        nnU-Net plans (``nnUNetPlans.json``), with ``configurations["2d"]["architecture"]["arch_kwargs"]
+        ["features_per_stage"]``.
+    features_base : int
+        Features of the first stage (>= 1).
+    plans_name : str
+        ``plans_name`` of the result (the file's stem).
+
+    Returns
+    -------
+    dict
+        A copy; ``plans`` is not changed.
+
+    Raises
+    ------
+    ValueError
+        The plans have no 2-D network with ``features_per_stage``, or ``features_base`` < 1.
+    """
+    if int(features_base) < 1:
+        raise ValueError(f"features_base must be >= 1, got {features_base}")
+    out = json.loads(json.dumps(plans))
+    try:
+        kw = out["configurations"]["2d"]["architecture"]["arch_kwargs"]
+        feats = [int(f) for f in kw["features_per_stage"]]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"plans {plans.get('plans_name', '?')!r}: no 2d architecture features_per_stage "
+                         f"({exc})") from None
+    scale = int(features_base) / feats[0]
+    kw["features_per_stage"] = [max(1, round(f * scale)) for f in feats]
+    out["plans_name"] = plans_name
+    return out
 
 
 def train(cfg: TrainConfig, *, log=None) -> Path:
@@ -264,6 +324,9 @@ def build_parser(prog: str = "fluo segment train") -> argparse.ArgumentParser:
                    help=f"training device (default here: {default_device})")
     p.add_argument("--target-spacing-mm", type=float, nargs=2, metavar=("ROW", "COL"), default=None,
                    help="nnU-Net -overwrite_target_spacing: pixel size (mm) the network works at")
+    p.add_argument("--features-base", type=int, default=None, metavar="N",
+                   help="features of the network's first stage, every stage scaled alike (nnU-Net plans 32; "
+                        "16: about 4x fewer multiply-adds, for CPU inference at the stream's pace)")
     p.add_argument("--replan", action="store_true", help="plan and preprocess again")
     p.add_argument("--continue", dest="resume", action="store_true",
                    help="go on from the latest checkpoint (nnU-Net --c): after an interruption, or with a "
@@ -285,7 +348,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
         dataset_dir=Path(args.dataset_dir), fold=fold, trainer=args.trainer, epochs=args.epochs,
         iterations=args.iterations, batch_size=args.batch_size, device=args.device,
         target_spacing_mm=tuple(args.target_spacing_mm) if args.target_spacing_mm else None,
-        replan=args.replan, resume=args.resume, threads=args.threads,
+        features_base=args.features_base, replan=args.replan, resume=args.resume, threads=args.threads,
         preprocessed=Path(args.preprocessed) if args.preprocessed else None,
         results=Path(args.results) if args.results else None,
     )
