@@ -49,7 +49,9 @@ def test_a_lighter_plan_trains_on_the_same_data_with_a_quarter_of_the_weights(ti
     from fluo_segment.predict import FemurSegmenter, PredictorConfig
     from fluo_segment.train import TrainConfig, train
 
-    light = train(TrainConfig(tiny_model["dataset"], fold=0, epochs=1, iterations=3, features_base=16))
+    # its own results folder (the other tests find the one model of the default folder); the same preprocessed one
+    light = train(TrainConfig(tiny_model["dataset"], fold=0, epochs=1, iterations=3, features_base=16,
+                              results=tiny_model["root"] / "nnUNet_results_light"))
     assert light.name == "nnUNetTrainerFluoCPU__nnUNetPlans_f16__2d"
     plans = json.loads((light / "plans.json").read_text())
     full = json.loads((tiny_model["model"] / "plans.json").read_text())
