@@ -227,8 +227,10 @@ def test_a_killed_calibration_is_restarted_and_publishes_the_camera_again(walk, 
     assert out["ended_early"] is None, out["ended_early"]
     assert [e["role"] for e in sup["exits"]] == ["calibration"] and [r["role"] for r in sup["restarts"]] == [
         "calibration"]
-    assert "error" not in out["nodes"]["calibration"]
-    assert out["topics"]["/calib/camera"] >= 2  # the predecessor's and the successor's
+    cal = out["nodes"]["calibration"]  # the successor's summary
+    assert "error" not in cal and cal["published"]["/calib/camera"] >= 1  # it published the camera again
+    # (the runner counts the successor's latched camera only if the run lasts until it has matched it)
+    assert out["topics"]["/calib/camera"] >= 1
     # the camera is latched: no frame waits for it in vain, nothing is lost
     assert "calibration" not in sup["lost_frames"] and out["dropped"] == 0 and rc == 0
     assert out["topics"]["/segment/mask"] == out["topics"]["/sync/markers"]
