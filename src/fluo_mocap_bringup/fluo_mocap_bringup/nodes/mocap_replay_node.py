@@ -34,16 +34,10 @@ ROLE = "mocap_replay"
 
 def _parse_backlogs(text: str) -> dict[str, int]:
     """``"segmentation:4, registration:2"`` -> ``{"segmentation": 4, "registration": 2}``."""
-    out = {}
-    for item in parse_roles(text):
-        role, sep, n = item.partition(":")
-        try:
-            value = int(n)
-        except ValueError:
-            value = 0
-        if not sep or value < 1:
-            raise ValueError(f"mocap_replay: parameter 'backlog_by' item {item!r} must be role:N with N >= 1")
-        out[role.strip()] = value
+    out = parse_counts(text, what="backlog_by")
+    for role, n in out.items():
+        if n < 1:
+            raise ValueError(f"mocap_replay: parameter 'backlog_by' item {role}:{n} must be role:N with N >= 1")
     return out
 
 
