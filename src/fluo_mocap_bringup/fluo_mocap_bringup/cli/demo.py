@@ -1,6 +1,7 @@
 """``fluo demo``: what ``make run`` does.
 
-Steps (each prints what it does and how long it took; a failed step is reported and the rest go on):
+Steps (each prints what it does, a progress line while it runs and how long it took; a failed step is
+reported and the rest go on):
 
 1. ``fluo info`` over the small fixtures in ``bags/fixtures``;
 2. phantom sessions in ``bags/sessions/demo`` (a walk and, beside it, the calibration box and pendulum
@@ -10,14 +11,20 @@ Steps (each prints what it does and how long it took; a failed step is reported 
    a quarter of real time: on 2 CPU cores the segmentation node (no nnU-Net model here, so the classical
    baseline) needs ~50-160 ms a frame beside the other nodes, more than the 67 ms between frames, and in
    real time it would skip frames (counted and listed in the summary). At 0.25x nothing is dropped;
-5. ``fluo bag info`` of the recording and the stage evaluations that are available (registration: three
-   frames from the MoCap starts and by tracking, metric NED; the full table takes ``fluo eval register``);
-6. a report: ``OUT/report.md`` and ``OUT/report.json`` (every step, its exit code, its JSON), plots in
-   ``OUT/plots``.
+5. ``fluo bag info`` of the recording and the stage evaluations that are available: the projection check,
+   the initial pose, the segmentation (``fluo eval segment``: the nnU-Net model of ``--model``, else the one
+   ``make segment-long`` trains under ``runs/segment/long`` when it is there, else the classical baseline
+   alone) and the registration (three frames from the MoCap starts and by tracking, metric NED; the full
+   table takes ``fluo eval register``);
+6. the report (:mod:`fluo_mocap_bringup.report`): ``OUT/report.html`` (self-contained: a summary table of
+   every stage, ours against the thesis and the goal, then a section per stage with its figures),
+   ``OUT/report.json`` (every number of it) and ``OUT/report.md``; the summary table is printed too. The
+   plots lie in ``OUT/plots``.
 
 Example::
 
-    fluo demo --out runs/latest            # about a minute on 2 cores (sessions are made once)
+    fluo demo --out runs/latest            # ~3 min on 2 cores once the sessions exist (~8-10 min before)
+    fluo demo --out runs/latest --model runs/segment/long/nnUNet_results/Dataset510_Femur/<model folder>
     fluo demo --out runs/latest --quick    # fixtures only (seconds)
 """
 
@@ -28,6 +35,7 @@ import json
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,12 +46,18 @@ __all__ = ["main"]
 
 #: Replay speed of the demo graph (see step 4).
 DEMO_RATE = 0.25
+#: Where ``make segment-long`` leaves its nnU-Net results (tests/bench/segment_long_run.sh).
+SEGMENT_LONG_RESULTS = Path("runs/segment/long/nnUNet_results")
+#: A running step prints its latest progress line at most this often, s.
+PROGRESS_EVERY_S = 10.0
 
 
 @dataclass
 class Step:
     name: str
     argv: list[str]
+    stage: str | None = None
+    plots: Path | None = None
     returncode: int | None = None
     seconds: float = 0.0
     json: object = None
@@ -55,20 +69,63 @@ def _fluo(args: list[str]) -> list[str]:
     return [sys.executable, "-m", "fluo_mocap_bringup.cli", *args]
 
 
+class _Progress:
+    """Reads a child's stderr, keeps all of it and its latest line (``\\r`` or ``\\n`` ended)."""
+
+    def __init__(self, stream):
+        self.chunks: list[str] = []
+        self.latest = ""
+        self.changed = False
+        self._buf = ""
+        self._thread = threading.Thread(target=self._read, args=(stream,), daemon=True)
+        self._thread.start()
+
+    def _read(self, stream) -> None:
+        for piece in iter(lambda: stream.read1(4096) if hasattr(stream, "read1") else stream.read(4096), b""):
+            text = piece.decode("utf-8", "replace")
+            self.chunks.append(text)
+            self._buf += text.replace("\r", "\n")
+            *done, self._buf = self._buf.split("\n")
+            lines = [ln.strip() for ln in done if ln.strip()]
+            if lines:
+                self.latest, self.changed = lines[-1], True
+
+    def join(self) -> str:
+        self._thread.join()
+        return "".join(self.chunks)
+
+
 def _run(step: Step, log) -> Step:
+    """Run one ``fluo`` step: its stdout is kept (JSON), its stderr passed through as a progress line every
+    :data:`PROGRESS_EVERY_S` seconds while it runs."""
     print(f"==> {step.name}: fluo {' '.join(step.argv)}", flush=True)
     t0 = time.perf_counter()
-    proc = subprocess.run(_fluo(step.argv), capture_output=True, text=True)
+    proc = subprocess.Popen(_fluo(step.argv), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    out_chunks: list[bytes] = []
+    reader = threading.Thread(target=lambda: out_chunks.append(proc.stdout.read()), daemon=True)
+    reader.start()
+    progress = _Progress(proc.stderr)
+    while True:
+        try:
+            proc.wait(timeout=PROGRESS_EVERY_S)
+            break
+        except subprocess.TimeoutExpired:
+            elapsed = time.perf_counter() - t0
+            line = progress.latest[:100] if progress.changed else "running"
+            progress.changed = False
+            print(f"    [{elapsed:4.0f} s] {line}", flush=True)
+    reader.join()
+    stderr = progress.join()
     step.seconds = time.perf_counter() - t0
     step.returncode = proc.returncode
-    out = proc.stdout.strip()
-    step.tail = "\n".join((out + "\n" + proc.stderr.strip()).strip().splitlines()[-15:])
+    out = b"".join(out_chunks).decode("utf-8", "replace").strip()
+    step.tail = "\n".join((out[-4000:] + "\n" + stderr.strip()).strip().splitlines()[-15:])
     if "--json" in step.argv and out:
         try:
             step.json = json.loads(out)
         except json.JSONDecodeError:
             step.json = None
-    log.write(f"$ fluo {' '.join(step.argv)}\n{proc.stdout}\n{proc.stderr}\n")
+    log.write(f"$ fluo {' '.join(step.argv)}\n{out}\n{stderr}\n")
     status = "ok" if proc.returncode == 0 else f"FAILED (exit {proc.returncode})"
     print(f"    {status} in {step.seconds:.1f} s", flush=True)
     if proc.returncode != 0:
@@ -100,7 +157,27 @@ def _fixtures(root: Path) -> list[Path]:
     return [p for p in keep if p.is_file()] + sess
 
 
+def find_segment_model(root: Path) -> Path | None:
+    """The nnU-Net model ``make segment-long`` trained (a model folder under :data:`SEGMENT_LONG_RESULTS` with
+    ``plans.json`` and a ``fold_*/checkpoint_final.pth``), or None."""
+    results = root / SEGMENT_LONG_RESULTS
+    if not results.is_dir():
+        return None
+    found = sorted(p.parent for p in results.glob("*/*/plans.json")
+                   if any(p.parent.glob("fold_*/checkpoint_final.pth")))
+    return found[-1] if found else None
+
+
+def _plot_files(step: Step, out: Path) -> list[str]:
+    if step.plots is None or not step.plots.exists():
+        return []
+    files = [step.plots] if step.plots.is_file() else sorted(step.plots.rglob("*.png"))
+    return [f.relative_to(out).as_posix() for f in files]
+
+
 def main(argv: list[str] | None = None) -> int:
+    from fluo_mocap_bringup.report import build_report, terminal_table, write_report
+
     ap = argparse.ArgumentParser(prog="fluo demo", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, default=Path("runs/latest"), help="report folder (default runs/latest)")
@@ -108,6 +185,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="where the phantom sessions live (default bags/sessions/demo)")
     ap.add_argument("--seconds", type=float, default=6.0, help="length of the phantom walk in s (default 6)")
     ap.add_argument("--scale", type=float, default=0.25, help="detector downscale of the walk (default 0.25)")
+    ap.add_argument("--model", type=Path, default=None,
+                    help="nnU-Net model folder for `fluo eval segment` (default: the one `make segment-long` "
+                         f"wrote under {SEGMENT_LONG_RESULTS} if any, else the classical baseline)")
     ap.add_argument("--quick", action="store_true", help="only `fluo info` over the fixtures")
     ap.add_argument("--regenerate", action="store_true", help="rebuild the phantom sessions")
     args = ap.parse_args(argv)
@@ -115,37 +195,32 @@ def main(argv: list[str] | None = None) -> int:
     root = Path.cwd()
     out = args.out
     (out / "plots").mkdir(parents=True, exist_ok=True)
+    model = args.model if args.model is not None else find_segment_model(root)
     steps: list[Step] = []
     t_start = time.perf_counter()
     with open(out / "demo.log", "w") as log:
         for f in _fixtures(root):
-            steps.append(_run(Step(f"info {f.name}", ["info", str(f), "--json"]), log))
+            steps.append(_run(Step(f"info {f.name}", ["info", str(f), "--json"], stage="info"), log))
         if not args.quick:
-            steps += _pipeline(args, out, log)
-    report = {
-        "seconds": round(time.perf_counter() - t_start, 1),
-        "steps": [{"name": s.name, "command": "fluo " + " ".join(s.argv), "returncode": s.returncode,
-                   "seconds": round(s.seconds, 2), "json": s.json, **s.extra} for s in steps],
-    }
-    (out / "report.json").write_text(json.dumps(report, indent=2, default=str))
-    lines = ["# fluo demo report", "", f"Total {report['seconds']} s.", "",
-             "| step | exit | seconds |", "|---|---|---|"]
-    lines += [f"| {s.name} | {s.returncode} | {s.seconds:.1f} |" for s in steps]
-    for s in steps:
-        if s.json is not None and not s.name.startswith("info "):
-            lines += ["", f"## {s.name}", "", "```json", json.dumps(s.json, indent=2, default=str)[:4000], "```"]
-    plots = sorted((out / "plots").rglob("*.png"))
-    if plots:
-        lines += ["", "## Plots", ""] + [f"![{p.stem}]({p.relative_to(out)})" for p in plots]
-    (out / "report.md").write_text("\n".join(lines) + "\n")
+            steps += _pipeline(args, out, log, model)
+    wall_s = round(time.perf_counter() - t_start, 1)
+    step_dicts = [{"name": s.name, "stage": s.stage, "command": "fluo " + " ".join(s.argv),
+                   "returncode": s.returncode, "seconds": round(s.seconds, 2), "json": s.json, "tail": s.tail,
+                   "plots": _plot_files(s, out), **s.extra} for s in steps]
+    report = build_report(step_dicts, rate=DEMO_RATE, wall_s=wall_s,
+                          segment_model=None if model is None else str(model))
+    paths = write_report(report, out)
     failed = [s.name for s in steps if s.returncode != 0]
-    print(f"\nreport: {out / 'report.md'} ({len(steps)} steps, {len(failed)} failed)")
+    print("\n" + terminal_table(report))
+    c = report["counts"]
+    print(f"\nreport: {paths['html']} (also {paths['json'].name}, {paths['md'].name}); {len(steps)} steps, "
+          f"{len(failed)} failed; {c['pass']} rows pass, {c['fail']} fail; {wall_s:.0f} s in all")
     if failed:
         print("failed steps: " + ", ".join(failed))
     return 1 if failed else 0
 
 
-def _pipeline(args, out: Path, log) -> list[Step]:
+def _pipeline(args, out: Path, log, model: Path | None) -> list[Step]:
     commands, stages = verbs(), eval_stages()
     steps: list[Step] = []
     if not _has(commands, "phantom"):
@@ -154,36 +229,51 @@ def _pipeline(args, out: Path, log) -> list[Step]:
     sess = args.sessions
     walk = sess / "walk"
     box, pend = sess / "walk_box", sess / "walk_pendulum"  # written beside the walk by --with-calibration
+    plots = out / "plots"
     if args.regenerate or not all((f / "session.yaml").is_file() for f in (walk, box, pend)):
         steps.append(_run(Step("phantom walk + box + pendulum", [
             "phantom", str(walk), "--kind", "walk", "--seed", "3", "--seconds", str(args.seconds),
-            "--scale", str(args.scale), "--with-calibration", "--box-depth-mm", "300", "--preview", "--quiet"]), log))
-    plots = out / "plots"
+            "--scale", str(args.scale), "--with-calibration", "--box-depth-mm", "300", "--preview", "--quiet"],
+            stage="phantom"), log))
     if (walk / "preview.png").is_file():
         shutil.copy(walk / "preview.png", plots / "phantom_preview.png")
+        if not steps or steps[-1].stage != "phantom":  # sessions reused: the preview still goes in the report
+            steps.append(Step("phantom (reused)", ["phantom", str(walk)], stage="phantom", returncode=0,
+                              plots=plots / "phantom_preview.png"))
+        else:
+            steps[-1].plots = plots / "phantom_preview.png"
     if _has(commands, "calibrate"):
-        steps.append(_run(Step("calibrate box", ["calibrate", str(box), "--json"]), log))
+        steps.append(_run(Step("calibrate box", ["calibrate", str(box), "--json", "--plots", str(plots / "calibrate")],
+                               stage="calibrate", plots=plots / "calibrate"), log))
     if _has(stages, "sync"):
-        steps.append(_run(Step("eval sync", ["eval", "sync", str(pend), "--json", "--plots", str(plots / "sync")]),
-                          log))
+        steps.append(_run(Step("eval sync", ["eval", "sync", str(pend), "--json", "--plots", str(plots / "sync")],
+                               stage="sync", plots=plots / "sync"), log))
     if _has(commands, "run"):
         bag = out / "walk.mcap"
         summary = out / "run_summary.json"
+        summary.unlink(missing_ok=True)
         steps.append(_run(Step("run graph", ["run", str(walk), "--rate", str(DEMO_RATE), "--record", str(bag),
-                                              "--summary-json", str(summary)]), log))
+                                              "--summary-json", str(summary)], stage="run"), log))
         if summary.is_file():
             steps[-1].json = json.loads(summary.read_text())
         if bag.exists() and _has(commands, "bag"):
-            steps.append(_run(Step("bag info", ["bag", "info", str(bag)]), log))
+            steps.append(_run(Step("bag info", ["bag", "info", str(bag), "--json"], stage="bag"), log))
     if _has(stages, "projection"):
         steps.append(_run(Step("eval projection", ["eval", "projection", str(pend), "--json",
-                                                   "--plots", str(plots / "projection")]), log))
+                                                   "--plots", str(plots / "projection")],
+                               stage="projection", plots=plots / "projection"), log))
     if _has(stages, "init"):
-        steps.append(_run(Step("eval init", ["eval", "init", str(walk), "--json", "--plots", str(plots / "init")]),
-                          log))
+        steps.append(_run(Step("eval init", ["eval", "init", str(walk), "--json", "--plots", str(plots / "init")],
+                               stage="init", plots=plots / "init"), log))
+    if _has(stages, "segment"):
+        which = ["--model", str(model)] if model is not None else ["--baseline-only"]
+        steps.append(_run(Step("eval segment", ["eval", "segment", str(walk), *which, "--json",
+                                                "--plots", str(plots / "segment")],
+                               stage="segment", plots=plots / "segment"), log))
     if _has(stages, "register"):
         # a taste (~30 s): the full table is `fluo eval register` with its defaults (docs/registration.md)
         steps.append(_run(Step("eval register", ["eval", "register", str(walk), "--frames", "3", "--strategies",
                                                  "mocap_normal,tracking", "--metrics", "ned", "--json",
-                                                 "--plots", str(plots / "register")]), log))
+                                                 "--plots", str(plots / "register")],
+                               stage="register", plots=plots / "register"), log))
     return steps
