@@ -14,8 +14,11 @@ a terminal table.
 
 Rules the rows follow:
 
-* a thesis number comes from the one constant that holds it (:mod:`.thesis`, the stages' own); where the
-  thesis has none, the row's ``thesis`` is None and is shown as "—";
+* a thesis number comes from the one constant that holds it: the stages that have their own constants put
+  them in their JSON (``fluo eval init``: ``thesis`` = :data:`fluo_init.evaluate.THESIS_TABLE_3_1` and
+  ``THESIS_TABLE_3_2``; ``fluo eval register``: ``thesis`` = :data:`fluo_register.evaluate.THESIS` and its
+  ``success_thresholds``), read from there so that bringup imports no stage (the stages stay plug-ins); the
+  others are in :mod:`.thesis`. Where the thesis has none, the row's ``thesis`` is None, shown as "—";
 * a goal is the issue's where it states one (:data:`GOALS` cites it), else the project's and says so;
 * a step that failed gives its stage one row with ``status`` "failed" and the step's error tail; a stage
   that did not run gives one row with ``status`` "missing"; neither hides the other stages.
@@ -29,11 +32,7 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import PurePath
 
-from fluo_init.evaluate import THESIS_TABLE_3_1, THESIS_TABLE_3_2
 from fluo_mocap_bringup.report.thesis import THESIS_PROJECTION, THESIS_SEGMENT, THESIS_SYNC
-from fluo_register.evaluate import SUCCESS as REGISTER_SUCCESS
-from fluo_register.evaluate import THESIS as THESIS_REGISTER
-from fluo_register.optimise import BOUNDS
 
 __all__ = ["GOALS", "STAGES", "STATUSES", "Goal", "build_report", "figure_caption", "fmt_number", "gap_text",
            "pair_gaps", "segment_extremes", "summary_rows"]
@@ -60,15 +59,25 @@ WALL_GOAL_S = 900.0
 
 @dataclass(frozen=True)
 class Goal:
-    """A goal on one quantity: ``op`` one of ``<=``, ``>=``, ``abs<=``, ``==``; ``why`` cites its source."""
+    """A goal on one quantity: ``op`` one of ``<=``, ``>=``, ``abs<=``, ``==``; ``why`` cites its source.
+
+    ``value`` None: the thesis's own number for the row, in magnitude ("no worse than the thesis"), resolved
+    by :meth:`resolve` where the row is made.
+    """
 
     op: str
-    value: float
+    value: float | None
     why: str
 
     def __post_init__(self):
         if self.op not in ("<=", ">=", "abs<=", "=="):
             raise ValueError(f"Goal.op: {self.op!r} is not one of <=, >=, abs<=, ==")
+
+    def resolve(self, thesis: float | None) -> Goal | None:
+        """This goal with the thesis's magnitude filled in (None when it needs one and there is none)."""
+        if self.value is not None:
+            return self
+        return None if thesis is None else Goal(self.op, abs(float(thesis)), self.why)
 
     def met(self, x: float) -> bool:
         """Whether ``x`` meets the goal."""
@@ -85,7 +94,6 @@ class Goal:
         return f"{sym} {fmt_number(self.value)}{(' ' + unit) if unit else ''}"
 
 
-_NORMAL = BOUNDS["normal"]
 #: Every goal of the summary, by (stage, quantity key), with where it comes from.
 GOALS: dict[tuple[str, str], Goal] = {
     ("sync", "timing_mean_ms"): Goal("<=", THESIS_SYNC["timing_mean_ms"], "no worse than the thesis"),
@@ -98,12 +106,12 @@ GOALS: dict[tuple[str, str], Goal] = {
     ("projection", "error_px_mean"): Goal("<=", THESIS_PROJECTION["error_px_mean"], "no worse than the thesis"),
     ("projection", "error_mm_mean"): Goal("<=", THESIS_PROJECTION["error_mm_mean"], "no worse than the thesis"),
     ("projection", "tube_rms_mm"): Goal("<=", 0.5, "project: rigid tube-cluster fit"),
-    ("init", "x"): Goal("abs<=", _NORMAL.translation_mm[0], "inside the Normal search range (thesis Table 2.2)"),
-    ("init", "y"): Goal("abs<=", _NORMAL.translation_mm[1], "inside the Normal search range (thesis Table 2.2)"),
-    ("init", "z"): Goal("abs<=", _NORMAL.translation_mm[2], "inside the Normal search range (thesis Table 2.2)"),
-    ("init", "alpha"): Goal("abs<=", _NORMAL.rotation_deg[0], "inside the Normal search range (thesis Table 2.2)"),
-    ("init", "beta"): Goal("abs<=", _NORMAL.rotation_deg[1], "inside the Normal search range (thesis Table 2.2)"),
-    ("init", "gamma"): Goal("abs<=", _NORMAL.rotation_deg[2], "inside the Normal search range (thesis Table 2.2)"),
+    ("init", "x"): Goal("abs<=", None, "no worse than the thesis (Table 3.2, signed mean)"),
+    ("init", "y"): Goal("abs<=", None, "no worse than the thesis (Table 3.2, signed mean)"),
+    ("init", "z"): Goal("abs<=", None, "no worse than the thesis (Table 3.2, signed mean)"),
+    ("init", "alpha"): Goal("abs<=", None, "no worse than the thesis (Table 3.2, signed mean)"),
+    ("init", "beta"): Goal("abs<=", None, "no worse than the thesis (Table 3.2, signed mean)"),
+    ("init", "gamma"): Goal("abs<=", None, "no worse than the thesis (Table 3.2, signed mean)"),
     ("init", "method_difference_mm"): Goal("<=", 2.0, "project: the two shaft definitions agree"),
     ("segment", "dice_mean"): Goal(">=", 0.9, "issue 6: Dice >= 0.9 on an unseen subject"),
     ("segment", "hd95_px_mean"): Goal("<=", 5.0, "project"),
@@ -183,6 +191,7 @@ def _row(stage: str, key: str, quantity: str, ours, unit: str, thesis=None, *, g
          note: str = "") -> dict:
     v = _num(ours)
     g = goal if goal is not None else GOALS.get((stage, key))
+    g = None if g is None else g.resolve(_num(thesis))
     if v is None:
         status, ok = "no value", None
     elif g is None:
@@ -237,17 +246,23 @@ def _projection_rows(j: Mapping) -> list[dict]:
     ]
 
 
+def _init_thesis(j: Mapping) -> tuple[Mapping, Mapping]:
+    """Thesis Tables 3.2 (signed means) and 3.1 (AD_AP vs THI) as ``fluo eval init`` reports them."""
+    return _get(j, "thesis", "table_3_2_signed_mean") or {}, _get(j, "thesis", "table_3_1_difference") or {}
+
+
 def _init_rows(j: Mapping) -> list[dict]:
     ad = _get(j, "methods", "AD_AP") or {}
+    table_3_2, table_3_1 = _init_thesis(j)
     rows = []
     for a in _AXES:
         rows.append(_row("init", a, f"AD_AP signed error, translation {a}", _get(ad, "signed_translation_error_mm", a),
-                         "mm", THESIS_TABLE_3_2["translation_mm"][a]))
+                         "mm", _get(table_3_2, "translation_mm", a)))
     for a in _ANGLES:
         rows.append(_row("init", a, f"AD_AP signed error, rotation {a} ({_ANGLE_THESIS[a]})",
-                         _get(ad, "signed_rotation_error_deg", a), "deg", THESIS_TABLE_3_2["rotation_deg"][a]))
+                         _get(ad, "signed_rotation_error_deg", a), "deg", _get(table_3_2, "rotation_deg", a)))
     rows.append(_row("init", "method_difference_mm", "AD_AP vs THI, translation difference",
-                     _get(j, "method_difference", "translation_mm"), "mm", THESIS_TABLE_3_1["translation_mm"]))
+                     _get(j, "method_difference", "translation_mm"), "mm", table_3_1.get("translation_mm")))
     return rows
 
 
@@ -268,15 +283,16 @@ def _segment_rows(j: Mapping) -> list[dict]:
 
 
 def _register_rows(j: Mapping) -> list[dict]:
+    ok = j.get("success_thresholds") or {}
     rows = []
     for s, by_metric in (j.get("table") or {}).items():
         for m, cell in (by_metric or {}).items():
             n = cell.get("registrations", 0) if isinstance(cell, Mapping) else 0
             rows.append(_row("register", s, f"success rate, {s} / {m}", cell.get("success_rate") if n else None, "",
                              goal=GOALS.get(("register", s)),
-                             note=f"{n} registrations; success: in-plane ≤ {REGISTER_SUCCESS['in_plane_mm']} mm, "
-                                  f"out-of-plane ≤ {REGISTER_SUCCESS['out_of_plane_mm']} mm, "
-                                  f"rotations ≤ {REGISTER_SUCCESS['rotation_deg']} deg"))
+                             note=f"{n} registrations; success: in-plane ≤ {ok.get('in_plane_mm')} mm, "
+                                  f"out-of-plane ≤ {ok.get('out_of_plane_mm')} mm, "
+                                  f"rotations ≤ {ok.get('rotation_deg')} deg"))
     return rows or [_row("register", "table", "success rate", None, "")]
 
 
@@ -468,21 +484,22 @@ def _projection_section(j: Mapping) -> tuple[list[str], list[dict]]:
 def _init_section(j: Mapping) -> tuple[list[str], list[dict]]:
     methods = j.get("methods") or {}
     ad, thi = methods.get("AD_AP") or {}, methods.get("THI") or {}
+    table_3_2, table_3_1 = _init_thesis(j)
     rows = []
     for a, unit, group, tk in [(a, "mm", "translation", "translation_mm") for a in _AXES] + \
                               [(a, "deg", "rotation", "rotation_deg") for a in _ANGLES]:
         sk = f"signed_{group}_error_{unit}"
-        bound = GOALS[("init", a)].value
         rows.append([a if group == "translation" else f"{a} ({_ANGLE_THESIS[a]})",
                      _get(ad, sk, a), _get(ad, f"sd_{group}_error_{unit}", a), _get(ad, f"{group}_error_{unit}", a),
-                     _get(thi, sk, a), THESIS_TABLE_3_2[tk][a], bound, unit])
+                     _get(ad, f"max_abs_{group}_error_{unit}", a), _get(thi, sk, a), _get(table_3_2, tk, a),
+                     unit])
     t1 = _table("AD_AP and THI against truth (cf. thesis Table 3.2, signed means)",
-                ["DoF", "AD_AP signed mean", "AD_AP SD", "AD_AP mean |error|", "THI signed mean",
-                 "thesis Table 3.2", "Normal bound", "unit"], rows)
+                ["DoF", "AD_AP signed mean", "AD_AP SD", "AD_AP mean |error|", "AD_AP max |error|",
+                 "THI signed mean", "thesis Table 3.2", "unit"], rows)
     d = j.get("method_difference") or {}
-    drows = [["translation (Euclidean)", d.get("translation_mm"), THESIS_TABLE_3_1["translation_mm"], "mm"]]
+    drows = [["translation (Euclidean)", d.get("translation_mm"), table_3_1.get("translation_mm"), "mm"]]
     drows += [[f"rotation {a} ({_ANGLE_THESIS[a]}), mean |difference|", _get(d, "rotation_deg", a),
-               THESIS_TABLE_3_1["rotation_deg"][a], "deg"] for a in _ANGLES]
+               _get(table_3_1, "rotation_deg", a), "deg"] for a in _ANGLES]
     t2 = _table("AD_AP vs THI (cf. thesis 3.2.1 / Table 3.1)", ["quantity", "ours", "thesis", "unit"], drows)
     cfg = j.get("config") or {}
     text = [f"{j.get('frames_estimated', '?')} of {j.get('frames', '?')} frames estimated "
@@ -549,9 +566,10 @@ def _register_section(j: Mapping) -> tuple[list[str], list[dict]]:
                          *[_get(c, "mean_abs_error_knee", k) for k in dof], c.get("s_per_registration")])
     t = _table("Mean |error| at the knee by strategy and metric (mm, deg)",
                ["strategy", "metric", "registrations", "success rate", *dof, "s / registration"], rows)
-    tsai = THESIS_REGISTER.get("tsai_2010_wems") or {}
+    thesis = j.get("thesis") or {}
+    tsai = thesis.get("tsai_2010_wems") or {}
     text = [f"Frames {j.get('frame_indices')}, {j.get('failed_registrations', 0)} failed registrations. "
-            f"Thesis Fig. 3.7: {THESIS_REGISTER.get('figure_3_7')}. For scale (a paper the thesis cites, not the "
+            f"Thesis Fig. 3.7: {thesis.get('figure_3_7', '—')}. For scale (a paper the thesis cites, not the "
             f"thesis): Tsai et al. 2010 reached {tsai.get('in_plane_mm')} mm in-plane, "
             f"{tsai.get('out_of_plane_mm')} mm out-of-plane, {tsai.get('rotation_deg')} deg."]
     return text, [t]
