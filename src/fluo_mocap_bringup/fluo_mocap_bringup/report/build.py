@@ -553,6 +553,10 @@ def _segment_section(j: Mapping) -> tuple[list[str], list[dict]]:
     text = [f"Method scored: {_segment_method(j)}. The thesis's Dice 0.988 is a cross-validation on its "
             "training subject (its unseen subject was judged by eye); ours is an unseen phantom against its "
             f"truth masks. Unpaired frames (no knee prior): {_count(j.get('unpaired_frames')) or 0}."]
+    if not j.get("model"):
+        text.append("The overlays of `fluo eval segment` draw the nnU-Net mask only: with the classical baseline "
+                    "alone they show the truth outline and the projected knee, not the baseline's mask; the table "
+                    "above names the best, median and worst frames by the baseline's Dice.")
     return text, [_table("Femur masks against truth", ["quantity", "ours", "thesis", "unit"], _kv(j, spec)), t_ext]
 
 
