@@ -7,7 +7,10 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import re
 from pathlib import Path
+
+import pytest
 
 from fluo_common.topics import TOPICS
 
@@ -99,3 +102,60 @@ def test_plots_read_fields_their_script_returns():
                 topic, _, fld = path["value"].partition(".")
                 source = by_output[topic]
                 assert f"{fld}: number" in source, (panel_id, path["value"])
+
+
+def _to_javascript(source: str) -> str:
+    """Our user scripts without their TypeScript types: a rough strip of the forms these four scripts use
+    (imports, ``type`` declarations, annotations of parameters, returns and ``let``/``const``, ``as``, generic
+    ``Map``), enough for Node to run their logic. Not a TypeScript compiler: the types themselves are unchecked."""
+    t = re.sub(r"^import .*?;\n", "", source, flags=re.M)
+    t = re.sub(r"^type \w+ = \{[^\n]*\};\n", "", t, flags=re.M)
+    t = re.sub(r"^type \w+ = \{.*?^\};\n", "", t, flags=re.M | re.S)
+    t = re.sub(r"^type \w+ = [^{\n].*?;\n", "", t, flags=re.M)
+    t = re.sub(r"new Map<[^>]*>\(\)", "new Map()", t)
+    t = re.sub(r"\): [A-Za-z<>\"/ |_]+ \{", ") {", t)
+    t = re.sub(r"(\w+): (Input<[^)]*?>(?: \| Input<[^)]*?>)?|Stamp|string|number)\)", r"\1)", t)
+    t = re.sub(r" as \w+", "", t)
+    t = re.sub(r"^(let|const) (\w+): [^=]+=", r"\1 \2 =", t, flags=re.M)
+    t = t.replace("export default function script", "module.exports.script = function script")
+    return re.sub(r"export const (\w+) =", r"module.exports.\1 =", t)
+
+
+_NODE_CHECK = """
+const [m, r, p, c] = ["markers_in_mocap", "register_pose_in_cam", "pairing", "registration_change"]
+  .map((n) => require(process.argv[1] + "/" + n + ".js"));
+const out = {};
+out.markers = m.script({topic: "/mocap/markers", message: {markers: [{header: {frame_id: "mocap#250"}, ns: "LKNE"}]}});
+out.pose = r.script({topic: "/register/pose", message: {header: {frame_id: "cam#3"}, pose: {}}});
+const img = (t, i, s) => ({topic: t, message: {header: {frame_id: "xray_detector#" + i, stamp: {sec: s, nsec: 5e8}}}});
+p.script(img("/fluoro/image", 0, 10)); p.script(img("/fluoro/image", 2, 11));
+out.pairs = [p.script(img("/sync/image", 0, 12)), p.script(img("/sync/image", 2, 13))];
+const pose = (t, x, q) => ({topic: t, message: {header: {frame_id: "cam#4"}, pose: {position: {x, y: 0, z: 0},
+  orientation: q}}});
+c.script(pose("/init/pose", 0.1, {x: 0, y: 0, z: 0, w: 1}));
+const turned = {x: 0, y: 0, z: Math.sin(Math.PI / 36), w: Math.cos(Math.PI / 36)};  // 10 deg about z
+out.change = c.script(pose("/register/pose", 0.103, turned));
+console.log(JSON.stringify(out));
+"""
+
+
+def test_user_scripts_do_what_their_comments_say(tmp_path):
+    """Run the scripts' logic in Node (on the machine beside the project's Python) on hand-made messages."""
+    import shutil
+    import subprocess
+
+    node = shutil.which("node")
+    if node is None:
+        pytest.skip("node is not installed")
+    for name, file in _generator().SCRIPTS.items():
+        (tmp_path / f"{name}.js").write_text(_to_javascript((ROOT / "docs" / "foxglove" / file).read_text()))
+    r = subprocess.run([node, "-e", _NODE_CHECK, str(tmp_path)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["markers"]["markers"][0]["header"]["frame_id"] == "mocap"
+    assert out["pose"]["header"]["frame_id"] == "cam"
+    assert out["pairs"] == [{"index": 0, "offset_ms": 2000, "skipped": 0},
+                            {"index": 2, "offset_ms": 2000, "skipped": 1}]
+    assert out["change"]["index"] == 4
+    assert out["change"]["translation_mm"] == pytest.approx(3.0)
+    assert out["change"]["rotation_deg"] == pytest.approx(10.0)
