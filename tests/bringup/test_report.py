@@ -157,6 +157,21 @@ def test_run_rows_gaps_drops_and_real_time_factor():
     assert any("baseline" in t for t in sec["text"])
 
 
+def test_segment_overlay_tints_the_mask_and_outlines_the_truth():
+    from fluo_mocap_bringup.report.segment_views import overlay_rgb
+
+    image = np.tile(np.linspace(0, 1000, 20), (20, 1))
+    mask = np.zeros((20, 20), bool)
+    mask[2:6, 2:6] = True
+    truth = np.zeros((20, 20), bool)
+    truth[10:16, 10:16] = True
+    rgb = overlay_rgb(image, mask, truth)
+    assert rgb.shape == (20, 20, 3) and rgb.dtype == np.uint8
+    assert (rgb[3, 3, 1] > rgb[3, 3, 0]) and (rgb[3, 3, 1] > rgb[3, 3, 2])  # green inside the mask
+    assert tuple(rgb[10, 12]) == (255, 0, 255) and tuple(rgb[12, 12]) != (255, 0, 255)  # outline, not fill
+    assert rgb[18, 0, 0] == rgb[18, 0, 1] == rgb[18, 0, 2]  # grey elsewhere
+
+
 def test_goal_rejects_an_unknown_operator():
     with pytest.raises(ValueError, match="<=, >=, abs<=, =="):
         Goal("<", 1.0, "x")
@@ -281,3 +296,14 @@ def test_chromium_marks_a_missing_figure(tmp_path):
     proc = _browser(exe, page, "--dump-dom")
     total, loaded, marks = _dom_counts(proc.stdout)
     assert total == n and loaded == n - 1 and marks.count("0") == 1
+
+
+def test_the_segment_views_read_truth_only_in_their_comparison():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("truth_confined", REPORT_SRC.parents[3] / "tests" /
+                                                  "test_truth_confined.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    for f in REPORT_SRC.glob("*.py"):
+        assert mod.truth_uses_outside_comparison(f.read_text()) == [], f.name

@@ -220,6 +220,22 @@ def main(argv: list[str] | None = None) -> int:
     return 1 if failed else 0
 
 
+def _segment_views(step: Step, session: Path, bag: Path, folder: Path) -> None:
+    """The best / median / worst frames of the segmentation evaluation, drawn with the graph's masks (a failure
+    here is printed and leaves the report without that figure)."""
+    if step.returncode != 0 or not isinstance(step.json, dict) or not bag.is_file():
+        return
+    from fluo_mocap_bringup.report.segment_views import write_segment_views
+
+    try:
+        path = write_segment_views(session, step.json, bag, folder)
+    except Exception as exc:  # a figure must not cost the report
+        print(f"    best / median / worst overlays not drawn: {exc.__class__.__name__}: {exc}", flush=True)
+        return
+    if path is not None:
+        print(f"    best / median / worst overlays: {path}", flush=True)
+
+
 def _pipeline(args, out: Path, log, model: Path | None) -> list[Step]:
     commands, stages = verbs(), eval_stages()
     steps: list[Step] = []
@@ -270,6 +286,7 @@ def _pipeline(args, out: Path, log, model: Path | None) -> list[Step]:
         steps.append(_run(Step("eval segment", ["eval", "segment", str(walk), *which, "--json",
                                                 "--plots", str(plots / "segment")],
                                stage="segment", plots=plots / "segment"), log))
+        _segment_views(steps[-1], walk, out / "walk.mcap", plots / "segment")
     if _has(stages, "register"):
         # a taste (~30 s): the full table is `fluo eval register` with its defaults (docs/registration.md)
         steps.append(_run(Step("eval register", ["eval", "register", str(walk), "--frames", "3", "--strategies",

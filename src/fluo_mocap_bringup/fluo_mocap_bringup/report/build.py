@@ -139,9 +139,8 @@ FIGURES = {
     "init_errors.png": ("Initial-pose error per DoF over the gait cycle, AD_AP and THI", "Tables 3.1-3.2"),
     "segment_overlays.png": ("Predicted femur masks (green), truth outline (magenta), six frames", "Fig. 3.8"),
     "segment_dice.png": ("Dice per frame", None),
-    "segment_best.png": ("Best frame by Dice: mask (green), truth outline (magenta)", "Fig. 3.8"),
-    "segment_median.png": ("Median frame by Dice", "Fig. 3.8"),
-    "segment_worst.png": ("Worst frame by Dice", "Fig. 3.8"),
+    "segment_extremes.png": ("Best, median and worst frames by the evaluation's Dice: the graph's /segment/mask "
+                             "(green), truth outline (magenta)", "Fig. 3.8"),
     "register_errors.png": ("Registration error per frame and DoF, by strategy and metric", "Fig. 3.6"),
     "register_summary.png": ("Mean ± SD of the registration errors by condition", "Fig. 3.7"),
     "phantom_preview.png": ("The phantom walk (preview)", None),
@@ -555,8 +554,8 @@ def _segment_section(j: Mapping) -> tuple[list[str], list[dict]]:
             f"truth masks. Unpaired frames (no knee prior): {_count(j.get('unpaired_frames')) or 0}."]
     if not j.get("model"):
         text.append("The overlays of `fluo eval segment` draw the nnU-Net mask only: with the classical baseline "
-                    "alone they show the truth outline and the projected knee, not the baseline's mask; the table "
-                    "above names the best, median and worst frames by the baseline's Dice.")
+                    "alone they show the truth outline and the projected knee, not the baseline's mask. The best / "
+                    "median / worst figure shows the mask the graph's segmentation node published for those frames.")
     return text, [_table("Femur masks against truth", ["quantity", "ours", "thesis", "unit"], _kv(j, spec)), t_ext]
 
 
@@ -611,7 +610,7 @@ def _run_section(j: Mapping, bag: Mapping | None) -> tuple[list[str], list[dict]
 
 def _node_row(name: str, n: Mapping) -> list:
     """One node's line: messages published, dropped, the frames it gave no output for, its timing."""
-    pub = n.get("published")
+    pub = n.get("published", _get(n, "counts", "published"))
     published = sum(v for v in pub.values() if _num(v) is not None) if isinstance(pub, Mapping) else _num(pub)
     missing = sorted({int(k) for k in (n.get("refused_frames") or {})}
                      | {int(r["index"]) for r in n.get("never_ready") or [] if isinstance(r, Mapping) and "index" in r}
