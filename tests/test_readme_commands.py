@@ -48,7 +48,8 @@ FENCE = re.compile(r"^(?P<indent>[ \t]*)```(?P<lang>[^\n`]*)\n(?P<body>.*?)^(?P=
 #: can here.
 MAPPED = {
     "make run": "`fluo demo --out runs/latest` (Makefile): its steps are the commands of the README's walkthrough, "
-                "each run below; fluo demo itself takes minutes and is run by hand",
+                "each run below, and its report is tests/bringup/test_report.py's; fluo demo as a whole takes "
+                "minutes and is run by hand",
     "make test": "CI: .ci/run is `make test` on a clean clone with CI=true",
     "make test-all": "the default suite (CI) plus the slow tests; not run by CI",
     "make bench": "tests/bench (marker bench), run by hand; not by CI",
