@@ -72,13 +72,14 @@ def _outline(mask: np.ndarray) -> np.ndarray:
     return m & ~inner
 
 
-def overlay_rgb(image: np.ndarray, mask: np.ndarray | None, truth: np.ndarray | None) -> np.ndarray:
-    """A display image: the frame in grey (1-99 % window), ``mask`` tinted green, ``truth``'s outline magenta.
+def overlay_rgb(image: np.ndarray, mask: np.ndarray | None, reference: np.ndarray | None) -> np.ndarray:
+    """A display image: the frame in grey (1-99 % window), ``mask`` tinted green, ``reference``'s outline magenta.
 
     Parameters
     ----------
     image : ndarray, shape (rows, cols)
-    mask, truth : ndarray of bool, shape (rows, cols), or None
+    mask, reference : ndarray of bool, shape (rows, cols), or None
+        The estimate and the mask it is compared with (the true one).
 
     Returns
     -------
@@ -90,8 +91,8 @@ def overlay_rgb(image: np.ndarray, mask: np.ndarray | None, truth: np.ndarray | 
     rgb = np.repeat(g[..., None], 3, axis=2)
     if mask is not None and mask.shape == a.shape:
         rgb[mask] = 0.55 * rgb[mask] + 0.45 * np.array([0, 255, 0])
-    if truth is not None and truth.shape == a.shape:
-        rgb[_outline(truth)] = (255, 0, 255)
+    if reference is not None and reference.shape == a.shape:
+        rgb[_outline(reference)] = (255, 0, 255)
     return rgb.astype(np.uint8)
 
 
@@ -130,11 +131,11 @@ def write_segment_views(session_dir: str | Path, eval_json: Mapping, bag: str | 
     pos = {int(a): i for i, a in enumerate(np.asarray(series.acquisition_indices, dtype=int))}
     idx = [int(r["frame_index"]) for r in ext.values()]
     masks = graph_masks(bag, idx)
-    truth = _truth_for_comparison(Path(session_dir), idx) if session.has_truth else {}
+    true_masks = _truth_for_comparison(Path(session_dir), idx) if session.has_truth else {}
     panels = []
     for label, row in ext.items():
         a = int(row["frame_index"])
-        img = Image.fromarray(overlay_rgb(series.frame(pos[a]), masks.get(a), truth.get(a)))
+        img = Image.fromarray(overlay_rgb(series.frame(pos[a]), masks.get(a), true_masks.get(a)))
         img = img.resize((img.width * scale, img.height * scale), Image.NEAREST)
         canvas = Image.new("RGB", (img.width, img.height + 22), "white")
         canvas.paste(img, (0, 22))
