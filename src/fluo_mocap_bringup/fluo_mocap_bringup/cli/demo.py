@@ -23,7 +23,7 @@ reported and the rest go on):
 
 Example::
 
-    fluo demo --out runs/latest            # ~3 min on 2 cores once the sessions exist (~8-10 min before)
+    fluo demo --out runs/latest            # ~4-5 min on 2 shared cores (the first run makes the sessions: ~50 s)
     fluo demo --out runs/latest --model runs/segment/long/nnUNet_results/Dataset510_Femur/<model folder>
     fluo demo --out runs/latest --quick    # fixtures only (seconds)
 """
