@@ -124,10 +124,9 @@ def _run(walk, tmp_path, killer_args, *extra):
 @pytest.mark.parametrize("role,module,topic,in_topic", [
     ("segmentation", "fluo_segment.nodes.segmentation_node", "/segment/mask", "/sync/image"),
     ("registration", "fluo_register.nodes.registration_node", "/register/pose", "/init/pose"),
-    # slow (make test-all): in 1 of its 5 runs on the final code the successor left 14 frames without a pose,
-    # a refusal or a loss (4 + 42 lost + 0 of 60); issue 15 stays open for it
-    pytest.param("initializer", "fluo_init.nodes.initializer_node", "/init/pose", "/sync/markers",
-                 marks=pytest.mark.slow),
+    # the successor says ready only once its reader of /sync/markers is matched (fluo_common.ros.ready): before,
+    # 1 run in 5 left 14 frames that the sync sent in the gap without a pose, a refusal or a loss
+    ("initializer", "fluo_init.nodes.initializer_node", "/init/pose", "/sync/markers"),
 ])
 def test_a_killed_consumer_is_restarted_and_its_lost_frames_are_exactly_those_without_output(
         walk, tmp_path, role, module, topic, in_topic):
@@ -148,7 +147,8 @@ def test_a_killed_consumer_is_restarted_and_its_lost_frames_are_exactly_those_wi
     # (the initializer: a frame without the thigh markers), none twice (the counts of the whole run)
     n_in = topics[in_topic]
     refused = len(node.get("refused_frames", {}))
-    assert topics[topic] + len(lost) + refused == n_in
+    assert topics[topic] + len(lost) + refused == n_in, (topics[topic], lost, refused, n_in, {
+        k: node.get(k) for k in ("counts", "pending", "camera", "frames_seen")})
     assert out["dropped_detail"].get(f"{role} (restart)", 0) == len(lost) and out["dropped"] == len(lost)
     assert rc == (1 if lost else 0)
     # the restarted process served the rest of the stream

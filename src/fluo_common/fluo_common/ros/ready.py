@@ -8,12 +8,19 @@ nothing to say (no calibration, no model) still says ``ready`` and makes nobody 
 ``fluo_mocap_bringup.ros.progress.ProgressChannel``) announce through it; the others through
 :func:`announce_ready`, which :func:`fluo_common.ros.node_main.run_node` and the in-process runner call
 right after constructing a node (its subscriptions exist by then).
+
+``ready`` promises that the node's readers and writers are matched to the peers the graph already knows
+(:func:`wait_until_matched`): a process restarted mid-run (``fluo run --processes``) says ``ready`` only once
+its reader of ``/sync/markers`` is matched to the running sync's writer. Before, a successor could say
+``ready`` while DDS was still matching it; the frames the sync sent in that gap never reached it (14 of 60 in
+one CI run), and no one could name them. The wait is bounded and only waits for peers that exist: a node
+alone, or first up, does not wait.
 """
 
 from __future__ import annotations
 
-__all__ = ["FRAMES_TOPIC", "OUTSTANDING", "PROGRESS_TOPIC", "announce_ready", "backlog", "progress_qos",
-           "report_frames", "report_state"]
+__all__ = ["FRAMES_TOPIC", "MATCH_TIMEOUT_S", "OUTSTANDING", "PROGRESS_TOPIC", "announce_ready", "backlog",
+           "progress_qos", "report_frames", "report_state", "unmatched", "wait_until_matched"]
 
 #: The progress / handshake topic (not part of the recorded contract).
 PROGRESS_TOPIC = "/fluo/progress"
@@ -21,6 +28,8 @@ PROGRESS_TOPIC = "/fluo/progress"
 FRAMES_TOPIC = "/sync/image"
 #: The count of frames a consumer has received and not finished with, in its reports.
 OUTSTANDING = "outstanding"
+#: How long ``ready`` waits for DDS to match a node to the peers it already knows (s).
+MATCH_TIMEOUT_S = 5.0
 
 
 def progress_qos(depth: int = 1):
@@ -51,8 +60,76 @@ def announce_ready(node, role: str | None = None) -> bool:
     """
     if getattr(node, "progress", None) is not None:
         return False
+    wait_until_matched(node)
     report_state(node, role, "ready", {})
     return True
+
+
+def unmatched(node) -> list[str]:
+    """The node's readers and writers that DDS has not yet matched to every peer the graph knows.
+
+    A reader of topic ``t`` is unmatched while ``node.count_publishers(t)`` (the writers discovery knows,
+    this node's own among them) exceeds the writers it is matched to plus this node's own writers of ``t``;
+    a writer likewise with readers. Peers with incompatible QoS never match: :func:`wait_until_matched`
+    bounds the wait for them.
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+
+    Returns
+    -------
+    list of str
+        ``"reader /sync/markers (1 of 2 writers)"``-style descriptions; empty when all are matched.
+    """
+    own_pubs: dict[str, int] = {}
+    own_subs: dict[str, int] = {}
+    pubs, subs = list(node.publishers), list(node.subscriptions)
+    for pub in pubs:
+        own_pubs[pub.topic_name] = own_pubs.get(pub.topic_name, 0) + 1
+    for sub in subs:
+        own_subs[sub.topic_name] = own_subs.get(sub.topic_name, 0) + 1
+    out = []
+    for sub in subs:
+        known = node.count_publishers(sub.topic_name) - own_pubs.get(sub.topic_name, 0)
+        matched = sub.get_publisher_count() - own_pubs.get(sub.topic_name, 0)
+        if matched < known:
+            out.append(f"reader {sub.topic_name} ({max(matched, 0)} of {known} writers)")
+    for pub in pubs:
+        known = node.count_subscribers(pub.topic_name) - own_subs.get(pub.topic_name, 0)
+        matched = pub.get_subscription_count() - own_subs.get(pub.topic_name, 0)
+        if matched < known:
+            out.append(f"writer {pub.topic_name} ({max(matched, 0)} of {known} readers)")
+    return out
+
+
+def wait_until_matched(node, timeout_s: float = MATCH_TIMEOUT_S, poll_s: float = 0.01) -> list[str]:
+    """Wait until :func:`unmatched` is empty (DDS matches on its own threads: nothing is spun), at most
+    ``timeout_s``; a wait that runs out is logged with what is still unmatched.
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+    timeout_s : float
+        Bound of the wait (s).
+    poll_s : float
+        Interval between checks (s).
+
+    Returns
+    -------
+    list of str
+        What was still unmatched when the wait ended (empty when everything matched).
+    """
+    import time
+
+    deadline = time.monotonic() + timeout_s
+    left = unmatched(node)
+    while left and time.monotonic() < deadline:
+        time.sleep(poll_s)
+        left = unmatched(node)
+    if left:
+        node.get_logger().warning(f"ready after {timeout_s:.0f} s with peers not matched: {', '.join(left)}")
+    return left
 
 
 def report_frames(node, finished: int, outstanding: int, role: str | None = None) -> None:
