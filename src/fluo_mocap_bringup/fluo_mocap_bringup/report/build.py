@@ -670,20 +670,17 @@ def build_report(steps: Sequence[Mapping], *, title: str = "fluo demo report", r
             sec["status"] = "missing"
             sec["text"] = ["This stage did not run in this build."]
         else:
-            j = step.get("json")
-            ok = isinstance(j, Mapping) and (key == "run" or step.get("returncode") == 0)
-            sec["status"] = "ok" if ok and step.get("returncode") == 0 else ("ok with exit "
-                                                                             f"{step.get('returncode')}" if ok
-                                                                             else "failed")
-            if not ok or step.get("returncode") != 0:
+            j, rc = step.get("json"), step.get("returncode")
+            # the run's summary is scored whatever its exit (it exits 1 when frames were lost)
+            usable = isinstance(j, Mapping) and (key == "run" or rc == 0)
+            sec["status"] = "failed" if not usable else ("ok" if rc == 0 else f"ok with exit {rc}")
+            if rc != 0:
                 sec["error_tail"] = str(step.get("tail") or "")
-            if ok:
-                if key == "run":
-                    sec["text"], sec["tables"] = _run_section(j, (stages.get("bag") or {}).get("json")
-                                                              if isinstance((stages.get("bag") or {}).get("json"),
-                                                                            Mapping) else None)
-                else:
-                    sec["text"], sec["tables"] = _SECTIONS[key](j)
+            if usable and key == "run":
+                bag = (stages.get("bag") or {}).get("json")
+                sec["text"], sec["tables"] = _run_section(j, bag if isinstance(bag, Mapping) else None)
+            elif usable:
+                sec["text"], sec["tables"] = _SECTIONS[key](j)
             sec["figures"] = _figures(step, key)
         if key == "segment":
             sec["text"].insert(0, "Model: " + (f"nnU-Net, {segment_model}" if segment_model else
