@@ -370,7 +370,8 @@ NODES = [  # the README's order: the replays last
     ("registration", "python -m fluo_register.nodes.registration_node --ros-args -p session:=lab/P001/walk01"),
     ("sync", "python -m fluo_mocap_bringup.nodes.sync_node --ros-args -p session:=lab/P001/walk01"),
     ("fluoro_replay", "python -m fluo_mocap_bringup.nodes.fluoro_replay_node --ros-args -p session:=lab/P001/walk01"),
-    ("mocap_replay", "python -m fluo_mocap_bringup.nodes.mocap_replay_node --ros-args -p session:=lab/P001/walk01"),
+    ("mocap_replay", "python -m fluo_mocap_bringup.nodes.mocap_replay_node --ros-args -p session:=lab/P001/walk01 "
+                     "-p wait_for:=recorder,calibration,initializer,segmentation,registration,sync,fluoro_replay"),
 ]
 
 
@@ -379,27 +380,21 @@ def test_every_node_alone_and_by_hand_they_make_the_graph(ws):
     env = ws.graph_env()
     procs: dict[str, subprocess.Popen] = {}
     try:
-        for name, command in NODES[:-2]:
+        for name, command in NODES:  # all at once: the MoCap replay waits for the others' "ready"
             procs[name] = ws.start(command, name, env=env)
-        # the recorder says so when it subscribed; give the heavier nodes (CT, renderer) time to build
-        assert _wait_for(lambda: "recording to" in ws.log("recorder"), 60), ws.log("recorder")
-        time.sleep(8)
-        for name, command in NODES[-2:]:
-            procs[name] = ws.start(command, name, env=env)
-        time.sleep(15)  # a 1 s walk at real time, then the registration of its frames
+        time.sleep(30)  # the nodes build (seconds each on two cores), a 1 s walk at real time, its registration
         alive = {n: p.poll() for n, p in procs.items()}
         assert all(rc is None for rc in alive.values()), {n: (rc, ws.log(n)[-2000:]) for n, rc in alive.items()
                                                           if rc is not None}
     finally:
         codes = {n: _interrupt(p) for n, p in reversed(list(procs.items()))}
     assert all(rc == 0 for rc in codes.values()), {n: (rc, ws.log(n)[-2000:]) for n, rc in codes.items() if rc}
+    assert "starting without" not in ws.log("mocap_replay"), ws.log("mocap_replay")[-2000:]
     topics = _topics(ws.path("runs/by_hand.mcap"))
-    # every image, or all but the first (a sample sent right after discovery, see test_record_what_a_bag_plays)
-    assert len(topics.get("/fluoro/image", [])) in (14, 15), sorted(topics)
-    # the sync started by hand pairs at real time without the runner's start-up handshake, on two shared cores:
-    # 15 of 15 with the replays and the sync alone, 6 of 15 in one run beside all the other nodes. Every frame
-    # paired is what `fluo run` guarantees (test_run_records_the_whole_graph); here: the nodes found each other
-    assert topics.get("/sync/image"), "the sync, started by hand, paired frames of the replays started by hand"
+    # the replay waited for every node's "ready" (wait_for): nothing was sent before they had found each other.
+    # Without wait_for, on two shared cores, the recorder got 7 of the 15 images in one run, the sync paired 6
+    assert len(topics.get("/fluoro/image", [])) == 15, sorted(topics)
+    assert len(topics.get("/sync/image", [])) == 15, "the sync, started by hand, paired every frame"
     assert topics.get("/calib/camera"), "the calibration node published the camera"
 
 
