@@ -7,7 +7,8 @@ reported and the rest go on):
 2. phantom sessions in ``bags/sessions/demo`` (a walk and, beside it, the calibration box and pendulum
    trials with the X-ray tube moved in between), generated once and reused while they exist;
 3. ``fluo calibrate`` on the box session, ``fluo eval sync`` on the pendulum;
-4. ``fluo run`` of the whole graph over the walk, recorded to MCAP, with a summary JSON. It replays at
+4. ``fluo run`` of the whole graph over the walk, recorded to MCAP, with a summary JSON, on a ROS domain of
+   its own (:func:`demo_domain_id`) so that no other graph of the host mixes in. It replays at
    a quarter of real time: on 2 CPU cores the segmentation node (no nnU-Net model here, so the classical
    baseline) needs ~50-160 ms a frame beside the other nodes, more than the 67 ms between frames, and in
    real time it would skip frames (counted and listed in the summary). At 0.25x nothing is dropped;
@@ -32,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -168,6 +170,17 @@ def find_segment_model(root: Path) -> Path | None:
     return found[-1] if found else None
 
 
+def demo_domain_id() -> int:
+    """The ROS domain of the demo's graph: ``ROS_DOMAIN_ID`` when set, else one of 1-100 from this process's id.
+
+    The demo's graph is self-contained (it records what it needs); on the default domain 0 it would meet any
+    other graph of the host (a lab's live one, another ``make run``, a test), and their topics would mix:
+    one such run counted 270 images from a 90-frame session.
+    """
+    env = os.environ.get("ROS_DOMAIN_ID", "")
+    return int(env) if env.strip().isdigit() else 1 + os.getpid() % 100
+
+
 def _plot_files(step: Step, out: Path) -> list[str]:
     if step.plots is None or not step.plots.exists():
         return []
@@ -269,7 +282,8 @@ def _pipeline(args, out: Path, log, model: Path | None) -> list[Step]:
         summary = out / "run_summary.json"
         summary.unlink(missing_ok=True)
         steps.append(_run(Step("run graph", ["run", str(walk), "--rate", str(DEMO_RATE), "--record", str(bag),
-                                              "--summary-json", str(summary)], stage="run"), log))
+                                              "--summary-json", str(summary), "--domain-id", str(demo_domain_id())],
+                               stage="run"), log))
         if summary.is_file():
             steps[-1].json = json.loads(summary.read_text())
         if bag.exists() and _has(commands, "bag"):
