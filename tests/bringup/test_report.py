@@ -307,3 +307,12 @@ def test_the_segment_views_read_truth_only_in_their_comparison():
     spec.loader.exec_module(mod)
     for f in REPORT_SRC.glob("*.py"):
         assert mod.truth_uses_outside_comparison(f.read_text()) == [], f.name
+
+
+def test_the_demo_graph_gets_a_domain_of_its_own(monkeypatch):
+    from fluo_mocap_bringup.cli import demo
+
+    monkeypatch.setenv("ROS_DOMAIN_ID", "42")
+    assert demo.demo_domain_id() == 42
+    monkeypatch.delenv("ROS_DOMAIN_ID")
+    assert 1 <= demo.demo_domain_id() <= 100
