@@ -22,6 +22,8 @@ __all__ = ["graph_masks", "overlay_rgb", "write_segment_views"]
 
 #: File name of the figure (``FIGURES`` in :mod:`.build` captions it).
 FIGURE_NAME = "segment_extremes.png"
+#: Height of a panel's title bar, px.
+_TITLE_PX = 30
 
 
 def graph_masks(bag: str | Path, indices: Sequence[int]) -> dict[int, np.ndarray]:
@@ -117,7 +119,7 @@ def write_segment_views(session_dir: str | Path, eval_json: Mapping, bag: str | 
     Path or None
         The figure; None when no frame has a score.
     """
-    from PIL import Image, ImageDraw
+    from PIL import Image, ImageDraw, ImageFont
 
     from fluo_common.io.dicom import read_fluoro
     from fluo_common.session import load_session
@@ -132,15 +134,17 @@ def write_segment_views(session_dir: str | Path, eval_json: Mapping, bag: str | 
     idx = [int(r["frame_index"]) for r in ext.values()]
     masks = graph_masks(bag, idx)
     true_masks = _truth_for_comparison(Path(session_dir), idx) if session.has_truth else {}
+    font = ImageFont.load_default(size=_TITLE_PX - 10)
     panels = []
     for label, row in ext.items():
         a = int(row["frame_index"])
         img = Image.fromarray(overlay_rgb(series.frame(pos[a]), masks.get(a), true_masks.get(a)))
         img = img.resize((img.width * scale, img.height * scale), Image.NEAREST)
-        canvas = Image.new("RGB", (img.width, img.height + 22), "white")
-        canvas.paste(img, (0, 22))
+        canvas = Image.new("RGB", (img.width, img.height + _TITLE_PX), "white")
+        canvas.paste(img, (0, _TITLE_PX))
         note = "" if a in masks else " (no graph mask)"
-        ImageDraw.Draw(canvas).text((4, 4), f"{label}: frame {a}, Dice {float(row[key]):.3f}{note}", fill="black")
+        ImageDraw.Draw(canvas).text((6, 5), f"{label}: frame {a}, Dice {float(row[key]):.3f}{note}", fill="black",
+                                    font=font)
         panels.append(canvas)
     fig = Image.new("RGB", (sum(p.width for p in panels) + 8 * (len(panels) - 1), max(p.height for p in panels)),
                     "white")
