@@ -152,3 +152,21 @@ def test_no_calibration_is_refused_naming_the_field(walk, tmp_path):
     # --calibration stands in for the field
     res = ev.evaluate_session(lab, None, calibration=walk.parent / "walk_box" / "calibration.yaml", max_frames=3)
     assert res["frames"] == 3 and "baseline_dice_mean" in res
+
+
+def test_baseline_only_plots_draw_the_baseline_masks(walk, tmp_path, monkeypatch):
+    """Without a model the overlay figure shows the classical baseline's mask (it drew an empty one)."""
+    import fluo_segment.predict as predict
+
+    drawn = []
+    real = predict.overlay
+
+    def spy(image, mask, **kw):
+        drawn.append(int(np.count_nonzero(mask)))
+        return real(image, mask, **kw)
+
+    monkeypatch.setattr(predict, "overlay", spy)
+    res = ev.evaluate_session(walk, None, plots_dir=tmp_path, max_frames=4)
+    assert (tmp_path / "segment_overlays.png").is_file()
+    assert len(res["per_frame"]) == 4
+    assert len(drawn) == 4 and all(drawn), drawn  # the baseline finds something on every frame shown

@@ -379,7 +379,9 @@ def evaluate_session(
                 _score(row, est.base, gt, "baseline_")
         rows.append(row)
         if k in plot_at:
-            shown.append((est.frame_index, est.image, est.pred, gt, est.knee, row))
+            # without a model the figure shows the classical baseline's mask (said in its title)
+            shown.append((est.frame_index, est.image, est.pred if est.pred is not None else est.base, gt, est.knee,
+                          row))
 
     out = _summary(session, rows, seg, cal_path, notes, isolate=isolate, baseline=baseline,
                    with_truth=true_masks is not None)
@@ -459,7 +461,8 @@ def _plots(folder: Path, shown, rows) -> None:
         if "unpaired" in r:
             title += "  (no pulse)"
         ax.set_title(title, fontsize=9)
-    fig.suptitle("Predicted femur masks (green) and truth outline (magenta), projected knee (cross)", fontsize=11)
+    what = "Predicted femur masks" if any("dice" in r for r in rows) else "Classical-baseline femur masks"
+    fig.suptitle(f"{what} (green) and truth outline (magenta), projected knee (cross)", fontsize=11)
     fig.tight_layout()
     fig.savefig(folder / "segment_overlays.png", dpi=110)
     plt.close(fig)
