@@ -33,7 +33,7 @@ def test_every_frame_with_an_initial_pose_is_registered_and_recorded(walk, tmp_p
     # --fast backpressure (issue 15): the slow stages hold the replay back instead of dropping frames (on
     # this 1 s walk the replay's own window covers most of it: it held back 0.004 s; on a 2 s walk, 27-31 s)
     mocap = out["nodes"]["mocap_replay"]
-    assert mocap["backlog_by"] == {"segmentation": 4, "initializer": 1, "registration": 2}
+    assert mocap["backlog_by"] == {"segmentation": 4, "initializer": 1, "registration": 2, "recorder": 24}
     assert out["dropped"] == 0 and topics["/segment/mask"] == topics["/sync/image"]
     assert out["bottleneck"] == "registration"
     # measured 0.874 here, 0.93 on a 2 s walk (2-core machine): the registration worked most of the span

@@ -23,6 +23,7 @@ __all__ = [
     "MOCAP_REPLAY_ROLE",
     "PHANTOM_VERB",
     "RECORDER",
+    "RECORDER_BACKLOG_IMAGES",
     "RECORDER_ROLE",
     "REPLAY_ROLES",
     "RUNNER",
@@ -62,6 +63,11 @@ SYNC_ROLE = RoleSpec(
     # /sync/markers goes out with every /sync/image and is cheap for the runner to follow
     frame_topics=("/fluoro/image", "/sync/markers"),
 )
+#: ``fluo run --fast`` backpressure of the recorder (issue 15): the MoCap replay holds back while more image
+#: messages than this wait for the recorder's writer thread. Its queue is bounded in bytes
+#: (``RecorderConfig.max_queue_mb``, 512 MB: 150 full-resolution frames); a 16 s full-resolution walk overflowed
+#: it by 75 messages before the recorder paced the replay. 24 images are ~80 MB at full resolution.
+RECORDER_BACKLOG_IMAGES = 24
 RECORDER_ROLE = RoleSpec(
     node="fluo_mocap_bringup.ros.recorder:RecorderNode",
     order=ORDER_RECORDER,
@@ -69,6 +75,7 @@ RECORDER_ROLE = RoleSpec(
     optional=True,
     process_module="fluo_mocap_bringup.nodes.recorder_node",
     reads_mocap=True,
+    fast_backlog=RECORDER_BACKLOG_IMAGES,
 )
 
 INFO_VERB = CommandSpec("fluo_mocap_bringup.cli.info", "what a C3D, DICOM, volume or session holds")

@@ -26,16 +26,20 @@ from rclpy.qos import HistoryPolicy
 from fluo_common.ros.env import ensure_ros_environment
 from fluo_common.ros.params import declare_config
 from fluo_common.ros.qos import qos_profile
+from fluo_common.ros.ready import report_frames
 from fluo_common.ros.status import StatusReporter
 from fluo_common.topics import TOPICS
 from fluo_mocap_bringup.bag.schema import UnknownTypeError, msg_definition, share_dirs_from_env, type_hash
 from fluo_mocap_bringup.bag.writer import BagWriter, WriterConfig, qos_profiles_yaml
+from fluo_mocap_bringup.plugin import RECORDER_BACKLOG_IMAGES as BACKLOG_IMAGES
 from fluo_mocap_bringup.ros.qos_yaml import adapted_profile, profile_dict, spec_dict
 
 __all__ = ["RecorderConfig", "RecorderNode", "default_topics", "import_message_type"]
 
 #: Never recorded unless named: ROS's own bookkeeping topics.
 _HIDDEN = ("/rosout", "/parameter_events")
+#: The message type whose queued messages the recorder reports as its ``--fast`` backlog.
+IMAGE_TYPE = "sensor_msgs/msg/Image"
 #: Subscription depth for streams: a recorder must ride out bursts (images at 15 Hz, markers at 100 Hz).
 _STREAM_DEPTH = 100
 
@@ -167,6 +171,10 @@ class RecorderNode(Node):
         self._announced: set[str] = set()
         self._subs: dict[str, object] = {}
         self._types: dict[str, str] = {}
+        # --fast backpressure (issue 15): image messages queued for the writer, reported on /fluo/progress
+        self._image_topics: set[str] = set()
+        self._queued_images = 0
+        self._images_written = 0
         self._closing = False
         self._summary: dict | None = None
         self._error: str | None = None
@@ -225,6 +233,8 @@ class RecorderNode(Node):
         qos.history = HistoryPolicy.KEEP_LAST
         self._pending[topic] = (type_name, schema)
         self._types[topic] = type_name
+        if type_name == IMAGE_TYPE:
+            self._image_topics.add(topic)
         self._subs[topic] = self.create_subscription(
             cls, topic, partial(self._on_message, topic), qos, raw=True
         )
@@ -268,9 +278,20 @@ class RecorderNode(Node):
                     self.status.warn(f"recorder backlog over {self.config.max_queue_mb} MB: dropped {n} on {topic}")
                 self._lock.notify()
                 return
-            self._queue.append(("msg", topic, data, log_ns, pub_ns, seq))
+            image = topic in self._image_topics
+            self._queue.append(("msg", topic, data, log_ns, pub_ns, seq, image))
             self._queued_bytes += len(data)
+            if image:
+                self._queued_images += 1
+                if self._queued_images == BACKLOG_IMAGES + 1:  # over the backlog: a --fast replay waits
+                    self._report_backlog()
             self._lock.notify()
+
+    def _report_backlog(self) -> None:
+        """Tell a ``--fast`` MoCap replay how many image messages wait for the writer (called under
+        ``self._lock``, so that reports leave in order): ``count:outstanding`` is that number,
+        ``count:/sync/image`` the image messages written (:func:`fluo_common.ros.ready.report_frames`)."""
+        report_frames(self, self._images_written, self._queued_images)
 
     # -- writing (own thread) -------------------------------------------------------------------
     def _write_loop(self) -> None:
@@ -284,6 +305,7 @@ class RecorderNode(Node):
                 if item is not None and item[0] == "msg":
                     self._queued_bytes -= len(item[2])
                 done = item is None and self._closing
+                pending_image = item is not None and item[0] == "msg" and item[6]
             if done:
                 return
             if item is None:
@@ -293,11 +315,19 @@ class RecorderNode(Node):
                 _, topic, type_name, schema, qos_text, thash = item
                 self._safe(self._bag.add_topic, topic, type_name, schema, qos_profiles=qos_text, type_hash=thash)
             else:
-                _, topic, data, log_ns, pub_ns, seq = item
+                _, topic, data, log_ns, pub_ns, seq, _image = item
                 if self._safe(self._bag.write, topic, data, log_ns, pub_ns, sequence=seq):
                     self._written[topic] = self._written.get(topic, 0) + 1
                 else:
                     self._dropped[topic] = self._dropped.get(topic, 0) + 1
+                if pending_image:  # written (or failed): no longer in hand
+                    with self._lock:
+                        self._queued_images -= 1
+                        self._images_written += 1
+                        n = self._queued_images
+                        # back at the backlog (the replay goes on), empty, and now and then
+                        if n == BACKLOG_IMAGES or n == 0 or self._images_written % 16 == 0:
+                            self._report_backlog()
 
     def _safe(self, fn, *args, **kwargs) -> bool:
         if self._error is not None:
