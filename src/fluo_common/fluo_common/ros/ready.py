@@ -11,16 +11,22 @@ right after constructing a node (its subscriptions exist by then).
 
 ``ready`` promises that the node's readers and writers are matched to the peers the graph already knows
 (:func:`wait_until_matched`): a process restarted mid-run (``fluo run --processes``) says ``ready`` only once
-its reader of ``/sync/markers`` is matched to the running sync's writer. Before, a successor could say
-``ready`` while DDS was still matching it; the frames the sync sent in that gap never reached it (14 of 60 in
-one CI run), and no one could name them. The wait is bounded and only waits for peers that exist: a node
-alone, or first up, does not wait.
+its reader of ``/sync/markers`` is matched to the running sync's writer (the runner names that topic in the
+node's ``ready_inputs`` parameter, so that a process that has not yet discovered anyone waits too). Before, a
+successor could say ``ready`` while DDS was still matching it; the frames the sync sent in that gap never
+reached it (14 of 60 in one CI run), and no one could name them. The wait is bounded (``MATCH_TIMEOUT_S``) and
+otherwise waits only for peers that exist and can match (same type, compatible QoS): a node alone does not
+wait.
 """
 
 from __future__ import annotations
 
-__all__ = ["FRAMES_TOPIC", "MATCH_TIMEOUT_S", "OUTSTANDING", "PROGRESS_TOPIC", "announce_ready", "backlog",
-           "progress_qos", "report_frames", "report_state", "unmatched", "wait_until_matched"]
+import threading
+from collections.abc import Iterable
+
+__all__ = ["FRAMES_TOPIC", "MATCH_TIMEOUT_S", "OUTSTANDING", "PROGRESS_TOPIC", "READY_INPUTS_PARAM", "announce_ready",
+           "backlog", "progress_publisher", "progress_qos", "report_frames", "report_state", "unmatched",
+           "wait_until_matched"]
 
 #: The progress / handshake topic (not part of the recorded contract).
 PROGRESS_TOPIC = "/fluo/progress"
@@ -30,6 +36,9 @@ FRAMES_TOPIC = "/sync/image"
 OUTSTANDING = "outstanding"
 #: How long ``ready`` waits for DDS to match a node to the peers it already knows (s).
 MATCH_TIMEOUT_S = 5.0
+#: The ROS parameter naming the topics a node must have matched a writer of before it says ``ready``
+#: (comma-separated; ``fluo run --processes`` passes each frame consumer its input topic).
+READY_INPUTS_PARAM = "ready_inputs"
 
 
 def progress_qos(depth: int = 1):
@@ -60,56 +69,83 @@ def announce_ready(node, role: str | None = None) -> bool:
     """
     if getattr(node, "progress", None) is not None:
         return False
-    wait_until_matched(node)
+    if not node.has_parameter(READY_INPUTS_PARAM):
+        node.declare_parameter(READY_INPUTS_PARAM, "")
+    inputs = [t for t in str(node.get_parameter(READY_INPUTS_PARAM).value).split(",") if t]
+    wait_until_matched(node, inputs)
     report_state(node, role, "ready", {})
     return True
 
 
-def unmatched(node) -> list[str]:
+def _type_name(msg_type) -> str:
+    """``sensor_msgs/msg/Image`` for the class ``sensor_msgs.msg.Image``."""
+    return f"{msg_type.__module__.split('.')[0]}/msg/{msg_type.__name__}"
+
+
+def unmatched(node, inputs: Iterable[str] = ()) -> list[str]:
     """The node's readers and writers that DDS has not yet matched to every peer the graph knows.
 
-    A reader of topic ``t`` is unmatched while ``node.count_publishers(t)`` (the writers discovery knows,
-    this node's own among them) exceeds the writers it is matched to plus this node's own writers of ``t``;
-    a writer likewise with readers. Peers with incompatible QoS never match: :func:`wait_until_matched`
-    bounds the wait for them.
+    A reader is unmatched while it is matched to fewer writers than discovery knows of its topic, counting
+    only other nodes' writers of the same type whose QoS is compatible with the reader's (a foreign type on
+    our topic, or a best-effort ``ros2 topic echo``, never matches and is not waited for); a writer likewise
+    with readers. A reader of a topic in ``inputs`` is also unmatched while it has no writer at all: a
+    process restarted mid-run waits until it has discovered, and matched, the writer of its frames.
 
     Parameters
     ----------
     node : rclpy.node.Node
+    inputs : iterable of str
+        Topics the node must have at least one matched writer of.
 
     Returns
     -------
     list of str
         ``"reader /sync/markers (1 of 2 writers)"``-style descriptions; empty when all are matched.
     """
-    own_pubs: dict[str, int] = {}
-    own_subs: dict[str, int] = {}
-    pubs, subs = list(node.publishers), list(node.subscriptions)
-    for pub in pubs:
-        own_pubs[pub.topic_name] = own_pubs.get(pub.topic_name, 0) + 1
-    for sub in subs:
-        own_subs[sub.topic_name] = own_subs.get(sub.topic_name, 0) + 1
+    from rclpy.qos import QoSCompatibility, qos_check_compatible
+
+    me = (node.get_name(), node.get_namespace())
+    need = set(inputs)
+
+    def peers(infos, type_name, compatible) -> int:
+        n = 0
+        for info in infos:
+            if (info.node_name, info.node_namespace) == me or info.topic_type != type_name:
+                continue
+            if compatible(info.qos_profile) != QoSCompatibility.ERROR:
+                n += 1
+        return n
+
     out = []
-    for sub in subs:
-        known = node.count_publishers(sub.topic_name) - own_pubs.get(sub.topic_name, 0)
-        matched = sub.get_publisher_count() - own_pubs.get(sub.topic_name, 0)
+    for sub in list(node.subscriptions):
+        topic = sub.topic_name
+        known = peers(node.get_publishers_info_by_topic(topic), _type_name(sub.msg_type),
+                      lambda q, s=sub: qos_check_compatible(q, s.qos_profile)[0])
+        own = sum(1 for p in node.publishers if p.topic_name == topic)  # a reader matches its node's writer
+        matched = sub.get_publisher_count() - own
+        if matched < known or (topic in need and matched < 1):
+            out.append(f"reader {topic} ({max(matched, 0)} of {max(known, topic in need)} writers)")
+    for pub in list(node.publishers):
+        topic = pub.topic_name
+        known = peers(node.get_subscriptions_info_by_topic(topic), _type_name(pub.msg_type),
+                      lambda q, p=pub: qos_check_compatible(p.qos_profile, q)[0])
+        own = sum(1 for s in node.subscriptions if s.topic_name == topic)
+        matched = pub.get_subscription_count() - own
         if matched < known:
-            out.append(f"reader {sub.topic_name} ({max(matched, 0)} of {known} writers)")
-    for pub in pubs:
-        known = node.count_subscribers(pub.topic_name) - own_subs.get(pub.topic_name, 0)
-        matched = pub.get_subscription_count() - own_subs.get(pub.topic_name, 0)
-        if matched < known:
-            out.append(f"writer {pub.topic_name} ({max(matched, 0)} of {known} readers)")
+            out.append(f"writer {topic} ({max(matched, 0)} of {known} readers)")
     return out
 
 
-def wait_until_matched(node, timeout_s: float = MATCH_TIMEOUT_S, poll_s: float = 0.01) -> list[str]:
+def wait_until_matched(node, inputs: Iterable[str] = (), timeout_s: float = MATCH_TIMEOUT_S,
+                       poll_s: float = 0.01) -> list[str]:
     """Wait until :func:`unmatched` is empty (DDS matches on its own threads: nothing is spun), at most
     ``timeout_s``; a wait that runs out is logged with what is still unmatched.
 
     Parameters
     ----------
     node : rclpy.node.Node
+    inputs : iterable of str
+        See :func:`unmatched`.
     timeout_s : float
         Bound of the wait (s).
     poll_s : float
@@ -123,10 +159,10 @@ def wait_until_matched(node, timeout_s: float = MATCH_TIMEOUT_S, poll_s: float =
     import time
 
     deadline = time.monotonic() + timeout_s
-    left = unmatched(node)
+    left = unmatched(node, inputs)
     while left and time.monotonic() < deadline:
         time.sleep(poll_s)
-        left = unmatched(node)
+        left = unmatched(node, inputs)
     if left:
         node.get_logger().warning(f"ready after {timeout_s:.0f} s with peers not matched: {', '.join(left)}")
     return left
@@ -154,19 +190,40 @@ def backlog(consumer_counts: dict) -> int:
     return int(consumer_counts.get(OUTSTANDING, 0))
 
 
+_CREATE_LOCK = threading.Lock()
+
+
+def progress_publisher(node):
+    """The node's ``/fluo/progress`` writer, made once (thread-safe: a recorder reports from its writer thread
+    while the executor thread may report too); its lock keeps one node's reports in order.
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+
+    Returns
+    -------
+    rclpy.publisher.Publisher
+    """
+    pub = getattr(node, "_fluo_ready_pub", None)
+    if pub is not None:
+        return pub
+    from diagnostic_msgs.msg import DiagnosticStatus
+
+    with _CREATE_LOCK:
+        if getattr(node, "_fluo_ready_pub", None) is None:
+            node._fluo_ready_lock = threading.Lock()
+            node._fluo_ready_pub = node.create_publisher(DiagnosticStatus, PROGRESS_TOPIC, progress_qos())
+    return node._fluo_ready_pub
+
+
 def report_state(node, role: str | None, state: str, counts: dict[str, int]) -> None:
     """Publish ``state`` and ``counts`` for ``role`` (default: the node's name) on ``/fluo/progress``. The
     runner of ``fluo run --processes`` speaks for a dead node this way (``restarting``, with every frame
     outstanding, so that the replay waits for its successor)."""
-    import threading
-
     from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 
-    pub = getattr(node, "_fluo_ready_pub", None)
-    if pub is None:
-        pub = node.create_publisher(DiagnosticStatus, PROGRESS_TOPIC, progress_qos())
-        node._fluo_ready_pub = pub
-        node._fluo_ready_lock = threading.Lock()
+    pub = progress_publisher(node)
     msg = DiagnosticStatus()
     msg.name = role or node.get_name()
     msg.message = state

@@ -12,6 +12,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 from fluo_common.plugins import RoleSpec
+from fluo_common.ros.ready import READY_INPUTS_PARAM
 from fluo_mocap_bringup.plugin import FLUORO_REPLAY, MOCAP_REPLAY, RECORDER, REPLAY_ROLES, RUNNER, SYNC
 from fluo_mocap_bringup.ros.runner.config import RunConfig
 
@@ -83,6 +84,15 @@ def node_params(role: str, roles: Mapping[str, RoleSpec], config: RunConfig, *, 
         p["inputs"] = ",".join(r for r in REPLAY_ROLES if r in roles)
         # only --fast pacing and the end of the run read the sync's progress
         p["progress_step_ms"] = 100.0 if config.fast else 50.0
+    spec = roles.get(role)
+    if processes and spec is not None and spec.frame_topics and role not in (SYNC, *REPLAY_ROLES):
+        # a process (a restarted one above all) says ready only once it has matched the writer of its frames,
+        # when the run has one (no waiting on silence)
+        made = {s.frame_topics[1] for r, s in roles.items() if s.frame_topics and r != role}
+        if SYNC in roles:
+            made |= {"/sync/image", "/sync/markers"}
+        if spec.frame_topics[0] in made:
+            p[READY_INPUTS_PARAM] = spec.frame_topics[0]
     if role in roles:
         p.update(roles[role].params)  # what the role's package asks of the graph (e.g. a deeper queue)
     if processes and role != RECORDER and tmp is not None:
