@@ -9,7 +9,6 @@ is recorded and the queue stays near the backlog, where without the pacing it he
 
 from __future__ import annotations
 
-import threading
 import time
 
 import pytest
@@ -25,7 +24,6 @@ def test_a_slow_recorder_holds_the_fast_replay_back_and_records_everything(tmp_p
     from mcap.reader import make_reader
 
     from fluo_mocap_bringup.bag.writer import BagWriter
-    from fluo_mocap_bringup.ros.recorder import RecorderNode
 
     session = phantom(tmp_path / "walk", seed=2, seconds=6.0, scale=0.125)
     real_write = BagWriter.write
@@ -37,16 +35,6 @@ def test_a_slow_recorder_holds_the_fast_replay_back_and_records_everything(tmp_p
         return real_write(self, topic, data, *args, **kwargs)
 
     monkeypatch.setattr(BagWriter, "write", slow_write)
-    most = [0]
-    lock = threading.Lock()
-    real_report = RecorderNode._report_backlog
-
-    def spy(self):
-        with lock:
-            most[0] = max(most[0], self._queued_images)
-        return real_report(self)
-
-    monkeypatch.setattr(RecorderNode, "_report_backlog", spy)
     bag = tmp_path / "run.mcap"
     out = run(session, tmp_path, "--nodes", "mocap_replay,fluoro_replay,sync", "--fast", "--record", str(bag))
     rec, mocap = out["recording"], out["nodes"]["mocap_replay"]
@@ -59,8 +47,9 @@ def test_a_slow_recorder_holds_the_fast_replay_back_and_records_everything(tmp_p
     assert mocap["backpressure_wait_s"] > 2.0, mocap
     # the queue went over the backlog (the report that holds the replay) by at most what one credit window of
     # the replay had already released (1.5 s of frames: 45 images); unpaced, most of the 180 waited at once
-    print("most images queued:", most[0], "held back s:", mocap["backpressure_wait_s"])  # pytest -s
-    assert RECORDER_BACKLOG_IMAGES < most[0] <= RECORDER_BACKLOG_IMAGES + 45, most[0]
+    most = rec["max_queued_images"]  # counted at each enqueue
+    print("most images queued:", most, "held back s:", mocap["backpressure_wait_s"])  # pytest -s
+    assert RECORDER_BACKLOG_IMAGES < most <= RECORDER_BACKLOG_IMAGES + 45, most
     with open(bag, "rb") as f:  # read back by the mcap library's reader
         counts: dict[str, int] = {}
         for _schema, channel, _message in make_reader(f).iter_messages():

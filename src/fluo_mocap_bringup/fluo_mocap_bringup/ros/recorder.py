@@ -26,12 +26,12 @@ from rclpy.qos import HistoryPolicy
 from fluo_common.ros.env import ensure_ros_environment
 from fluo_common.ros.params import declare_config
 from fluo_common.ros.qos import qos_profile
-from fluo_common.ros.ready import report_frames
+from fluo_common.ros.ready import OUTSTANDING, report_state
 from fluo_common.ros.status import StatusReporter
 from fluo_common.topics import TOPICS
 from fluo_mocap_bringup.bag.schema import UnknownTypeError, msg_definition, share_dirs_from_env, type_hash
 from fluo_mocap_bringup.bag.writer import BagWriter, WriterConfig, qos_profiles_yaml
-from fluo_mocap_bringup.plugin import RECORDER_BACKLOG_IMAGES as BACKLOG_IMAGES
+from fluo_mocap_bringup.plugin import RECORDER, RECORDER_BACKLOG_IMAGES
 from fluo_mocap_bringup.ros.qos_yaml import adapted_profile, profile_dict, spec_dict
 
 __all__ = ["RecorderConfig", "RecorderNode", "default_topics", "import_message_type"]
@@ -40,6 +40,8 @@ __all__ = ["RecorderConfig", "RecorderNode", "default_topics", "import_message_t
 _HIDDEN = ("/rosout", "/parameter_events")
 #: The message type whose queued messages the recorder reports as its ``--fast`` backlog.
 IMAGE_TYPE = "sensor_msgs/msg/Image"
+#: While image messages wait, the writer reports its backlog at least every this many images written.
+REPORT_EVERY_IMAGES = 16
 #: Subscription depth for streams: a recorder must ride out bursts (images at 15 Hz, markers at 100 Hz).
 _STREAM_DEPTH = 100
 
@@ -175,6 +177,7 @@ class RecorderNode(Node):
         self._image_topics: set[str] = set()
         self._queued_images = 0
         self._images_written = 0
+        self._max_queued_images = 0
         self._closing = False
         self._summary: dict | None = None
         self._error: str | None = None
@@ -283,15 +286,16 @@ class RecorderNode(Node):
             self._queued_bytes += len(data)
             if image:
                 self._queued_images += 1
-                if self._queued_images == BACKLOG_IMAGES + 1:  # over the backlog: a --fast replay waits
+                self._max_queued_images = max(self._max_queued_images, self._queued_images)
+                if self._queued_images == RECORDER_BACKLOG_IMAGES + 1:  # over the backlog: a --fast replay waits
                     self._report_backlog()
             self._lock.notify()
 
     def _report_backlog(self) -> None:
-        """Tell a ``--fast`` MoCap replay how many image messages wait for the writer (called under
-        ``self._lock``, so that reports leave in order): ``count:outstanding`` is that number,
-        ``count:/sync/image`` the image messages written (:func:`fluo_common.ros.ready.report_frames`)."""
-        report_frames(self, self._images_written, self._queued_images)
+        """Tell a ``--fast`` MoCap replay how many image messages wait for the writer (``count:outstanding``
+        of role ``recorder`` on ``/fluo/progress``, whatever the node is named); called under ``self._lock``,
+        so that reports leave in order."""
+        report_state(self, RECORDER, "running", {OUTSTANDING: self._queued_images})
 
     # -- writing (own thread) -------------------------------------------------------------------
     def _write_loop(self) -> None:
@@ -326,7 +330,7 @@ class RecorderNode(Node):
                         self._images_written += 1
                         n = self._queued_images
                         # back at the backlog (the replay goes on), empty, and now and then
-                        if n == BACKLOG_IMAGES or n == 0 or self._images_written % 16 == 0:
+                        if n == RECORDER_BACKLOG_IMAGES or n == 0 or self._images_written % REPORT_EVERY_IMAGES == 0:
                             self._report_backlog()
 
     def _safe(self, fn, *args, **kwargs) -> bool:
@@ -354,6 +358,7 @@ class RecorderNode(Node):
             "messages": int(sum(self._written.values())),
             "dropped": dict(self._dropped),
             "dropped_total": int(sum(self._dropped.values())),
+            "max_queued_images": int(self._max_queued_images),
             "skipped_topics": dict(self._skipped),
             "subscribed": dict(self._types),
             "bytes": 0,
