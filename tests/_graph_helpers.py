@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
+
+from fluo_common.ros.env import TEST_DOMAINS, pick_domain_id
 
 
 def phantom(out: Path, **kw) -> Path:
@@ -44,7 +45,7 @@ _NEXT = [0]
 def domain_id() -> int:
     """A ROS domain per call, derived from the pid, so parallel runs do not talk to each other."""
     _NEXT[0] += 1
-    return 1 + (os.getpid() * 7 + _NEXT[0]) % 200
+    return pick_domain_id(TEST_DOMAINS, _NEXT[0])
 
 
 def run(session: Path, tmp: Path, *extra: str) -> dict:

@@ -12,11 +12,13 @@ from pathlib import Path
 
 import pytest
 
+from fluo_common.ros.env import TEST_DOMAINS, pick_domain_id
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 # Real rclpy + Fast DDS in tests: one ROS domain per test process, discovery on this host only, so two
 # test runs on one machine (or CI beside a developer) never talk to each other.
-os.environ.setdefault("ROS_DOMAIN_ID", str(10 + os.getpid() % 150))
+os.environ.setdefault("ROS_DOMAIN_ID", str(pick_domain_id(TEST_DOMAINS)))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 

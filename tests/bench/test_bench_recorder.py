@@ -33,7 +33,9 @@ import pytest
 from _goal import say, verdict
 from _machine import describe_machine
 
-os.environ.setdefault("ROS_DOMAIN_ID", str(10 + (os.getpid() + 31) % 150))
+from fluo_common.ros.env import TEST_DOMAINS, pick_domain_id
+
+os.environ.setdefault("ROS_DOMAIN_ID", str(pick_domain_id(TEST_DOMAINS, 31)))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
 
 pytestmark = pytest.mark.bench

@@ -113,13 +113,16 @@ def test_no_thesis_number_of_a_stage_constant_is_retyped_in_the_report_package()
                 yield v
 
     source = "\n".join(p.read_text() for p in REPORT_SRC.glob("*.py"))
+    # figure, table and section references ("Fig. 3.8", "thesis 3.1.2") are not numbers
+    source = re.sub(r"(Figs?\.|Figures?|Tables?|thesis|section)\s*\d+(\.\d+)*(-\d+(\.\d+)*)?", "", source)
     found = set(re.findall(r"(?<![\w.])\d+\.\d+", source))
     # the thesis numbers the report holds itself (other sections of the thesis) may coincide: 0.32 mm pixels
     own = {f"{v:g}" for d in (THESIS_SYNC, THESIS_PROJECTION, THESIS_SEGMENT) for v in d.values()}
     for v in [*numbers(THESIS_TABLE_3_1), *numbers(THESIS_TABLE_3_2), *numbers(THESIS)]:
-        if f"{v:g}" in own:
+        if f"{abs(v):g}" in own:
             continue
-        assert f"{v:g}" not in found, f"thesis number {v} retyped in the report package"
+        # the pattern reads numbers without their sign: -36.4 is searched as 36.4
+        assert f"{abs(v):g}" not in found, f"thesis number {v} retyped in the report package"
 
 
 def test_segment_rows_say_which_method_and_pick_best_median_worst():
@@ -314,5 +317,12 @@ def test_the_demo_graph_gets_a_domain_of_its_own(monkeypatch):
 
     monkeypatch.setenv("ROS_DOMAIN_ID", "42")
     assert demo.demo_domain_id() == 42
+    monkeypatch.setenv("ROS_DOMAIN_ID", "")  # set but empty: as unset
+    from fluo_common.ros.env import DEMO_DOMAINS, TEST_DOMAINS
+
+    picked = demo.demo_domain_id()
+    assert picked in DEMO_DOMAINS and picked != 0
     monkeypatch.delenv("ROS_DOMAIN_ID")
-    assert 1 <= demo.demo_domain_id() <= 100
+    assert demo.demo_domain_id() == picked
+    # the demo's domains and the tests' are apart: make run beside make test never mixes graphs
+    assert not set(DEMO_DOMAINS) & set(TEST_DOMAINS)

@@ -32,6 +32,7 @@ Example::
 from __future__ import annotations
 
 import argparse
+import codecs
 import json
 import os
 import shutil
@@ -83,8 +84,10 @@ class _Progress:
         self._thread.start()
 
     def _read(self, stream) -> None:
+        # incremental: a character split between two reads is not garbled
+        decode = codecs.getincrementaldecoder("utf-8")("replace").decode
         for piece in iter(lambda: stream.read1(4096) if hasattr(stream, "read1") else stream.read(4096), b""):
-            text = piece.decode("utf-8", "replace")
+            text = decode(piece)
             self.chunks.append(text)
             self._buf += text.replace("\r", "\n")
             *done, self._buf = self._buf.split("\n")
@@ -102,22 +105,27 @@ def _run(step: Step, log) -> Step:
     :data:`PROGRESS_EVERY_S` seconds while it runs."""
     print(f"==> {step.name}: fluo {' '.join(step.argv)}", flush=True)
     t0 = time.perf_counter()
-    proc = subprocess.Popen(_fluo(step.argv), stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    out_chunks: list[bytes] = []
-    reader = threading.Thread(target=lambda: out_chunks.append(proc.stdout.read()), daemon=True)
-    reader.start()
-    progress = _Progress(proc.stderr)
-    while True:
+    with subprocess.Popen(_fluo(step.argv), stdout=subprocess.PIPE, stderr=subprocess.PIPE) as proc:
+        out_chunks: list[bytes] = []
+        reader = threading.Thread(target=lambda: out_chunks.append(proc.stdout.read()), daemon=True)
+        reader.start()
+        progress = _Progress(proc.stderr)
         try:
-            proc.wait(timeout=PROGRESS_EVERY_S)
-            break
-        except subprocess.TimeoutExpired:
-            elapsed = time.perf_counter() - t0
-            line = progress.latest[:100] if progress.changed else "running"
-            progress.changed = False
-            print(f"    [{elapsed:4.0f} s] {line}", flush=True)
-    reader.join()
-    stderr = progress.join()
+            while True:
+                try:
+                    proc.wait(timeout=PROGRESS_EVERY_S)
+                    break
+                except subprocess.TimeoutExpired:
+                    elapsed = time.perf_counter() - t0
+                    line = progress.latest[:100] if progress.changed else "running"
+                    progress.changed = False
+                    print(f"    [{elapsed:4.0f} s] {line}", flush=True)
+        except BaseException:  # Ctrl-C or an error here: the step's process (a whole graph) goes too
+            proc.kill()
+            proc.wait()
+            raise
+        reader.join()
+        stderr = progress.join()
     step.seconds = time.perf_counter() - t0
     step.returncode = proc.returncode
     out = b"".join(out_chunks).decode("utf-8", "replace").strip()
@@ -171,14 +179,17 @@ def find_segment_model(root: Path) -> Path | None:
 
 
 def demo_domain_id() -> int:
-    """The ROS domain of the demo's graph: ``ROS_DOMAIN_ID`` when set, else one of 1-100 from this process's id.
+    """The ROS domain of the demo's graph: ``ROS_DOMAIN_ID`` when set, else one of
+    :data:`fluo_common.ros.env.DEMO_DOMAINS` (apart from the tests') from this process's id.
 
     The demo's graph is self-contained (it records what it needs); on the default domain 0 it would meet any
     other graph of the host (a lab's live one, another ``make run``, a test), and their topics would mix:
     one such run counted 270 images from a 90-frame session.
     """
+    from fluo_common.ros.env import DEMO_DOMAINS, pick_domain_id
+
     env = os.environ.get("ROS_DOMAIN_ID", "")
-    return int(env) if env.strip().isdigit() else 1 + os.getpid() % 100
+    return int(env) if env.strip().isdigit() else pick_domain_id(DEMO_DOMAINS)
 
 
 def _plot_files(step: Step, out: Path) -> list[str]:
@@ -207,6 +218,9 @@ def main(argv: list[str] | None = None) -> int:
 
     root = Path.cwd()
     out = args.out
+    # nothing of an earlier run may pass for this run's: its figures and its recording go first
+    shutil.rmtree(out / "plots", ignore_errors=True)
+    (out / "walk.mcap").unlink(missing_ok=True)
     (out / "plots").mkdir(parents=True, exist_ok=True)
     model = args.model if args.model is not None else find_segment_model(root)
     steps: list[Step] = []
@@ -217,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
         if not args.quick:
             steps += _pipeline(args, out, log, model)
     wall_s = round(time.perf_counter() - t_start, 1)
-    step_dicts = [{"name": s.name, "stage": s.stage, "command": "fluo " + " ".join(s.argv),
+    step_dicts = [{"name": s.name, "stage": s.stage, "command": "fluo " + " ".join(s.argv) if s.argv else "",
                    "returncode": s.returncode, "seconds": round(s.seconds, 2), "json": s.json, "tail": s.tail,
                    "plots": _plot_files(s, out), **s.extra} for s in steps]
     report = build_report(step_dicts, rate=DEMO_RATE, wall_s=wall_s,
@@ -267,8 +281,8 @@ def _pipeline(args, out: Path, log, model: Path | None) -> list[Step]:
     if (walk / "preview.png").is_file():
         shutil.copy(walk / "preview.png", plots / "phantom_preview.png")
         if not steps or steps[-1].stage != "phantom":  # sessions reused: the preview still goes in the report
-            steps.append(Step("phantom (reused)", ["phantom", str(walk)], stage="phantom", returncode=0,
-                              plots=plots / "phantom_preview.png"))
+            steps.append(Step("phantom (reused)", [], stage="phantom", returncode=0,
+                              plots=plots / "phantom_preview.png", extra={"note": f"sessions reused from {sess}"}))
         else:
             steps[-1].plots = plots / "phantom_preview.png"
     if _has(commands, "calibrate"):
@@ -285,7 +299,10 @@ def _pipeline(args, out: Path, log, model: Path | None) -> list[Step]:
                                               "--summary-json", str(summary), "--domain-id", str(demo_domain_id())],
                                stage="run"), log))
         if summary.is_file():
-            steps[-1].json = json.loads(summary.read_text())
+            try:
+                steps[-1].json = json.loads(summary.read_text())
+            except ValueError:  # cut short: the step shows as it ended, without figures
+                steps[-1].json = None
         if bag.exists() and _has(commands, "bag"):
             steps.append(_run(Step("bag info", ["bag", "info", str(bag), "--json"], stage="bag"), log))
     if _has(stages, "projection"):
