@@ -78,22 +78,13 @@ _DOF = ("x", "y", "z", "rx", "ry", "rz")
 
 def _masks_from_bag(path: Path) -> dict[int, np.ndarray]:
     """``/segment/mask`` of a bag recorded by ``fluo run --record`` (what the graph's segmentation node
-    published), by acquisition index (``frame_id`` ``xray_detector#<index>``)."""
-    from mcap_ros2.reader import read_ros2_messages
+    published), by acquisition index (:func:`fluo_common.io.recorded.segment_masks_from_bag`)."""
+    from fluo_common.io.recorded import segment_masks_from_bag
 
-    from fluo_common.frames import split_frame_id
-
-    out = {}
     try:
-        for m in read_ros2_messages(str(path), topics=["/segment/mask"]):
-            msg = m.ros_msg
-            _, index = split_frame_id(msg.header.frame_id)
-            if index is None or msg.encoding != "mono8":
-                continue
-            a = np.frombuffer(bytes(msg.data), np.uint8).reshape(msg.height, msg.step)[:, :msg.width]
-            out[int(index)] = a > 0
-    except Exception as exc:  # a truncated or foreign file
-        raise ValueError(f"--masks {path}: not a readable MCAP bag ({exc.__class__.__name__}: {exc})") from None
+        out = segment_masks_from_bag(path)
+    except ValueError as exc:
+        raise ValueError(f"--masks {exc}") from None
     if not out:
         raise ValueError(f"--masks {path}: the bag has no /segment/mask message")
     return out

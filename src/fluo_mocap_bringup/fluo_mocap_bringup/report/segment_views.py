@@ -27,7 +27,8 @@ _TITLE_PX = 30
 
 
 def graph_masks(bag: str | Path, indices: Sequence[int]) -> dict[int, np.ndarray]:
-    """``/segment/mask`` of a recording by acquisition index (frame id ``xray_detector#<index>``).
+    """``/segment/mask`` of a recording by acquisition index
+    (:func:`fluo_common.io.recorded.segment_masks_from_bag`).
 
     Parameters
     ----------
@@ -40,19 +41,9 @@ def graph_masks(bag: str | Path, indices: Sequence[int]) -> dict[int, np.ndarray
     -------
     dict of int -> ndarray of bool, shape (rows, cols)
     """
-    from mcap_ros2.reader import read_ros2_messages
+    from fluo_common.io.recorded import segment_masks_from_bag
 
-    from fluo_common.frames import split_frame_id
-
-    want, out = {int(i) for i in indices}, {}
-    for m in read_ros2_messages(str(bag), topics=["/segment/mask"]):
-        msg = m.ros_msg
-        _, index = split_frame_id(msg.header.frame_id)
-        if index is None or int(index) not in want or msg.encoding != "mono8":
-            continue
-        a = np.frombuffer(bytes(msg.data), np.uint8).reshape(msg.height, msg.step)[:, :msg.width]
-        out[int(index)] = a > 0
-    return out
+    return segment_masks_from_bag(bag, indices)
 
 
 def _truth_for_comparison(session_dir: Path, indices: Sequence[int]) -> dict[int, np.ndarray]:
