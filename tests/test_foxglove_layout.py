@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import re
 from pathlib import Path
 
@@ -145,7 +146,9 @@ def test_user_scripts_do_what_their_comments_say(tmp_path):
     import subprocess
 
     node = shutil.which("node")
-    if node is None:
+    if node is None:  # the machine image has Node.js; under CI=true its absence fails the test
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail("CI=true: node (Node.js) is not installed: the layout's user scripts were not run")
         pytest.skip("node is not installed")
     for name, file in _generator().SCRIPTS.items():
         (tmp_path / f"{name}.js").write_text(_to_javascript((ROOT / "docs" / "foxglove" / file).read_text()))

@@ -380,13 +380,12 @@ def evaluate_session(
         rows.append(row)
         if k in plot_at:
             # without a model the figure shows the classical baseline's mask (said in its title)
-            shown.append((est.frame_index, est.image, est.pred if est.pred is not None else est.base, gt, est.knee,
-                          row))
+            shown.append((est.frame_index, est.image, est.base if seg is None else est.pred, gt, est.knee, row))
 
     out = _summary(session, rows, seg, cal_path, notes, isolate=isolate, baseline=baseline,
                    with_truth=true_masks is not None)
     if plots_dir is not None:
-        _plots(Path(plots_dir), shown, rows)
+        _plots(Path(plots_dir), shown, rows, baseline_only=seg is None)
         out["plots"] = str(plots_dir)
     return out
 
@@ -438,7 +437,7 @@ def _summary(session, rows: list[dict], seg, cal_path: Path, notes: list[str], *
     return out
 
 
-def _plots(folder: Path, shown, rows) -> None:
+def _plots(folder: Path, shown, rows, *, baseline_only: bool = False) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -461,7 +460,7 @@ def _plots(folder: Path, shown, rows) -> None:
         if "unpaired" in r:
             title += "  (no pulse)"
         ax.set_title(title, fontsize=9)
-    what = "Predicted femur masks" if any("dice" in r for r in rows) else "Classical-baseline femur masks"
+    what = "Classical-baseline femur masks" if baseline_only else "Predicted femur masks"
     fig.suptitle(f"{what} (green) and truth outline (magenta), projected knee (cross)", fontsize=11)
     fig.tight_layout()
     fig.savefig(folder / "segment_overlays.png", dpi=110)

@@ -137,7 +137,8 @@ FIGURES = {
     "fig3_3_trajectories.png": ("Projected vs detected marker trajectories", "Fig. 3.3"),
     "fig3_4_overlay.png": ("Projected MoCap markers on a fluoroscopy frame", "Fig. 3.4"),
     "init_errors.png": ("Initial-pose error per DoF over the gait cycle, AD_AP and THI", "Tables 3.1-3.2"),
-    "segment_overlays.png": ("Predicted femur masks (green), truth outline (magenta), six frames", "Fig. 3.8"),
+    "segment_overlays.png": ("Femur masks of the method scored (green), truth outline (magenta), six frames",
+                             "Fig. 3.8"),
     "segment_dice.png": ("Dice per frame", None),
     "segment_extremes.png": ("Best, median and worst frames by the evaluation's Dice: the graph's /segment/mask "
                              "(green), truth outline (magenta)", "Fig. 3.8"),
@@ -553,9 +554,9 @@ def _segment_section(j: Mapping) -> tuple[list[str], list[dict]]:
             "training subject (its unseen subject was judged by eye); ours is an unseen phantom against its "
             f"truth masks. Unpaired frames (no knee prior): {_count(j.get('unpaired_frames')) or 0}."]
     if not j.get("model"):
-        text.append("The overlays of `fluo eval segment` draw the nnU-Net mask only: with the classical baseline "
-                    "alone they show the truth outline and the projected knee, not the baseline's mask. The best / "
-                    "median / worst figure shows the mask the graph's segmentation node published for those frames.")
+        text.append("No nnU-Net model: the overlays of `fluo eval segment` show the classical baseline's masks. The "
+                    "best / median / worst figure shows the mask the graph's segmentation node published for those "
+                    "frames.")
     return text, [_table("Femur masks against truth", ["quantity", "ours", "thesis", "unit"], _kv(j, spec)), t_ext]
 
 

@@ -2,7 +2,8 @@
 
 The initial-pose tables and the registration figures already have their constants in their stages
 (:data:`fluo_init.evaluate.THESIS_TABLE_3_1`, :data:`fluo_init.evaluate.THESIS_TABLE_3_2`,
-:data:`fluo_register.evaluate.THESIS`); they are imported from there, never retyped. The numbers below
+:data:`fluo_register.evaluate.THESIS`); those stages put them in their ``--json`` output (``thesis``), where the
+report reads them: they are never retyped here (``tests/bringup/test_report.py`` checks). The numbers below
 had no constant before the report needed them. Where the thesis gives no number for a row of the report,
 there is no entry here and the report shows "—".
 """
