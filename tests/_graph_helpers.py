@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from fluo_common.ros.env import TEST_DOMAINS, pick_domain_id
+from fluo_common.domains import TEST_DOMAINS, pick_domain_id
 
 
 def phantom(out: Path, **kw) -> Path:

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from fluo_common.ros.env import TEST_DOMAINS, pick_domain_id
+from fluo_common.domains import TEST_DOMAINS, pick_domain_id
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 

@@ -33,7 +33,7 @@ import pytest
 from _goal import say, verdict
 from _machine import describe_machine
 
-from fluo_common.ros.env import TEST_DOMAINS, pick_domain_id
+from fluo_common.domains import TEST_DOMAINS, pick_domain_id
 
 os.environ.setdefault("ROS_DOMAIN_ID", str(pick_domain_id(TEST_DOMAINS, 31)))
 os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")

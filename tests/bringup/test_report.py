@@ -318,7 +318,7 @@ def test_the_demo_graph_gets_a_domain_of_its_own(monkeypatch):
     monkeypatch.setenv("ROS_DOMAIN_ID", "42")
     assert demo.demo_domain_id() == 42
     monkeypatch.setenv("ROS_DOMAIN_ID", "")  # set but empty: as unset
-    from fluo_common.ros.env import DEMO_DOMAINS, TEST_DOMAINS
+    from fluo_common.domains import DEMO_DOMAINS, TEST_DOMAINS
 
     picked = demo.demo_domain_id()
     assert picked in DEMO_DOMAINS and picked != 0

@@ -139,7 +139,7 @@ def test_predict_cli_writes_masks_overlays_and_nifti(tiny_model, tmp_path):
 
 @pytest.mark.ros
 def test_node_with_the_nnunet_model(tiny_model, tmp_path):
-    from fluo_common.ros.env import TEST_DOMAINS, pick_domain_id
+    from fluo_common.domains import TEST_DOMAINS, pick_domain_id
 
     os.environ.setdefault("ROS_DOMAIN_ID", str(pick_domain_id(TEST_DOMAINS, 93)))
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")

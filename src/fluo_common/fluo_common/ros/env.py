@@ -6,32 +6,7 @@ import os
 import sys
 from pathlib import Path
 
-__all__ = ["DEMO_DOMAINS", "TEST_DOMAINS", "ensure_ros_environment", "pick_domain_id", "share_dir"]
-
-#: ROS domains ``fluo demo`` picks its graph's from (when ``ROS_DOMAIN_ID`` is not set).
-DEMO_DOMAINS = range(1, 51)
-#: ROS domains the tests pick theirs from: apart from the demo's, so ``make run`` beside ``make test`` (or CI)
-#: never mixes graphs. ROS 2 documents 0-101 as safe on Linux; the higher ones work where no ephemeral port
-#: collides (they have on these machines).
-TEST_DOMAINS = range(51, 201)
-
-
-def pick_domain_id(domains: range, salt: int = 0) -> int:
-    """A domain of ``domains`` from this process's id (and ``salt``, for several per process).
-
-    Parameters
-    ----------
-    domains : range
-        :data:`DEMO_DOMAINS` or :data:`TEST_DOMAINS`.
-    salt : int
-        Varies the pick within one process.
-
-    Returns
-    -------
-    int
-    """
-    return domains[(os.getpid() * 7 + salt) % len(domains)]
-
+__all__ = ["ensure_ros_environment", "share_dir"]
 
 def ensure_ros_environment() -> None:
     """Point ``AMENT_PREFIX_PATH`` at this interpreter's prefix when unset or lacking it.

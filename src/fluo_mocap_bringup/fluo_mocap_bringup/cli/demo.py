@@ -180,13 +180,13 @@ def find_segment_model(root: Path) -> Path | None:
 
 def demo_domain_id() -> int:
     """The ROS domain of the demo's graph: ``ROS_DOMAIN_ID`` when set, else one of
-    :data:`fluo_common.ros.env.DEMO_DOMAINS` (apart from the tests') from this process's id.
+    :data:`fluo_common.domains.DEMO_DOMAINS` (apart from the tests') from this process's id.
 
     The demo's graph is self-contained (it records what it needs); on the default domain 0 it would meet any
     other graph of the host (a lab's live one, another ``make run``, a test), and their topics would mix:
     one such run counted 270 images from a 90-frame session.
     """
-    from fluo_common.ros.env import DEMO_DOMAINS, pick_domain_id
+    from fluo_common.domains import DEMO_DOMAINS, pick_domain_id
 
     env = os.environ.get("ROS_DOMAIN_ID", "")
     return int(env) if env.strip().isdigit() else pick_domain_id(DEMO_DOMAINS)

@@ -213,7 +213,10 @@ def run_processes(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: lis
             if topic not in arrivals:
                 arrivals[topic] = arrivals.get(stand_in) or {
                     int(k): int(v) for k, v in ((summaries.get(role) or {}).get(key) or {}).items()}
-        answered = {r: (v.get("refused_frames") or {}) for r, v in summaries.items()}
+        # answered without an output, for a stated reason, by the role's last process: the initializer's
+        # refusals, the sync's unpaired images (a restarted sync may take images its predecessor never saw)
+        answered = {r: [*(v.get("refused_frames") or {}), *(v.get("unpaired_images") or [])]
+                    for r, v in summaries.items()}
         sup["lost_frames"] = lost_frames(supervisor.restarts, frame_topics, arrivals,
                                          monitor.ready_ns if monitor is not None else {}, answered)
         for role, idx in sup["lost_frames"].items():
