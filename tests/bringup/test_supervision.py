@@ -146,7 +146,7 @@ def test_a_killed_consumer_is_restarted_and_its_lost_frames_are_exactly_those_wi
     # every input frame got an output, is reported lost, or was refused for a stated reason by the successor
     # (the initializer: a frame without the thigh markers), none twice (the counts of the whole run)
     n_in = topics[in_topic]
-    refused = len(node.get("refused_frames", {}))
+    refused = len(node.get("answered_frames", {}))
     assert topics[topic] + len(lost) + refused == n_in, (topics[topic], lost, refused, n_in, {
         k: node.get(k) for k in ("counts", "pending", "camera", "frames_seen")})
     assert out["dropped_detail"].get(f"{role} (restart)", 0) == len(lost) and out["dropped"] == len(lost)

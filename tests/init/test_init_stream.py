@@ -43,6 +43,17 @@ def test_frames_wait_for_the_camera_then_flow(setup):
     assert out.ok and out.stamp_ns == 40 and out.T_cam_from_bone.distance_to(truth[3])[0] < 1e-6
 
 
+def test_frames_still_waiting_at_the_end_are_refused_with_a_reason(setup):
+    """Never left without an answer (issue 15): the run counts a frame with neither a pose nor a reason lost."""
+    init, _, markers = setup
+    s = InitStream(init, StreamConfig(pending_max=2))
+    assert s.add_markers(0, 10, markers[0]) is None and s.add_markers(1, 20, markers[1]) is None
+    assert s.refuse_pending() == 2 and s.pending == 0
+    assert s.summary()["answered_frames"] == {"0": "no camera pose (/calib/camera) by the end of the run",
+                                              "1": "no camera pose (/calib/camera) by the end of the run"}
+    assert s.counts["dropped_no_camera"] == 2 and s.refuse_pending() == 0
+
+
 def test_missing_markers_refuse_the_frame_and_are_counted(setup):
     init, _, markers = setup
     s = InitStream(init)

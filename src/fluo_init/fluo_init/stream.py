@@ -161,6 +161,16 @@ class InitStream:
             self.counts["bias_pairs"] += 1
         return used
 
+    def refuse_pending(self, reason: str = "no camera pose (/calib/camera) by the end of the run") -> int:
+        """At the end: the frames still waiting for the camera are refused with ``reason`` (never left
+        without an answer); returns how many."""
+        n = len(self._pending)
+        for index, _, _ in self._pending:
+            self.counts["dropped_no_camera"] += 1
+            self._refuse(index, reason)
+        self._pending.clear()
+        return n
+
     @property
     def pending(self) -> int:
         return len(self._pending)
@@ -197,8 +207,9 @@ class InitStream:
             "counts": dict(self.counts),
             "missing_markers": dict(self.missing_counts),
             "pending": self.pending,
-            # the frames without a pose and why (a --processes run does not count them as lost)
-            "refused_frames": {str(k): v for k, v in sorted(self.refused.items())},
+            # the frames without a pose and why (fluo run does not count them as lost; the frames that got
+            # neither a pose nor a reason are, fluo_mocap_bringup.ros.runner.summary.add_unanswered)
+            "answered_frames": {str(k): v for k, v in sorted(self.refused.items())},
             "camera": self.T_cam_from_mocap is not None,
             "bias_offset_cam_mm": None if est is None else [float(v) for v in est.offset_cam_mm],
             "bias_pairs": 0 if est is None else est.n_pairs,

@@ -101,6 +101,12 @@ class RawReader:
         topic -> rclpy subscription (``get_publisher_count()`` for readiness checks).
     """
 
+    @property
+    def helpers(self) -> list:
+        """The hidden node that owns the subscriptions (none on the fallback path), for
+        :func:`fluo_common.ros.ready.announce_endpoints`."""
+        return [] if self._helper is None else [self._helper]
+
     def __init__(self, node, topics: list[tuple], *, lock, on_error=None):
         self._topics = list(topics)
         self._lock = lock

@@ -17,6 +17,19 @@ successor could say ``ready`` while DDS was still matching it; the frames the sy
 reached it (14 of 60 in one CI run), and no one could name them. The wait is bounded (``MATCH_TIMEOUT_S``) and
 otherwise waits only for peers that exist and can match (same type, compatible QoS): a node alone does not
 wait.
+
+Peers the graph does not know yet are the other half (``fluo run --processes``, where every node process starts
+at once). Each node says which contract topics it reads and writes on ``/fluo/endpoints`` as soon as it is
+built (:func:`announce_endpoints`: latched, one message per node, no waiting), and the runner names every
+other node of the run in the ``ready_peers`` parameter (:data:`READY_PEERS_PARAM`). Such a node says ``ready``
+only once every named peer has announced its endpoints, and each of its own readers and writers is matched to
+every peer's writer or reader of that topic (:class:`PeerWait`). Nobody waits for anyone's ``ready``, so
+there is no deadlock, and by the time the MoCap replay has heard every ``ready``, every link of the graph is
+matched on both of its ends. Before, a reader matched to its writer was taken for a matched link. In one
+benchmark run the sync's writer was not yet matched to the initializer's reader, and the first 5 frames
+never reached the initializer. In another, the initializer said ``ready`` before it had discovered the
+calibration, and the camera came after 59 frames (29 refused "no camera pose"). This wait is bounded by
+``PEERS_TIMEOUT_S``; if it runs out, the node logs what is missing and goes on.
 """
 
 from __future__ import annotations
@@ -24,8 +37,9 @@ from __future__ import annotations
 import threading
 from collections.abc import Iterable
 
-__all__ = ["FRAMES_TOPIC", "MATCH_TIMEOUT_S", "OUTSTANDING", "PROGRESS_TOPIC", "READY_INPUTS_PARAM", "announce_ready",
-           "backlog", "progress_publisher", "progress_qos", "report_frames", "report_state", "unmatched",
+__all__ = ["ENDPOINTS_TOPIC", "FRAMES_TOPIC", "MATCH_TIMEOUT_S", "OUTSTANDING", "PEERS_TIMEOUT_S", "PROGRESS_TOPIC",
+           "READY_INPUTS_PARAM", "READY_PEERS_PARAM", "PeerWait", "announce_endpoints", "announce_ready", "backlog",
+           "progress_publisher", "progress_qos", "ready_peers_of", "report_frames", "report_state", "unmatched",
            "wait_until_matched"]
 
 #: The progress / handshake topic (not part of the recorded contract).
@@ -39,6 +53,14 @@ MATCH_TIMEOUT_S = 5.0
 #: The ROS parameter naming the topics a node must have matched a writer of before it says ``ready``
 #: (comma-separated; ``fluo run --processes`` passes each frame consumer its input topic).
 READY_INPUTS_PARAM = "ready_inputs"
+#: The ROS parameter naming the other nodes of the run (comma-separated roles; ``fluo run --processes``): the
+#: node says ``ready`` once it is matched to each one's endpoints on the topics they share (:class:`PeerWait`).
+READY_PEERS_PARAM = "ready_peers"
+#: Where each node says which contract topics it reads and writes (latched; not part of the recorded contract).
+ENDPOINTS_TOPIC = "/fluo/endpoints"
+#: How long ``ready`` waits for the named peers to be built and matched (s): the node processes of a run start
+#: at once on two cores, and one that imports torch or compiles a renderer takes 10-20 s.
+PEERS_TIMEOUT_S = 60.0
 
 
 def progress_qos(depth: int = 1):
@@ -68,13 +90,186 @@ def announce_ready(node, role: str | None = None) -> bool:
         True if this call announced, False if the node announces through its own channel.
     """
     if getattr(node, "progress", None) is not None:
+        announce_endpoints(node, role)  # (it gates its own "ready" or first frame: PeerWait)
         return False
     if not node.has_parameter(READY_INPUTS_PARAM):
         node.declare_parameter(READY_INPUTS_PARAM, "")
     inputs = [t for t in str(node.get_parameter(READY_INPUTS_PARAM).value).split(",") if t]
+    peers = ready_peers_of(node, role)  # (announces the node's endpoints)
+    if peers:
+        PeerWait(node, peers).wait()  # (not spun yet: it takes the announcements itself)
     wait_until_matched(node, inputs)
     report_state(node, role, "ready", {})
     return True
+
+
+def ready_peers_of(node, role: str | None = None) -> list[str]:
+    """Announce ``node``'s endpoints (:func:`announce_endpoints`) and return the roles of its
+    ``ready_peers`` parameter (declared here if the node has not; empty: wait for no one)."""
+    announce_endpoints(node, role)
+    if not node.has_parameter(READY_PEERS_PARAM):
+        node.declare_parameter(READY_PEERS_PARAM, "")
+    return [r.strip() for r in str(node.get_parameter(READY_PEERS_PARAM).value).split(",") if r.strip()]
+
+
+def _contract_topics() -> frozenset[str]:
+    from fluo_common.topics import TOPICS
+
+    return frozenset(t for t in TOPICS if not t.startswith("/fluo/"))
+
+
+def _endpoints_qos():
+    """Reliable, transient-local, keep the last: a late joiner reads every node's announcement."""
+    return progress_qos(1)
+
+
+def announce_endpoints(node, role: str | None = None, also: Iterable = ()) -> None:
+    """Say on :data:`ENDPOINTS_TOPIC` which contract topics ``node`` reads and writes (once per node; a
+    ``diagnostic_msgs/DiagnosticStatus``: ``name`` the role, ``hardware_id`` the node's fully qualified
+    name, values ``reads`` / ``writes`` with comma-separated topics and ``nodes``, the fully qualified names
+    of the node and of the helper nodes in ``also`` whose endpoints it counts as its own, e.g. the hidden
+    reader of :class:`fluo_common.ros.raw_take.RawReader`). Call it once the node is built."""
+    if getattr(node, "_fluo_endpoints_pub", None) is not None:
+        return
+    from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+
+    topics = _contract_topics()
+    owners = [node, *also]
+    reads = sorted({s.topic_name for n in owners for s in n.subscriptions if s.topic_name in topics})
+    writes = sorted({p.topic_name for n in owners for p in n.publishers if p.topic_name in topics})
+    pub = node.create_publisher(DiagnosticStatus, ENDPOINTS_TOPIC, _endpoints_qos())
+    node._fluo_endpoints_pub = pub
+    msg = DiagnosticStatus()
+    msg.name = role or node.get_name()
+    msg.message = "endpoints"
+    msg.hardware_id = node.get_fully_qualified_name()
+    msg.values = [KeyValue(key="reads", value=",".join(reads)), KeyValue(key="writes", value=",".join(writes)),
+                  KeyValue(key="nodes", value=",".join(n.get_fully_qualified_name() for n in owners))]
+    pub.publish(msg)
+
+
+def _split_fqn(fqn: str) -> tuple[str, str]:
+    """``"/ns/name"`` -> ``("name", "/ns")``; ``"/name"`` -> ``("name", "/")``."""
+    ns, _, name = fqn.rpartition("/")
+    return name, ns or "/"
+
+
+class PeerWait:
+    """Whether ``node`` is matched to every named peer (module docstring), polled without an executor.
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+        A built node; :meth:`pending` reads the peers' announcements from a subscription of its own that no
+        executor spins (taken here).
+    peers : list of str
+        Roles whose endpoints must be announced and matched.
+    timeout_s : float
+        For :meth:`wait` and :meth:`done`.
+    also : iterable of rclpy.node.Node
+        Helper nodes whose readers and writers are the node's too (as in :func:`announce_endpoints`).
+    """
+
+    def __init__(self, node, peers: Iterable[str], timeout_s: float = PEERS_TIMEOUT_S, also: Iterable = ()):
+        import time
+
+        from diagnostic_msgs.msg import DiagnosticStatus
+
+        self._node = node
+        self._owners = [node, *also]
+        self.peers = [p for p in peers if p != node.get_name()]
+        self._known: dict[str, tuple[set, set[str], set[str]]] = {}  # role -> ({(name, ns)}, reads, writes)
+        self._lock = threading.Lock()
+        # a spun node's executor hands the announcements to _record; an unspun one's are taken in _take
+        self._sub = None if not self.peers else node.create_subscription(
+            DiagnosticStatus, ENDPOINTS_TOPIC, self._record, progress_qos(200))
+        self._started = time.monotonic()
+        self._deadline = self._started + timeout_s
+        self._timeout_s = timeout_s
+        self.finished = not self.peers
+        self.left: list[str] = []
+
+    def _take(self) -> None:
+        from rclpy.exceptions import InvalidHandle
+
+        for _ in range(256 if self._sub is not None else 0):
+            try:
+                with self._sub.handle:
+                    got = self._sub.handle.take_message(self._sub.msg_type, False)
+            except InvalidHandle:
+                return
+            if got is None:
+                return
+            self._record(got[0])
+
+    def _record(self, msg) -> None:
+        vals = {kv.key: kv.value for kv in msg.values}
+        nodes = {_split_fqn(f) for f in [msg.hardware_id, *vals.get("nodes", "").split(",")] if f}
+        with self._lock:
+            self._known[msg.name] = (nodes, {t for t in vals.get("reads", "").split(",") if t},
+                                     {t for t in vals.get("writes", "").split(",") if t})
+
+    def pending(self) -> list[str]:
+        """What is not yet there: ``"sync (not built)"``, ``"reader /sync/markers: sync's writer"``-style
+        descriptions, then :func:`unmatched`'s; empty once everything is matched."""
+        self._take()
+        with self._lock:
+            known = dict(self._known)
+        out = [f"{p} (not built)" for p in self.peers if p not in known]
+        for role in self.peers:
+            if role not in known:
+                continue
+            nodes, reads, writes = known[role]
+            for own in self._owners:
+                for sub in list(own.subscriptions):
+                    if sub.topic_name in writes and not any(
+                            (i.node_name, i.node_namespace) in nodes for i in own.get_publishers_info_by_topic(
+                                sub.topic_name)):
+                        out.append(f"reader {sub.topic_name}: {role}'s writer not discovered")
+                for pub in list(own.publishers):
+                    if pub.topic_name in reads and not any(
+                            (i.node_name, i.node_namespace) in nodes for i in own.get_subscriptions_info_by_topic(
+                                pub.topic_name)):
+                        out.append(f"writer {pub.topic_name}: {role}'s reader not discovered")
+        if out:
+            return out
+        return [u for own in self._owners for u in unmatched(own)]
+
+    def done(self) -> bool:
+        """Non-blocking: True once matched, or once the wait ran out (logged with what was missing)."""
+        import time
+
+        if self.finished:
+            return True
+        self.left = self.pending()
+        if self.left:
+            self._last_left = self.left
+        if not self.left:
+            self.finished = True
+            waited = time.monotonic() - self._started
+            if waited > 1.0:  # worth a line in the log: what the node waited for
+                self._node.get_logger().info(f"matched to {len(self.peers)} peers after {waited:.1f} s (last "
+                                             f"missing: {', '.join(getattr(self, '_last_left', []))})")
+        elif time.monotonic() >= self._deadline:
+            self.finished = True
+            self._node.get_logger().warning(f"ready after {self._timeout_s:.0f} s without: {', '.join(self.left)}")
+        if self.finished and self._sub is not None:
+            sub, self._sub = self._sub, None
+            try:
+                self._node.destroy_subscription(sub)
+            except Exception:  # destroyed with the node already
+                pass
+        return self.finished
+
+    def wait(self, poll_s: float = 0.05, stop: threading.Event | None = None) -> list[str]:
+        """Block (not on an executor thread) until :meth:`done`; returns what was still missing."""
+        import time
+
+        while not self.done():
+            if stop is not None and stop.is_set():
+                break
+            time.sleep(poll_s)
+        return self.left
 
 
 def _type_name(msg_type) -> str:

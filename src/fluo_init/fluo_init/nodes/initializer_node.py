@@ -160,6 +160,10 @@ class InitializerNode(Node):
                 "construction": self.config.construction, "bone_axis": self.config.bone_axis} | s
 
     def close(self) -> None:
+        with self._lock:
+            n = self.stream.refuse_pending()
+        if n:
+            self.get_logger().warning(f"{n} frame(s) refused at the end: no camera pose (/calib/camera) came")
         if self.summary_path:
             Path(self.summary_path).write_text(json.dumps(self.summary(), indent=2))
 

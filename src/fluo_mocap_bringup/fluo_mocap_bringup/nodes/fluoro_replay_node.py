@@ -33,6 +33,7 @@ from fluo_common.ros.messages import (
 from fluo_common.ros.node_main import run_node
 from fluo_common.ros.qos import IMAGE_BURST_DEPTH, deep_qos, qos_for
 from fluo_common.ros.raw_publish import RawPublisher
+from fluo_common.ros.ready import PeerWait, ready_peers_of
 from fluo_common.ros.status import StatusReporter
 from fluo_common.session import load_session
 from fluo_mocap_bringup.replay import FluoroSchedule, due_until
@@ -155,6 +156,8 @@ class FluoroReplayNode(Node):
         self.status.set("frames", int(self.series.n_frames))
         self.status.set("pulses", int(pulses.size))
         self._decoder = ThreadPoolExecutor(1, thread_name_prefix="fluoro-decode")
+        # fluo run --processes: "ready" once matched to every other node of the run (fluo_common.ros.ready)
+        self._peer_wait = PeerWait(self, ready_peers_of(self, ROLE))
         self._thread = threading.Thread(target=self._run, name="fluoro_replay", daemon=True)
         self._thread.start()
 
@@ -195,6 +198,7 @@ class FluoroReplayNode(Node):
         # "ready" once /clock is matched (its source publishes nothing before every role is ready)
         while not self._stop.is_set() and self._clock_sub.get_publisher_count() == 0:
             time.sleep(0.02)
+        self._peer_wait.wait(stop=self._stop)
         self.progress.publish("ready")
         pulses = self.schedule.pulse_times_ns
         send = self.schedule.image_send_ns

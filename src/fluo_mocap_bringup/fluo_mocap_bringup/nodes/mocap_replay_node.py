@@ -21,7 +21,7 @@ from fluo_common.io.c3d import read_c3d
 from fluo_common.ros.messages import markers_to_cdr, ns_to_time
 from fluo_common.ros.node_main import run_node
 from fluo_common.ros.qos import deep_qos
-from fluo_common.ros.ready import backlog
+from fluo_common.ros.ready import PeerWait, backlog, ready_peers_of
 from fluo_common.ros.status import StatusReporter
 from fluo_common.session import load_session
 from fluo_mocap_bringup.replay import MocapSchedule, Pacer
@@ -147,6 +147,8 @@ class MocapReplayNode(Node):
         self.finished_wall: float | None = None
         self.waited_s = 0.0
         self._stop = threading.Event()
+        # fluo run --processes: the first frame once matched to every other node of the run (fluo_common.ros.ready)
+        self._peer_wait = PeerWait(self, ready_peers_of(self, ROLE))
         self.progress.publish("ready")
         self._thread = threading.Thread(target=self._run, name="mocap_replay", daemon=True)
         self._thread.start()
@@ -159,6 +161,7 @@ class MocapReplayNode(Node):
             missing = [r for r in self.wait_for if self.progress.peer(r) is None]
             self.status.warn(f"starting without {', '.join(missing)} (not ready after "
                              f"{self.start_timeout_s:.0f} s)")
+        self._peer_wait.wait(stop=self._stop)
         deadline = time.monotonic() + self.start_timeout_s
         while (self._pub.get_subscription_count() < self.min_subscribers and time.monotonic() < deadline
                and not self._stop.is_set()):

@@ -35,6 +35,7 @@ from fluo_common.ros.params import declare_config
 from fluo_common.ros.qos import IMAGE_BURST_DEPTH, deep_qos, qos_for
 from fluo_common.ros.raw_publish import RawPublisher
 from fluo_common.ros.raw_take import RawReader
+from fluo_common.ros.ready import PeerWait, announce_endpoints, ready_peers_of
 from fluo_common.ros.status import StatusReporter
 from fluo_mocap_bringup.ros.progress import ProgressChannel, drain, parse_counts, parse_roles
 from fluo_mocap_bringup.sync import (
@@ -180,6 +181,10 @@ class SyncNode(Node):
         self._wait_match = [subs[t] for t in need]
         self._subs = subs
         self.progress = ProgressChannel(self, ROLE, callback=self._locked(self._on_progress))
+        # fluo run --processes: "ready" once matched to every other node of the run (fluo_common.ros.ready)
+        helpers = self._fluoro_reader.helpers
+        announce_endpoints(self, ROLE, also=helpers)
+        self._peer_wait = PeerWait(self, ready_peers_of(self, ROLE), also=helpers)
         self._ready = False
         self.create_timer(0.05, self._locked(self._tick), clock=Clock(clock_type=ClockType.STEADY_TIME))
         self._lock.release()
@@ -214,7 +219,8 @@ class SyncNode(Node):
         if self._pending and (self._restarting or self._release_at is not None) and not self._held():
             self._release_at = None
             self._emit()
-        if not self._ready and all(sub.get_publisher_count() > 0 for sub in self._wait_match):
+        if not self._ready and all(sub.get_publisher_count() > 0 for sub in self._wait_match) \
+                and self._peer_wait.done():
             self._ready = True
             self.progress.publish("ready")
             # a report made before "ready" (a restarted sync hears the replays' last reports at once) is

@@ -613,7 +613,7 @@ def _node_row(name: str, n: Mapping) -> list:
     """One node's line: messages published, dropped, the frames it gave no output for, its timing."""
     pub = n.get("published", _get(n, "counts", "published"))
     published = sum(v for v in pub.values() if _num(v) is not None) if isinstance(pub, Mapping) else _num(pub)
-    missing = sorted({int(k) for k in (n.get("refused_frames") or {})}
+    missing = sorted({int(k) for k in (n.get("answered_frames") or {})}
                      | {int(r["index"]) for r in n.get("never_ready") or [] if isinstance(r, Mapping) and "index" in r}
                      | {int(i) for i in n.get("dropped_indices") or [] if _num(i) is not None}
                      | {int(i) for i in n.get("missing_frames") or [] if _num(i) is not None})

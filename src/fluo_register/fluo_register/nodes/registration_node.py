@@ -255,7 +255,9 @@ class RegistrationNode(Node):
                     "start": self.stream.stream.start, **self.counts, **self.tally.summary(),
                     "dropped_indices": list(q.dropped_ids), "discarded_at_exit": q.discarded,
                     "max_queue": q.max_depth, "busy_s": round(q.busy_s, 3),
-                    "never_ready": self.stream.never_ready + self.stream.waiting()}
+                    "never_ready": self.stream.never_ready + self.stream.waiting(),
+                    # frames with an initial pose and no registered pose, with why (not lost to fluo run)
+                    "answered_frames": {str(f["index"]): f["reason"] for f in self.tally.frames if not f["ok"]}}
 
     def close(self) -> None:
         self._queue.stop(timeout_s=5.0)

@@ -30,9 +30,10 @@ frame), ``dropped`` (messages lost anywhere),
 ``nodes`` (each node's own summary), ``skipped`` (roles not available), ``recording``, ``bottleneck``,
 ``bottleneck_busy_s`` and ``bottleneck_utilisation`` (the slowest stage and the share of the run it
 worked), ``ended_early`` (why a run stopped before its end, else None), ``supervision`` (``--processes``:
-exits, restarts and the frames each restarted role lost) and ``cpu_s`` (CPU time of this process during
-the run: every node in one process, the runner's own with ``--processes``). ``fluo run`` exits 1 when
-frames were lost (``dropped`` > 0) or the run ended early.
+exits, restarts and the frames each restarted role lost), ``unanswered_frames`` (role -> the frames its
+input carried that got neither its output nor a stated reason: lost, counted in ``dropped``) and ``cpu_s``
+(CPU time of this process during the run: every node in one process, the runner's own with ``--processes``).
+``fluo run`` exits 1 when frames were lost (``dropped`` > 0) or the run ended early.
 
 The package: :mod:`.config` (the typed run configuration and the command line), :mod:`.roles` (which
 roles run), :mod:`.params` (each role's parameters), :mod:`.spin` (executor threads, malloc tuning),

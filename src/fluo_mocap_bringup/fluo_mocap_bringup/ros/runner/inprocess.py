@@ -13,7 +13,14 @@ from fluo_mocap_bringup.ros.runner.config import RunConfig
 from fluo_mocap_bringup.ros.runner.monitor import await_recorder, close_recorder, make_monitor, wait_for_end
 from fluo_mocap_bringup.ros.runner.params import node_params
 from fluo_mocap_bringup.ros.runner.spin import Spinners
-from fluo_mocap_bringup.ros.runner.summary import add_callback_errors, cpu_s, expected_counts, summarize
+from fluo_mocap_bringup.ros.runner.summary import (
+    add_callback_errors,
+    add_unanswered,
+    cpu_s,
+    expected_counts,
+    frame_arrivals,
+    summarize,
+)
 
 __all__ = ["run_in_process"]
 
@@ -55,8 +62,10 @@ def run_in_process(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: li
     t0 = time.monotonic()
     t0_epoch_ns = time.time_ns()
     cpu0 = cpu_s()
+    frame_topics = {r: spec.frame_topics for r, spec in roles.items() if spec.frame_topics}
     try:
-        monitor = make_monitor(context, roles, skip=not_monitored)
+        monitor = make_monitor(context, roles, skip=not_monitored,
+                               indexed={t for pair in frame_topics.values() for t in pair})
         spinners.add(monitor)
         for role, spec in roles.items():
             params = node_params(role, roles, config, processes=False, tmp=None)
@@ -105,4 +114,5 @@ def run_in_process(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: li
     out["cpu_s"] = cpu
     out["ended_early"] = None
     add_callback_errors(out, spinners.errors)
+    add_unanswered(out, frame_topics, frame_arrivals(monitor.arrivals if monitor is not None else {}, summaries))
     return out

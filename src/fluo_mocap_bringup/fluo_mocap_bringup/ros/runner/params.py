@@ -12,7 +12,7 @@ from collections.abc import Mapping
 from pathlib import Path
 
 from fluo_common.plugins import RoleSpec
-from fluo_common.ros.ready import READY_INPUTS_PARAM
+from fluo_common.ros.ready import READY_INPUTS_PARAM, READY_PEERS_PARAM
 from fluo_mocap_bringup.plugin import FLUORO_REPLAY, MOCAP_REPLAY, RECORDER, REPLAY_ROLES, RUNNER, SYNC
 from fluo_mocap_bringup.ros.runner.config import RunConfig
 
@@ -93,6 +93,10 @@ def node_params(role: str, roles: Mapping[str, RoleSpec], config: RunConfig, *, 
             made |= {"/sync/image", "/sync/markers"}
         if spec.frame_topics[0] in made:
             p[READY_INPUTS_PARAM] = spec.frame_topics[0]
+    if processes and role != RECORDER:
+        # every node process starts at once: each is matched to all the others before "ready" (and the MoCap
+        # replay before its first frame), the runner's monitor and recorder included (fluo_common.ros.ready)
+        p[READY_PEERS_PARAM] = ",".join([RUNNER, *(r for r in roles if r != role)])
     if role in roles:
         p.update(roles[role].params)  # what the role's package asks of the graph (e.g. a deeper queue)
     if processes and role != RECORDER and tmp is not None:

@@ -14,12 +14,20 @@ from functools import partial
 from pathlib import Path
 
 from fluo_common.plugins import RoleSpec
-from fluo_mocap_bringup.plugin import FLUORO_REPLAY, RECORDER, REPLAY_ROLES, SYNC
+from fluo_mocap_bringup.plugin import RECORDER, REPLAY_ROLES, RUNNER, SYNC
 from fluo_mocap_bringup.ros.runner.config import RESPAWN_BACKOFF_S, RunConfig
 from fluo_mocap_bringup.ros.runner.monitor import await_recorder, close_recorder, make_monitor, wait_for_end
 from fluo_mocap_bringup.ros.runner.params import node_params, ros_value
 from fluo_mocap_bringup.ros.runner.spin import Spinners, malloc_env
-from fluo_mocap_bringup.ros.runner.summary import add_callback_errors, cpu_s, expected_counts, summarize
+from fluo_mocap_bringup.ros.runner.summary import (
+    add_callback_errors,
+    add_unanswered,
+    answered,
+    cpu_s,
+    expected_counts,
+    frame_arrivals,
+    summarize,
+)
 from fluo_mocap_bringup.ros.runner.supervise import RunEndedEarlyError, Supervisor, lost_frames, resume_params
 
 __all__ = ["FASTDDS_PROFILE_XML", "dds_env", "run_processes"]
@@ -31,7 +39,12 @@ __all__ = ["FASTDDS_PROFILE_XML", "dds_env", "run_processes"]
 #: * a 0.1 s writer heartbeat instead of 3 s: a sample lost while two processes are still
 #:   discovering each other (the first pulse, typically) is repaired at the next heartbeat, and
 #:   reliable in-order delivery holds everything after it until then; with 3 s the sync sat on 46
-#:   images without a pulse and had to give the first 14 up unpaired.
+#:   images without a pulse and had to give the first 14 up unpaired;
+#: * participant announcements every 0.25 s (20 at 0.1 s first) instead of every 3 s: the node processes of a run
+#:   start at once, and a busy one that missed the first announcements of another was found only at the next
+#:   one; every node waits until it is matched to all the others (``fluo_common.ros.ready.PeerWait``), and
+#:   start-up took 7.4-8.1 s instead of 4.9-5.4 s in 5 of 13 runs of a 10 s walk (6 processes); with these
+#:   settings 4.9-5.8 s in 8 of 8.
 FASTDDS_PROFILE_XML = """<?xml version="1.0" encoding="UTF-8" ?>
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <transport_descriptors>
@@ -52,6 +65,16 @@ FASTDDS_PROFILE_XML = """<?xml version="1.0" encoding="UTF-8" ?>
         <transport_id>fluo_udp</transport_id>
       </userTransports>
       <useBuiltinTransports>false</useBuiltinTransports>
+      <builtin>
+        <discovery_config>
+          <leaseDuration><sec>20</sec></leaseDuration>
+          <leaseAnnouncement><sec>0</sec><nanosec>250000000</nanosec></leaseAnnouncement>
+          <initialAnnouncements>
+            <count>20</count>
+            <period><sec>0</sec><nanosec>100000000</nanosec></period>
+          </initialAnnouncements>
+        </discovery_config>
+      </builtin>
     </rtps>
   </participant>
   <data_writer profile_name="fluo_writer" is_default_profile="true">
@@ -107,7 +130,7 @@ def run_processes(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: lis
     from rclpy.parameter import Parameter
     from rclpy.signals import SignalHandlerOptions
 
-    from fluo_common.ros.ready import OUTSTANDING, announce_ready, report_state
+    from fluo_common.ros.ready import OUTSTANDING, announce_endpoints, announce_ready, report_state
 
     not_monitored = config.not_monitored
     domain_id = config.domain_id
@@ -129,10 +152,11 @@ def run_processes(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: lis
     t0_epoch_ns = time.time_ns()
     cpu0 = cpu_s()
     frame_topics = {r: spec.frame_topics for r, spec in roles.items() if spec.frame_topics}
-    indexed = {t for pair in frame_topics.values() for t in pair if t != "/sync/image"}
+    indexed = {t for pair in frame_topics.values() for t in pair}
     try:
         paced = [r for r, spec in roles.items() if spec.fast_backlog is not None]
         monitor = make_monitor(context, roles, skip=not_monitored, indexed=indexed, paced=paced)
+        announce_endpoints(monitor, RUNNER)  # the node processes wait until they are matched to it
         spinners.add(monitor)
         if RECORDER in roles:  # the recorder lives in the runner, so its close() result is at hand
             params = node_params(RECORDER, roles, config, processes=True, tmp=tmp)
@@ -205,25 +229,18 @@ def run_processes(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: lis
     add_callback_errors(out, spinners.errors)
     if supervisor is not None:
         sup = supervisor.report()
-        arrivals = dict(monitor.arrivals if monitor is not None else {})
-        # the image topics are not counted in --fast: /sync/markers goes out with each /sync/image (from
-        # every sync process, a restarted one's predecessor too), the replay says when it sent each image
-        for topic, stand_in, key, role in (("/sync/image", "/sync/markers", "sync_publish_wall_ns", SYNC),
-                                           ("/fluoro/image", None, "image_publish_wall_ns", FLUORO_REPLAY)):
-            if topic not in arrivals:
-                arrivals[topic] = arrivals.get(stand_in) or {
-                    int(k): int(v) for k, v in ((summaries.get(role) or {}).get(key) or {}).items()}
+        arrivals = frame_arrivals(monitor.arrivals if monitor is not None else {}, summaries)
         # answered without an output, for a stated reason, by the role's last process: the initializer's
         # refusals, the sync's unpaired images (a restarted sync may take images its predecessor never saw)
-        answered = {r: [*(v.get("refused_frames") or {}), *(v.get("unpaired_images") or [])]
-                    for r, v in summaries.items()}
+        answered_by = {r: answered(v) for r, v in summaries.items()}
         sup["lost_frames"] = lost_frames(supervisor.restarts, frame_topics, arrivals,
-                                         monitor.ready_ns if monitor is not None else {}, answered)
+                                         monitor.ready_ns if monitor is not None else {}, answered_by)
         for role, idx in sup["lost_frames"].items():
             if idx:
                 out["dropped_detail"][f"{role} (restart)"] = len(idx)
                 out["dropped"] += len(idx)
         out["supervision"] = sup
+        add_unanswered(out, frame_topics, arrivals, already=sup["lost_frames"])
     out["ended_early"] = ended_early
     if all("error" not in v for v in summaries.values()):
         shutil.rmtree(tmp, ignore_errors=True)

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 
 from fluo_common.constants import NS_PER_S
-from fluo_mocap_bringup.plugin import MOCAP_REPLAY, REPLAY_ROLES, SYNC
+from fluo_mocap_bringup.plugin import FLUORO_REPLAY, MOCAP_REPLAY, REPLAY_ROLES, SYNC
 
-__all__ = ["add_callback_errors", "bottleneck", "cpu_s", "expected_counts", "publisher_counts", "startup_s",
-           "summarize"]
+__all__ = ["add_callback_errors", "add_unanswered", "answered", "bottleneck", "cpu_s", "expected_counts",
+           "frame_arrivals", "publisher_counts", "startup_s", "summarize"]
 
 #: Roles whose published counts the runner's own counter checks (their losses are "(runner)" losses).
 PRODUCER_ROLES = (*REPLAY_ROLES, SYNC)
@@ -172,3 +172,72 @@ def cpu_s() -> float:
 
     ru = resource.getrusage(resource.RUSAGE_SELF)
     return ru.ru_utime + ru.ru_stime
+
+
+def frame_arrivals(monitor_arrivals: Mapping[str, dict], summaries: Mapping[str, dict]) -> dict[str, dict[int, int]]:
+    """topic -> {acquisition index: wall ns} of the frame topics, the image topics included.
+
+    The runner's monitor keeps the indices of the topics it follows (``make_monitor(indexed=...)``); with
+    ``--fast`` it does not follow the image topics (``RunConfig.not_monitored``): ``/sync/markers`` goes out
+    with each ``/sync/image`` and stands in for it, else the sync's ``sync_publish_wall_ns``; the fluoroscopy
+    replay says when it sent each image (``image_publish_wall_ns``).
+    """
+    out = {t: dict(v) for t, v in monitor_arrivals.items()}
+    for topic, stand_in, key, role in (("/sync/image", "/sync/markers", "sync_publish_wall_ns", SYNC),
+                                       ("/fluoro/image", None, "image_publish_wall_ns", FLUORO_REPLAY)):
+        if topic not in out:
+            out[topic] = dict(out.get(stand_in) or {}) or {
+                int(k): int(v) for k, v in ((summaries.get(role) or {}).get(key) or {}).items()}
+    return out
+
+
+def answered(summary: Mapping) -> set[int]:
+    """The frames a node received and answered without an output, for a stated reason in its summary: its
+    ``answered_frames`` (the initializer's refusals, the registration's failures) and the sync's
+    ``unpaired_images``."""
+    return {int(k) for k in (summary.get("answered_frames") or {})} | {int(k) for k in
+                                                                       summary.get("unpaired_images") or ()}
+
+
+def add_unanswered(out: dict, frame_topics: Mapping[str, tuple[str, str]], arrivals: Mapping[str, dict],
+                   already: Mapping[str, Iterable[int]] | None = None) -> None:
+    """Every frame a consumer's input carried gets its output or a stated reason; the others are lost
+    (issue 15: a ``--processes`` benchmark run had 5 frames with neither an ``/init/pose`` nor a refusal and
+    said ``dropped: 0``).
+
+    For each role that declares ``(input, output)`` frame topics, the acquisition indices of ``input``
+    (:func:`frame_arrivals`) minus those of ``output``, of :func:`answered` and of the frames already counted
+    lost (the role's ``dropped_indices``, ``already``: the frames a restarted role lost) are added to
+    ``out["unanswered_frames"]`` (role -> sorted indices) and to ``dropped`` / ``dropped_detail["<role>
+    (unanswered)"]``, less what the role counted lost without naming the frames (the sync's ``dropped``). A
+    role whose summary is missing (``error``) or whose topics carry no indices is not judged.
+
+    Parameters
+    ----------
+    out : dict
+        The run summary (:func:`summarize`), changed in place.
+    frame_topics : Mapping[str, (str, str)]
+        role -> ``(input, output)`` (:attr:`fluo_common.plugins.RoleSpec.frame_topics`).
+    arrivals : Mapping[str, dict]
+        topic -> {acquisition index: wall ns} (:func:`frame_arrivals`).
+    already : Mapping[str, iterable of int], optional
+        role -> frames counted lost elsewhere.
+    """
+    nodes = out.get("nodes") or {}
+    result: dict[str, list[int]] = {}
+    for role, (inp, outp) in frame_topics.items():
+        s = nodes.get(role)
+        if not isinstance(s, Mapping) or "error" in s or inp not in arrivals or outp not in arrivals:
+            continue
+        counted = {int(i) for i in s.get("dropped_indices") or ()} | {int(i) for i in (already or {}).get(role, ())}
+        missing = sorted(set(arrivals[inp]) - set(arrivals[outp]) - answered(s) - counted)
+        if not missing:
+            continue
+        result[role] = missing
+        unnamed = 0 if s.get("dropped_indices") is not None else int(out["dropped_detail"].get(
+            "sync inputs" if role == SYNC else role, 0))
+        extra = max(0, len(missing) - unnamed)
+        if extra:
+            out["dropped_detail"][f"{role} (unanswered)"] = extra
+            out["dropped"] += extra
+    out["unanswered_frames"] = result

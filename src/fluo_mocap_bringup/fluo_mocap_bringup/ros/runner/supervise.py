@@ -225,7 +225,7 @@ def lost_frames(restarts: list[dict], frame_topics: Mapping[str, tuple[str, str]
         role -> wall ns of each ``ready`` it announced on ``/fluo/progress``.
     accounted : Mapping[str, iterable of int], optional
         role -> frames its last process received and answered without an output, with a reason in its
-        summary (the initializer's ``refused_frames``): not lost, even when they came before its ``ready``.
+        summary (the initializer's ``answered_frames``): not lost, even when they came before its ``ready``.
 
     Returns
     -------
