@@ -15,10 +15,13 @@ as its slowest stage can. The summary's own ``bottleneck_utilisation`` (the stag
 graph over the same span) is recorded beside it and asserted (> 0.9). The graph runs twice, in one process
 (recorded, for the inputs of the stage alone) and with ``--processes``; the goal is judged on the latter,
 the one-process figure is reported beside it. Where the goal is not met the JSON says so and the test is an
-expected failure with that sentence. Measured on the 2-core machine: with ``--processes`` 0.902 (goal met,
-just: 154.8 s alone against a 171.6 s span), in one process 0.83 (186.4 s; 0.78 in an earlier run); the
-registration was busy 0.99 of the span in both, so it never waited for frames: what the graph loses is
-the CPU the other stages take from it on two cores, and in one process the one GIL it shares with them.
+expected failure with that sentence. Measured on the 2-core machine, with ``--processes``: 0.902 and 0.963 in
+earlier sessions, 0.864 and 0.877 in the last two runs (85.6 s alone against a 97.7 s span); in one process
+0.772-0.885. The registration was busy 0.98-0.99 of the span in all of them, so it never waited for frames:
+what the graph loses is the CPU the other stages take from it on two cores, and in one process the one GIL
+it shares with them. Every run checks that each paired frame got its outputs or a stated reason (the
+runner's ``unanswered_frames`` is empty): an earlier ``--processes`` run lost its first 5 frames to the
+initializer unannounced, before ``ready`` covered both ends of every link.
 """
 
 from __future__ import annotations
@@ -97,7 +100,10 @@ def _mode(out: dict, alone: dict) -> dict:
             "bottleneck_busy_s": out.get("bottleneck_busy_s"), "bottleneck_utilisation": out["bottleneck_utilisation"],
             "dropped": out["dropped"], "dropped_detail": out["dropped_detail"],
             "topics": {k: v for k, v in topics.items() if v}, "n_pairs": out["n_pairs"],
-            "init_refused": out["nodes"]["initializer"]["counts"].get("refused"),
+            "init_refused": len(out["nodes"]["initializer"].get("answered_frames") or {}),
+            "init_counts": out["nodes"]["initializer"].get("counts"),
+            # every frame a node's input carried without its output or a stated reason (lost; fluo run exits 1)
+            "unanswered_frames": out.get("unanswered_frames"),
             "registration": {k: reg.get(k) for k in ("registered", "published", "failed", "s_per_frame",
                                                      "max_queue", "discarded_at_exit")},
             "registration_failures": [f for f in reg.get("frames", []) if not f["ok"]],
@@ -110,7 +116,8 @@ def _check(m: dict) -> None:
     a failure with its reason; 0 drops; the bottleneck worked nearly all of the span."""
     t = m["topics"]
     assert t["/sync/image"] == m["n_pairs"] == t["/segment/mask"]
-    assert t["/init/pose"] + m["init_refused"] == m["n_pairs"]
+    assert t["/init/pose"] + m["init_refused"] == m["n_pairs"], m["init_counts"]
+    assert m["unanswered_frames"] == {}
     unregistered = m["registration_failures"]
     assert t.get("/register/pose", 0) + len(unregistered) == t["/init/pose"] and m["dropped"] == 0
     assert all(f["reason"] for f in unregistered)

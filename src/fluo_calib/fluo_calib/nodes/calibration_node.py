@@ -18,7 +18,7 @@ from fluo_calib.calibration_file import load_calibration
 from fluo_calib.session_camera import CameraTracker, TrackerConfig, camera_for_session, intrinsics_for_trial
 from fluo_common.frames import XRAY_DETECTOR
 from fluo_common.io.c3d import read_c3d
-from fluo_common.ros.messages import camera_to_msg, intrinsics_to_camera_info, msg_to_markers
+from fluo_common.ros.messages import camera_to_msg, intrinsics_to_camera_info, markers_from_cdr
 from fluo_common.ros.node_main import run_node
 from fluo_common.ros.params import declare_config
 from fluo_common.ros.qos import deep_qos, qos_for
@@ -124,7 +124,10 @@ class CalibrationNode(Node):
         self.status.set("calibration_file", cal_path)
         # flow control (issue 4, replay graph): --fast sends up to 1.5 s of 100 Hz frames in a burst; a
         # depth-10 reader queue loses the oldest silently. Depth is not part of QoS matching.
-        self.create_subscription(MarkerArray, "/mocap/markers", self._on_markers, deep_qos("/mocap/markers", 300))
+        # raw: parsed from the CDR (markers_from_cdr), ~15x cheaper than deserialising 100 Hz MarkerArrays; it was
+        # the graph's second CPU consumer after the registration (6.8 s of a 10 s walk's --processes run)
+        self.create_subscription(MarkerArray, "/mocap/markers", self._on_markers, deep_qos("/mocap/markers", 300),
+                                 raw=True)
 
     def _subscribe_idle(self) -> None:
         """Without a calibration, still subscribe to ``/mocap/markers`` (raw, taken and dropped): the role
@@ -144,8 +147,12 @@ class CalibrationNode(Node):
         self.status.set("camera_updates", self.published["/calib/camera"])
 
     # ------------------------------------------------------------ callback: convert, core, publish
-    def _on_markers(self, msg: MarkerArray) -> None:
-        markers, stamp, _ = msg_to_markers(msg)
+    def _on_markers(self, raw: bytes) -> None:
+        try:
+            markers, stamp, _ = markers_from_cdr(raw)
+        except ValueError as exc:
+            self.status.warn(f"/mocap/markers not usable: {exc}")
+            return
         if stamp is None:
             return
         ev = self.tracker.update(markers)
