@@ -132,6 +132,11 @@ def test_real_files_replay_through_every_default_node(real_session, tmp_path):
     with_markers = sum(1 for i in paired if inside[i])
     assert init["camera"] is False and init["counts"]["frames_in"] == with_markers
     assert init["counts"].get("dropped_no_camera", 0) + init["pending"] == with_markers
+    # every pair answered with its reason (issue 15: the runner counts a frame without one lost)
+    reasons = init["answered_frames"]
+    assert sorted(int(k) for k in reasons) == sorted(paired) and out["unanswered_frames"] == {}
+    assert init["counts"]["refused"] == len(paired) - with_markers == 16
+    assert all("no marker visible" in reasons[str(i)] for i in paired if not inside[i])
     reg = out["nodes"]["registration"]
     assert reg["images"] == out["n_pairs"] and reg["registered"] == 0
     assert [f["index"] for f in reg["never_ready"]] == sorted(paired)

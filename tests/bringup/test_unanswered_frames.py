@@ -81,3 +81,30 @@ def test_fast_image_topics_stand_in():
     assert got["/sync/image"] == {0: 9} and got["/fluoro/image"] == {0: 5, 1: 6}
     got = frame_arrivals({}, summaries)
     assert got["/sync/image"] == {0: 7, 1: 8}
+
+
+def test_a_frame_lost_upstream_is_counted_once():
+    # segmentation failed frame 2 in its worker (no mask): lost there; the registration lists it as never ready
+    # (waiting for its mask), a stated reason, so it is not counted a second time
+    arrivals = {"/sync/image": _arr(range(4)), "/segment/mask": _arr([0, 1, 3]),
+                "/init/pose": _arr(range(4)), "/register/pose": _arr([0, 1, 3])}
+    nodes = {"segmentation": {"dropped_indices": []},
+             "registration": {"answered_frames": {}, "never_ready": [{"index": 2, "waiting_for": ["mask"]}]}}
+    out = _run(nodes, arrivals)
+    assert out["unanswered_frames"] == {"segmentation": [2]} and out["dropped"] == 1
+
+
+def test_a_callback_that_raised_is_not_counted_twice():
+    arrivals = {"/sync/markers": _arr(range(3)), "/init/pose": _arr([0, 2])}
+    out = _out({"initializer": {"answered_frames": {}}}, {"callback errors": 1})
+    out["executor_errors"] = ["initializer: ValueError: MarkerArray holds label 'RKNE' twice"]
+    add_unanswered(out, TOPICS, arrivals)
+    assert out["unanswered_frames"] == {"initializer": [1]} and out["dropped"] == 1
+
+
+def test_a_run_cut_short_names_its_frames_in_flight_without_counting_them_lost():
+    arrivals = {"/init/pose": _arr(range(5)), "/register/pose": _arr([0, 1])}
+    out = _out({"registration": {"answered_frames": {}}})
+    add_unanswered(out, TOPICS, arrivals, cut_short="timeout")
+    assert out["unanswered_frames"] == {"registration": [2, 3, 4]}
+    assert out["dropped"] == 0 and out["cut_short"] == "timeout"

@@ -52,6 +52,9 @@ def test_frames_still_waiting_at_the_end_are_refused_with_a_reason(setup):
     assert s.summary()["answered_frames"] == {"0": "no camera pose (/calib/camera) by the end of the run",
                                               "1": "no camera pose (/calib/camera) by the end of the run"}
     assert s.counts["dropped_no_camera"] == 2 and s.refuse_pending() == 0
+    out = s.refuse(7, "no marker visible at the exposure (empty marker set)")
+    assert not out.ok and out.index == 7 and s.summary()["answered_frames"]["7"].startswith("no marker visible")
+    assert s.counts["refused"] == 1 and s.counts["frames_in"] == 2
 
 
 def test_missing_markers_refuse_the_frame_and_are_counted(setup):

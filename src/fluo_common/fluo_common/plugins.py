@@ -92,7 +92,9 @@ class RoleSpec:
     ----------
     node : str
         ``"package.module:Class"`` of the ``rclpy`` node; the class takes ``context=`` and
-        ``parameter_overrides=`` keywords. Imported only when the role is started.
+        ``parameter_overrides=`` keywords. Imported only when the role is started. Its process module
+        runs it with :func:`fluo_common.ros.node_main.run_node`, which announces the node's endpoints and
+        ``ready`` (:mod:`fluo_common.ros.ready`): with ``fluo run --processes`` the other nodes wait for that.
     order : int
         Start position; smaller starts first, equal orders start by role name. Use the ``ORDER_*``
         constants of this module (replays 100, sync 200, calibration 300, initializer 400, segmentation

@@ -161,6 +161,13 @@ class InitStream:
             self.counts["bias_pairs"] += 1
         return used
 
+    def refuse(self, index: int | None, reason: str) -> FrameOutput:
+        """A synced frame refused before the cube fit (no marker visible at all: not counted in ``frames_in``),
+        named with ``reason``."""
+        self.counts["refused"] += 1
+        self._refuse(index, reason)
+        return FrameOutput(index, None, False, reason=reason)
+
     def refuse_pending(self, reason: str = "no camera pose (/calib/camera) by the end of the run") -> int:
         """At the end: the frames still waiting for the camera are refused with ``reason`` (never left
         without an answer); returns how many."""

@@ -22,14 +22,19 @@ Peers the graph does not know yet are the other half (``fluo run --processes``, 
 at once). Each node says which contract topics it reads and writes on ``/fluo/endpoints`` as soon as it is
 built (:func:`announce_endpoints`: latched, one message per node, no waiting), and the runner names every
 other node of the run in the ``ready_peers`` parameter (:data:`READY_PEERS_PARAM`). Such a node says ``ready``
-only once every named peer has announced its endpoints, and each of its own readers and writers is matched to
-every peer's writer or reader of that topic (:class:`PeerWait`). Nobody waits for anyone's ``ready``, so
-there is no deadlock, and by the time the MoCap replay has heard every ``ready``, every link of the graph is
-matched on both of its ends. Before, a reader matched to its writer was taken for a matched link. In one
-benchmark run the sync's writer was not yet matched to the initializer's reader, and the first 5 frames
-never reached the initializer. In another, the initializer said ``ready`` before it had discovered the
-calibration, and the camera came after 59 frames (29 refused "no camera pose"). This wait is bounded by
-``PEERS_TIMEOUT_S``; if it runs out, the node logs what is missing and goes on.
+(the MoCap replay, which says ``ready`` when built: sends its first frame) only once every named peer has
+announced its endpoints, and each of its own readers and writers is matched to every peer's writer or reader
+of that topic (:class:`PeerWait`). Nobody waits for anyone's ``ready`` but the MoCap replay, so there is no
+deadlock, and by the time its first frame goes out, every link between the nodes is matched on both of its
+ends (the runner's recorder and monitor announce what they read when built and wait for no one). A role's
+node must therefore announce: :func:`fluo_common.ros.node_main.run_node` and the runners do it for every node
+they start; one that never does makes the others wait ``PEERS_TIMEOUT_S``.
+
+Before, a reader matched to its writer was taken for a matched link. In one benchmark run the sync's writer
+was not yet matched to the initializer's reader, and the first 5 frames never reached the initializer. In
+another run, the initializer said ``ready`` before it had discovered the calibration, and the camera came after
+59 frames (29 refused "no camera pose"). This wait is bounded by ``PEERS_TIMEOUT_S``, counted from the node's
+first check; if it runs out, the node logs what is missing and goes on.
 """
 
 from __future__ import annotations
@@ -171,8 +176,6 @@ class PeerWait:
     """
 
     def __init__(self, node, peers: Iterable[str], timeout_s: float = PEERS_TIMEOUT_S, also: Iterable = ()):
-        import time
-
         from diagnostic_msgs.msg import DiagnosticStatus
 
         self._node = node
@@ -183,8 +186,8 @@ class PeerWait:
         # a spun node's executor hands the announcements to _record; an unspun one's are taken in _take
         self._sub = None if not self.peers else node.create_subscription(
             DiagnosticStatus, ENDPOINTS_TOPIC, self._record, progress_qos(200))
-        self._started = time.monotonic()
-        self._deadline = self._started + timeout_s
+        self._started: float | None = None  # the bound runs from the first check (done, wait), not from here
+        self._deadline = 0.0
         self._timeout_s = timeout_s
         self.finished = not self.peers
         self.left: list[str] = []
@@ -241,6 +244,9 @@ class PeerWait:
 
         if self.finished:
             return True
+        if self._started is None:
+            self._started = time.monotonic()
+            self._deadline = self._started + self._timeout_s
         self.left = self.pending()
         if self.left:
             self._last_left = self.left

@@ -15,7 +15,7 @@ from geometry_msgs.msg import PoseStamped, TransformStamped
 from rclpy.node import Node
 from visualization_msgs.msg import MarkerArray
 
-from fluo_common.frames import CAM
+from fluo_common.frames import CAM, split_frame_id
 from fluo_common.io.volume import read_volume
 from fluo_common.ros.messages import (
     camera_from_msg,
@@ -107,8 +107,12 @@ class InitializerNode(Node):
     def _handle_markers(self, msg: MarkerArray) -> None:
         markers, stamp_ns, index = msg_to_markers(msg)
         if stamp_ns is None:
+            # no marker visible at the exposure: the sync sends one DELETEALL marker carrying the frame id
+            index = split_frame_id(msg.markers[0].header.frame_id)[1] if msg.markers else None
+            with self._lock:
+                self.stream.refuse(index, "no marker visible at the exposure (empty marker set)")
             self.status.increment("refused")
-            self.status.warn("synced frame without any marker refused (empty MarkerArray)")
+            self.status.warn(f"frame {index}: refused, no marker visible at the exposure (empty marker set)")
             return
         with self._lock:
             out = self.stream.add_markers(index, stamp_ns, markers)

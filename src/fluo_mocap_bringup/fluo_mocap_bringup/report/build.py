@@ -594,7 +594,8 @@ def _run_section(j: Mapping, bag: Mapping | None) -> tuple[list[str], list[dict]
     t_run = _table("Run", ["quantity", "value", "thesis", "unit"], _kv(j, spec))
     t_nodes = _table("Nodes: output, drops, frames without output, timing", ["node", "published", "dropped",
                      "frames without output (indices)", "ms per frame", "busy s"],
-                     [_node_row(name, n) for name, n in (j.get("nodes") or {}).items() if isinstance(n, Mapping)])
+                     [_node_row(name, n, (j.get("unanswered_frames") or {}).get(name) or ())
+                      for name, n in (j.get("nodes") or {}).items() if isinstance(n, Mapping)])
     gaps = pair_gaps(j.get("pairs"))
     text = [f"Gaps in the paired image indices: {gap_text(gaps)}. Images without a pulse: "
             f"{_indices_note(j.get('unpaired_images')) or 'none'}; pulses without an image: "
@@ -609,14 +610,16 @@ def _run_section(j: Mapping, bag: Mapping | None) -> tuple[list[str], list[dict]
     return text, [t_topics, t_run, t_nodes]
 
 
-def _node_row(name: str, n: Mapping) -> list:
-    """One node's line: messages published, dropped, the frames it gave no output for, its timing."""
+def _node_row(name: str, n: Mapping, unanswered=()) -> list:
+    """One node's line: messages published, dropped, the frames it gave no output for (with a reason in its
+    summary, or ``unanswered``: the run's ``unanswered_frames`` of this node), its timing."""
     pub = n.get("published", _get(n, "counts", "published"))
     published = sum(v for v in pub.values() if _num(v) is not None) if isinstance(pub, Mapping) else _num(pub)
     missing = sorted({int(k) for k in (n.get("answered_frames") or {})}
                      | {int(r["index"]) for r in n.get("never_ready") or [] if isinstance(r, Mapping) and "index" in r}
                      | {int(i) for i in n.get("dropped_indices") or [] if _num(i) is not None}
-                     | {int(i) for i in n.get("missing_frames") or [] if _num(i) is not None})
+                     | {int(i) for i in n.get("missing_frames") or [] if _num(i) is not None}
+                     | {int(i) for i in unanswered if _num(i) is not None})
     ms = _num(n.get("ms_per_frame"))
     if ms is None and _num(n.get("s_per_frame")) is not None:
         ms = 1000.0 * float(n["s_per_frame"])

@@ -31,7 +31,8 @@ frame), ``dropped`` (messages lost anywhere),
 ``bottleneck_busy_s`` and ``bottleneck_utilisation`` (the slowest stage and the share of the run it
 worked), ``ended_early`` (why a run stopped before its end, else None), ``supervision`` (``--processes``:
 exits, restarts and the frames each restarted role lost), ``unanswered_frames`` (role -> the frames its
-input carried that got neither its output nor a stated reason: lost, counted in ``dropped``) and ``cpu_s``
+input carried that got neither its output nor a stated reason: lost, counted in ``dropped``, unless the run
+was cut short), ``cut_short`` (``"timeout"``, ``"interrupted"``, why it ended early, or None) and ``cpu_s``
 (CPU time of this process during the run: every node in one process, the runner's own with ``--processes``).
 ``fluo run`` exits 1 when frames were lost (``dropped`` > 0) or the run ended early.
 

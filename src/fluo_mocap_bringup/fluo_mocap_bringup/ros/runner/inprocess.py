@@ -62,6 +62,7 @@ def run_in_process(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: li
     t0 = time.monotonic()
     t0_epoch_ns = time.time_ns()
     cpu0 = cpu_s()
+    cut_short = None
     frame_topics = {r: spec.frame_topics for r, spec in roles.items() if spec.frame_topics}
     try:
         monitor = make_monitor(context, roles, skip=not_monitored,
@@ -76,9 +77,10 @@ def run_in_process(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: li
             spinners.add(node)
         freeze_heap()
         # a node with work in hand (``idle()`` false: segmentation, registration) keeps the run going
-        wait_for_end(monitor, roles, config, t0, busy=lambda: any(
+        cut_short = wait_for_end(monitor, roles, config, t0, busy=lambda: any(
             not n.idle() for n in list(nodes.values()) if callable(getattr(n, "idle", None))))
     except KeyboardInterrupt:
+        cut_short = "interrupted"
         print("fluo run: interrupted, stopping", file=sys.stderr)
     finally:
         wall = time.monotonic() - t0
@@ -114,5 +116,6 @@ def run_in_process(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: li
     out["cpu_s"] = cpu
     out["ended_early"] = None
     add_callback_errors(out, spinners.errors)
-    add_unanswered(out, frame_topics, frame_arrivals(monitor.arrivals if monitor is not None else {}, summaries))
+    add_unanswered(out, frame_topics, frame_arrivals(monitor.arrivals if monitor is not None else {}, summaries),
+                   cut_short=cut_short)
     return out

@@ -197,18 +197,19 @@ def finished(monitor, roles: Iterable[str], drain_s: float, busy: Callable[[], b
 
 
 def wait_for_end(monitor, roles: Iterable[str], config: RunConfig, t0: float,
-                 check: Callable[[], None] | None = None, busy: Callable[[], bool] | None = None) -> None:
-    """Poll until the run is over (:func:`finished`) or ``--timeout``; ``check()`` may raise."""
+                 check: Callable[[], None] | None = None, busy: Callable[[], bool] | None = None) -> str | None:
+    """Poll until the run is over (:func:`finished`) or ``--timeout``; ``check()`` may raise. Returns None,
+    or ``"timeout"`` when ``--timeout`` cut the run short."""
     roles = list(roles)
     while True:
         time.sleep(0.05)
         if finished(monitor, roles, config.drain_s, busy):
-            return
+            return None
         if check is not None:
             check()
         if config.timeout_s and time.monotonic() - t0 > config.timeout_s:
             print(f"fluo run: --timeout {config.timeout_s:g} s reached, stopping", file=sys.stderr)
-            return
+            return "timeout"
 
 
 def await_recorder(recorder, expected: Callable[[], dict[str, int]], timeout_s: float = 5.0) -> None:

@@ -145,6 +145,7 @@ def run_processes(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: lis
         env.setdefault(k, v)
     supervisor = None
     ended_early = None
+    cut_short = None
     recorder = None
     recording = None
     monitor = None
@@ -195,12 +196,13 @@ def run_processes(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: lis
                                 on_death=on_death, resume=resumable)
         supervisor.start_all()
         # the children's queues are out of sight: their progress reports stand in (monitor.consumers_busy)
-        wait_for_end(monitor, roles, config, t0, check=supervisor.poll,
+        cut_short = wait_for_end(monitor, roles, config, t0, check=supervisor.poll,
                      busy=lambda: supervisor.busy() or monitor.consumers_busy())
     except RunEndedEarlyError as exc:
         ended_early = str(exc)
         print(f"fluo run: {exc}: stopping the run", file=sys.stderr)
     except KeyboardInterrupt:
+        cut_short = "interrupted"
         print("fluo run: interrupted, stopping", file=sys.stderr)
     finally:
         wall = time.monotonic() - t0
@@ -240,7 +242,9 @@ def run_processes(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: lis
                 out["dropped_detail"][f"{role} (restart)"] = len(idx)
                 out["dropped"] += len(idx)
         out["supervision"] = sup
-        add_unanswered(out, frame_topics, arrivals, already=sup["lost_frames"])
+        add_unanswered(out, frame_topics, arrivals, already=sup["lost_frames"], cut_short=cut_short or ended_early)
+    out.setdefault("unanswered_frames", {})
+    out.setdefault("cut_short", cut_short)
     out["ended_early"] = ended_early
     if all("error" not in v for v in summaries.values()):
         shutil.rmtree(tmp, ignore_errors=True)

@@ -193,14 +193,17 @@ def frame_arrivals(monitor_arrivals: Mapping[str, dict], summaries: Mapping[str,
 
 def answered(summary: Mapping) -> set[int]:
     """The frames a node received and answered without an output, for a stated reason in its summary: its
-    ``answered_frames`` (the initializer's refusals, the registration's failures) and the sync's
-    ``unpaired_images``."""
-    return {int(k) for k in (summary.get("answered_frames") or {})} | {int(k) for k in
-                                                                       summary.get("unpaired_images") or ()}
+    ``answered_frames`` (the initializer's refusals, the registration's failures), the sync's
+    ``unpaired_images`` and the frames a node lists in ``never_ready`` with what they waited for (the
+    registration's frames whose mask or image never came: lost upstream, and counted there)."""
+    return ({int(k) for k in (summary.get("answered_frames") or {})}
+            | {int(k) for k in summary.get("unpaired_images") or ()}
+            | {int(r["index"]) for r in summary.get("never_ready") or () if isinstance(r, Mapping)
+               and r.get("index") is not None})
 
 
 def add_unanswered(out: dict, frame_topics: Mapping[str, tuple[str, str]], arrivals: Mapping[str, dict],
-                   already: Mapping[str, Iterable[int]] | None = None) -> None:
+                   already: Mapping[str, Iterable[int]] | None = None, cut_short: str | None = None) -> None:
     """Every frame a consumer's input carried gets its output or a stated reason; the others are lost
     (issue 15: a ``--processes`` benchmark run had 5 frames with neither an ``/init/pose`` nor a refusal and
     said ``dropped: 0``).
@@ -209,8 +212,11 @@ def add_unanswered(out: dict, frame_topics: Mapping[str, tuple[str, str]], arriv
     (:func:`frame_arrivals`) minus those of ``output``, of :func:`answered` and of the frames already counted
     lost (the role's ``dropped_indices``, ``already``: the frames a restarted role lost) are added to
     ``out["unanswered_frames"]`` (role -> sorted indices) and to ``dropped`` / ``dropped_detail["<role>
-    (unanswered)"]``, less what the role counted lost without naming the frames (the sync's ``dropped``). A
-    role whose summary is missing (``error``) or whose topics carry no indices is not judged.
+    (unanswered)"]``, less what was counted lost without naming the frames (the sync's ``dropped``, the
+    role's callbacks that raised: ``executor_errors``, :func:`add_callback_errors`). A role whose summary is
+    missing (``error``) or whose topics carry no indices is not judged. A run cut short (``cut_short``:
+    ``--timeout``, Ctrl-C, a run ended early) stops with frames in flight: they are named in
+    ``unanswered_frames`` but not counted in ``dropped``; ``out["cut_short"]`` says why.
 
     Parameters
     ----------
@@ -222,7 +228,10 @@ def add_unanswered(out: dict, frame_topics: Mapping[str, tuple[str, str]], arriv
         topic -> {acquisition index: wall ns} (:func:`frame_arrivals`).
     already : Mapping[str, iterable of int], optional
         role -> frames counted lost elsewhere.
+    cut_short : str, optional
+        Why the run stopped before its end, if it did.
     """
+    out["cut_short"] = cut_short
     nodes = out.get("nodes") or {}
     result: dict[str, list[int]] = {}
     for role, (inp, outp) in frame_topics.items():
@@ -236,8 +245,9 @@ def add_unanswered(out: dict, frame_topics: Mapping[str, tuple[str, str]], arriv
         result[role] = missing
         unnamed = 0 if s.get("dropped_indices") is not None else int(out["dropped_detail"].get(
             "sync inputs" if role == SYNC else role, 0))
+        unnamed += sum(1 for e in out.get("executor_errors") or () if str(e).startswith(f"{role}: "))
         extra = max(0, len(missing) - unnamed)
-        if extra:
+        if extra and not cut_short:
             out["dropped_detail"][f"{role} (unanswered)"] = extra
             out["dropped"] += extra
     out["unanswered_frames"] = result
