@@ -98,6 +98,22 @@ def test_node_publishes_updates_and_refuses(ctx, tmp_path):
         probe.destroy_node()
 
 
+def test_mocap_frames_that_never_arrive_are_counted_lost(ctx, tmp_path):
+    """--fast does not wait for this node: C3D frame numbers missing between two it took are ``dropped``."""
+    _, T0, _ = _session(tmp_path)
+    node = CalibrationNode(context=ctx, parameter_overrides=[
+        Parameter("session", value=str(tmp_path)), Parameter("initial_from_c3d", value=False)])
+    try:
+        from rclpy.serialization import serialize_message
+
+        for k in (10, 11, 14, 15):
+            node._on_markers(serialize_message(markers_to_msg(tube_cluster(T0), 5_000_000_000 + k, index=k)))
+        summ = node.summary()
+        assert summ["mocap_frames"] == 4 and summ["dropped"] == 2  # frames 12 and 13
+    finally:
+        node.destroy_node()
+
+
 def test_node_without_calibration_says_so(ctx, tmp_path):
     _session(tmp_path, with_calibration=False)
     node = CalibrationNode(context=ctx, parameter_overrides=[Parameter("session", value=str(tmp_path))])

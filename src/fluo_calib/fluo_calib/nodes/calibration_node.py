@@ -28,6 +28,11 @@ from fluo_common.session import load_session
 __all__ = ["CalibrationNode", "main"]
 
 ROLE = "calibration"
+#: Depth of the /mocap/markers reader: ``fluo run --fast`` paces the MoCap replay by the sync and the slow
+#: stages, not by this node, so it may fall behind; with 300 a 10 s walk's --processes run once lost 53 of its
+#: 1080 frames mid-run on two loaded cores (found by counting C3D frame numbers, as ``dropped`` now
+#: does). 12 s of frames at 100 Hz (~3 MB).
+MOCAP_QUEUE_DEPTH = 1200
 
 
 class CalibrationNode(Node):
@@ -80,6 +85,9 @@ class CalibrationNode(Node):
         self.published = {"/calib/camera_info": 0, "/calib/camera": 0}
         self.problems: list[str] = []
         self._last_refusal = ""
+        self.frames_in = 0
+        self.dropped = 0
+        self._last_index: int | None = None
         self.tracker: CameraTracker | None = None
         self.intrinsics = None
         self.sid_mm = None
@@ -126,16 +134,16 @@ class CalibrationNode(Node):
         # depth-10 reader queue loses the oldest silently. Depth is not part of QoS matching.
         # raw: parsed from the CDR (markers_from_cdr), ~15x cheaper than deserialising 100 Hz MarkerArrays; it was
         # the graph's second CPU consumer after the registration (6.8 s of a 10 s walk's --processes run)
-        self.create_subscription(MarkerArray, "/mocap/markers", self._on_markers, deep_qos("/mocap/markers", 300),
-                                 raw=True)
+        self.create_subscription(MarkerArray, "/mocap/markers", self._on_markers,
+                                 deep_qos("/mocap/markers", MOCAP_QUEUE_DEPTH), raw=True)
 
     def _subscribe_idle(self) -> None:
         """Without a calibration, still subscribe to ``/mocap/markers`` (raw, taken and dropped): the role
         declares that it reads them (``reads_mocap``), and the MoCap replay waits for every such reader
         before its first frame; a reader that never came made the whole graph wait for the replay's
         start timeout (30 s, issue 15)."""
-        self.create_subscription(MarkerArray, "/mocap/markers", lambda _raw: None, deep_qos("/mocap/markers", 300),
-                                 raw=True)
+        self.create_subscription(MarkerArray, "/mocap/markers", lambda _raw: None,
+                                 deep_qos("/mocap/markers", MOCAP_QUEUE_DEPTH), raw=True)
 
     def _problem(self, level: str, message: str) -> None:
         self.problems.append(message)
@@ -149,10 +157,11 @@ class CalibrationNode(Node):
     # ------------------------------------------------------------ callback: convert, core, publish
     def _on_markers(self, raw: bytes) -> None:
         try:
-            markers, stamp, _ = markers_from_cdr(raw)
+            markers, stamp, index = markers_from_cdr(raw)
         except ValueError as exc:
             self.status.warn(f"/mocap/markers not usable: {exc}")
             return
+        self._count_frame(index)
         if stamp is None:
             return
         ev = self.tracker.update(markers)
@@ -168,6 +177,17 @@ class CalibrationNode(Node):
         if ev.publish:
             self._publish_camera(ev.T_cam_from_mocap, stamp)
 
+    def _count_frame(self, index: int | None) -> None:
+        """Count the MoCap frames taken and the ones missing between two consecutive C3D frame numbers (a
+        reader queue that overflowed: ``--fast`` does not wait for this node), reported as ``dropped``."""
+        self.frames_in += 1
+        if index is not None and self._last_index is not None and index > self._last_index + 1:
+            gap = index - self._last_index - 1
+            self.dropped += gap
+            self.status.warn(f"/mocap/markers: {gap} frame(s) before C3D frame {index} never reached the "
+                             f"calibration ({self.dropped} in all)")
+        self._last_index = index  # (an empty set carries no number: no gap is counted across it)
+
     def summary(self) -> dict:
         t = self.tracker
         return {
@@ -176,6 +196,7 @@ class CalibrationNode(Node):
             "camera_position_mm": None if t is None else t.current.inverse().t_mm.tolist(),
             "tube_rms_mm": None if t is None or t.last_update is None else t.last_update.rms_mm,
             "refusals": 0 if t is None else t.refusals, "problems": list(self.problems),
+            "mocap_frames": self.frames_in, "dropped": self.dropped,
         }
 
     def close(self) -> None:
