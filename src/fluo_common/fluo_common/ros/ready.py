@@ -44,8 +44,8 @@ from collections.abc import Iterable
 
 __all__ = ["ENDPOINTS_TOPIC", "FRAMES_TOPIC", "MATCH_TIMEOUT_S", "OUTSTANDING", "PEERS_TIMEOUT_S", "PROGRESS_TOPIC",
            "READY_INPUTS_PARAM", "READY_PEERS_PARAM", "PeerWait", "announce_endpoints", "announce_ready", "backlog",
-           "progress_publisher", "progress_qos", "ready_peers_of", "report_frames", "report_state", "unmatched",
-           "wait_until_matched"]
+           "drain", "progress_publisher", "progress_qos", "ready_peers_of", "report_frames", "report_state",
+           "unmatched", "wait_until_matched"]
 
 #: The progress / handshake topic (not part of the recorded contract).
 PROGRESS_TOPIC = "/fluo/progress"
@@ -193,17 +193,9 @@ class PeerWait:
         self.left: list[str] = []
 
     def _take(self) -> None:
-        from rclpy.exceptions import InvalidHandle
-
-        for _ in range(256 if self._sub is not None else 0):
-            try:
-                with self._sub.handle:
-                    got = self._sub.handle.take_message(self._sub.msg_type, False)
-            except InvalidHandle:
-                return
-            if got is None:
-                return
-            self._record(got[0])
+        if self._sub is not None:
+            for msg in drain(self._sub, 256):
+                self._record(msg)
 
     def _record(self, msg) -> None:
         vals = {kv.key: kv.value for kv in msg.values}
@@ -389,6 +381,28 @@ def backlog(consumer_counts: dict) -> int:
     for.
     """
     return int(consumer_counts.get(OUTSTANDING, 0))
+
+
+def drain(subscription, limit: int = 64):
+    """Yield the messages already waiting in ``subscription``'s queue (at most ``limit``), in order.
+
+    Called from the subscription's own callback (or polled, for a subscription no executor spins yet:
+    :class:`PeerWait`): rclpy's executors take one message per wake-up and
+    rebuild the wait set of every entity of the node each time (~0.1-0.2 ms of Python); a 100 Hz
+    stream burst in ``--fast`` is far cheaper taken in one go. Same take as the executor's
+    (``raw`` subscriptions give bytes); a destroyed subscription ends the iteration.
+    """
+    from rclpy.exceptions import InvalidHandle
+
+    for _ in range(limit):
+        try:
+            with subscription.handle:
+                got = subscription.handle.take_message(subscription.msg_type, subscription.raw)
+        except InvalidHandle:
+            return
+        if got is None:
+            return
+        yield got[0]
 
 
 _CREATE_LOCK = threading.Lock()

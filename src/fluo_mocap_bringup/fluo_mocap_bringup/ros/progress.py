@@ -32,33 +32,12 @@ from dataclasses import dataclass, field
 
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 
-from fluo_common.ros.ready import PROGRESS_TOPIC, progress_qos
+from fluo_common.ros.ready import PROGRESS_TOPIC, drain, progress_qos
 
 __all__ = ["PROGRESS_TOPIC", "Peer", "ProgressChannel", "drain", "format_counts", "parse_counts", "parse_roles"]
 
 _PUB_QOS = progress_qos(1)
 _SUB_QOS = progress_qos(200)
-
-
-def drain(subscription, limit: int = 64):
-    """Yield the messages already waiting in ``subscription``'s queue (at most ``limit``), in order.
-
-    Called from the subscription's own callback: rclpy's executors take one message per wake-up and
-    rebuild the wait set of every entity of the node each time (~0.1-0.2 ms of Python); a 100 Hz
-    stream burst in ``--fast`` is far cheaper taken in one go. Same take as the executor's
-    (``raw`` subscriptions give bytes); a destroyed subscription ends the iteration.
-    """
-    from rclpy.exceptions import InvalidHandle
-
-    for _ in range(limit):
-        try:
-            with subscription.handle:
-                got = subscription.handle.take_message(subscription.msg_type, subscription.raw)
-        except InvalidHandle:
-            return
-        if got is None:
-            return
-        yield got[0]
 
 
 def parse_roles(text: str) -> list[str]:
