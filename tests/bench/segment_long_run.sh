@@ -6,7 +6,8 @@
 # the commands a lab would type; the timings of each go to OUT/timings.txt and the evaluation JSON
 # (dice_mean, dice_min, hd95_px_mean, baseline_dice_mean, ms_per_frame, ...) to OUT/eval_unseen.json.
 #
-#   usage:  tests/bench/segment_long_run.sh [OUT] [EPOCHS] [ITERATIONS] [MORE_EPOCHS]
+#   usage:  [FEATURES_BASE=16] tests/bench/segment_long_run.sh [OUT] [EPOCHS] [ITERATIONS] [MORE_EPOCHS]
+#           (FEATURES_BASE: train the lighter network, fluo segment train --features-base N)
 #           (defaults: runs/segment/long, 110 epochs of 25 iterations of batch 2, then --continue to
 #           150 epochs: the run of docs/segmentation.md, which was scored after each stage)
 #   time:   about 60 min on 2 idle CPU cores (22-26 s an epoch), most of it training;
@@ -23,6 +24,10 @@ SCALE=0.16
 SECONDS_FLUORO=3.0
 TRAIN_SEEDS="41 42 43 44 45"
 TEST_SEED=49
+FEATURES_BASE=${FEATURES_BASE:-}
+LIGHT=()
+PLANS=nnUNetPlans
+if [ -n "$FEATURES_BASE" ]; then LIGHT=(--features-base "$FEATURES_BASE"); PLANS=nnUNetPlans_f$FEATURES_BASE; fi
 PY=${PYTHON:-.venv/bin/python}
 FLUO=${FLUO:-.venv/bin/fluo}
 
@@ -45,8 +50,8 @@ done
 step calibrate $FLUO calibrate "$OUT/ph/s${TEST_SEED}_box" --json
 step dataset $FLUO segment dataset "${sessions[@]}" --out "$OUT/nnUNet_raw" --id 510 --skip-empty --overwrite
 step train $FLUO segment train "$OUT/nnUNet_raw/Dataset510_Femur" --fold 0 --device cpu \
-    --epochs "$EPOCHS" --iterations "$ITERATIONS" --batch-size 2
-MODEL="$OUT/nnUNet_results/Dataset510_Femur/nnUNetTrainerFluoCPU__nnUNetPlans__2d"
+    --epochs "$EPOCHS" --iterations "$ITERATIONS" --batch-size 2 "${LIGHT[@]}"
+MODEL="$OUT/nnUNet_results/Dataset510_Femur/nnUNetTrainerFluoCPU__${PLANS}__2d"
 score() {  # score NAME: the model as it is now, on the unseen subject
     step "eval_$1" $FLUO eval segment "$OUT/ph/s$TEST_SEED" --model "$MODEL" --json --plots "$OUT/plots_$1" \
         > "$OUT/eval_unseen_$1.json"
@@ -57,6 +62,6 @@ score() {  # score NAME: the model as it is now, on the unseen subject
 score "${EPOCHS}ep"
 if [ "$MORE_EPOCHS" -gt "$EPOCHS" ]; then
     step train_more $FLUO segment train "$OUT/nnUNet_raw/Dataset510_Femur" --fold 0 --device cpu \
-        --epochs "$MORE_EPOCHS" --iterations "$ITERATIONS" --batch-size 2 --continue
+        --epochs "$MORE_EPOCHS" --iterations "$ITERATIONS" --batch-size 2 --continue "${LIGHT[@]}"
     score "${MORE_EPOCHS}ep"
 fi

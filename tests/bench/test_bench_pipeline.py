@@ -12,16 +12,18 @@ node's graph configuration, one after the other, on the same machine.
 Goal (issue 15), a ratio of two timings of this run: pipeline efficiency = the stage's time alone / the
 graph's replay span (wall time after start-up) >= EFFICIENCY_MIN = 0.9: the graph goes (nearly) as fast
 as its slowest stage can. The summary's own ``bottleneck_utilisation`` (the stage's working time in the
-graph over the same span) is recorded beside it and asserted (> 0.9). The graph runs twice, in one process
-(recorded, for the inputs of the stage alone) and with ``--processes``; the goal is judged on the latter,
-the one-process figure is reported beside it. Where the goal is not met the JSON says so and the test is an
-expected failure with that sentence. Measured on the 2-core machine, with ``--processes``: 0.902 and 0.963 in
-earlier sessions, 0.864 and 0.877 in the last two runs (85.6 s alone against a 97.7 s span); in one process
-0.772-0.885. The registration was busy 0.98-0.99 of the span in all of them, so it never waited for frames:
-what the graph loses is the CPU the other stages take from it on two cores, and in one process the one GIL
-it shares with them. Every run checks that each paired frame got its outputs or a stated reason (the
-runner's ``unanswered_frames`` is empty): an earlier ``--processes`` run lost its first 5 frames to the
-initializer unannounced, before ``ready`` covered both ends of every link.
+graph over the same span) is recorded beside it and asserted (> 0.9). The graph runs in one process first
+(recorded, for the inputs of the stage alone), then GRAPH_RUNS times with ``--processes``, and the stage
+works alone before, between and after those runs: each ``--processes`` run is judged against the mean of
+the stage's runs alone just before and after it, and the goal on the median of those ratios. The speed of
+these shared machines drifts by more than the goal's margin (the stage alone took 87.7 s and 116.7 s on the
+same frames 18 minutes apart, 85.6, 89.7 and 94.7 s within one benchmark run), so an unbracketed ratio measured
+the machine as much as the graph (0.864 and 0.877 in two earlier runs). The one-process figure is reported
+beside it (its nodes share one GIL). Where the goal is not met the JSON says so and the test is an expected
+failure with that sentence. Measured on the 2-core machine, bracketed: 0.964 and 1.035 (median 1.0) with
+``--processes``, 0.725 in one process. Every run checks that each paired frame got its outputs or a stated
+reason (the runner's ``unanswered_frames`` is empty): an earlier ``--processes`` run lost its first 5 frames
+to the initializer unannounced, before ``ready`` covered both ends of every link.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -41,6 +44,7 @@ from _segment_helpers import make_calibrated_phantoms
 
 pytestmark = [pytest.mark.bench, pytest.mark.ros, pytest.mark.timeout(3600)]
 EFFICIENCY_MIN = 0.9
+GRAPH_RUNS = 2  # --processes runs, each between two runs of the stage alone
 SECONDS = 10.0
 
 
@@ -92,6 +96,7 @@ def _alone(session: Path, bag: Path) -> dict:
 
 
 def _mode(out: dict, alone: dict) -> dict:
+    """The figures of one graph run, its efficiency against ``alone["seconds"]``."""
     topics = out["topics"]
     reg = out["nodes"]["registration"]
     span = out["wall_s"] - (out["startup_s"] or 0.0)
@@ -124,36 +129,54 @@ def _check(m: dict) -> None:
     assert m["bottleneck"] == "registration" and m["bottleneck_utilisation"] > 0.9
 
 
+def _bracketed(out: dict, before: dict, after: dict) -> dict:
+    """A ``--processes`` run's figures, against the mean of the stage's runs alone just before and after it."""
+    mean = {"frames": before["frames"], "seconds": 0.5 * (before["seconds"] + after["seconds"])}
+    return {**_mode(out, mean), "alone_before_s": before["seconds"], "alone_after_s": after["seconds"]}
+
+
 def test_bench_pipeline_efficiency(tmp_path, capfd):
     (session,) = make_calibrated_phantoms(
         [(tmp_path / "walk", ["--seed", "6", "--scale", "0.25", "--seconds", str(SECONDS)])], timeout_s=1800)
     bag = tmp_path / "run.mcap"
     first = run(session, tmp_path, "--fast", "--record", str(bag), "--timeout", "3000")
-    alone = _alone(session, bag)
-    modes = {"in_process": _mode(first, alone),
-             "processes": _mode(run(session, tmp_path, "--fast", "--processes", "--timeout", "3000"), alone)}
+    # alone, graph, alone, graph, alone: each graph run is judged against the stage alone just before and
+    # after it, so that a drift of the machine's speed between the runs falls on both sides of the ratio
+    alones = [_alone(session, bag)]
+    graphs = []
+    for _ in range(GRAPH_RUNS):
+        graphs.append(run(session, tmp_path, "--fast", "--processes", "--timeout", "3000"))
+        alones.append(_alone(session, bag))
+    runs = [_bracketed(g, alones[k], alones[k + 1]) for k, g in enumerate(graphs)]
+    efficiency = float(np.median([r["efficiency"] for r in runs]))
+    modes = {"in_process": _mode(first, alones[0]), "processes": runs[0] | {"efficiency_median": efficiency}}
     judged = verdict("pipeline --fast --processes", f"{SECONDS:g} s calibrated phantom walk, every default node, "
-                     "one process per node: the slowest stage's time alone on the same frames / the graph's replay "
-                     f"span >= {EFFICIENCY_MIN:g}; 0 drops", modes["processes"]["efficiency"], EFFICIENCY_MIN,
-                     below=False, what="registration alone / graph span (the pipeline efficiency)")
-    one = verdict("pipeline --fast (one process)", "the same in one process (reported: its nodes share one GIL)",
+                     "one process per node: the slowest stage's time alone on the same frames (the mean of its "
+                     "runs alone just before and after) / the graph's replay span >= "
+                     f"{EFFICIENCY_MIN:g}, median of {GRAPH_RUNS} graph runs; 0 drops", efficiency, EFFICIENCY_MIN,
+                     below=False, what="registration alone / graph span (the pipeline efficiency, median)")
+    one = verdict("pipeline --fast (one process)", "the same in one process (reported: its nodes share one GIL; "
+                  "against the stage's first run alone, just after it)",
                   modes["in_process"]["efficiency"], EFFICIENCY_MIN, below=False,
                   what="registration alone / graph span")
-    result = {**judged, "in_process": one, "alone": alone, "modes": modes, "machine": describe_machine()}
+    result = {**judged, "in_process": one, "alone": alones[0], "alone_runs_s": [a["seconds"] for a in alones],
+              "processes_runs": runs, "modes": modes, "machine": describe_machine()}
     BENCH.mkdir(parents=True, exist_ok=True)
     path = BENCH / "pipeline.json"
     path.write_text(json.dumps(result, indent=2, default=float))
-    lines = [judged["verdict"], one["verdict"]]
-    for name, m in modes.items():
+    lines = [judged["verdict"], one["verdict"],
+             "  registration alone: " + ", ".join(f"{a['seconds']:.1f} s" for a in alones)
+             + f" for {alones[0]['frames']} frames"]
+    for name, m in [("in_process", modes["in_process"])] + [(f"processes #{k + 1}", r) for k, r in enumerate(runs)]:
         t = m["topics"]
-        lines.append(f"  {name}: span {m['graph_span_s']:.1f} s (start-up {m['startup_s']} s), alone "
-                     f"{alone['seconds']:.1f} s for {alone['frames']} frames, bottleneck {m['bottleneck']} busy "
+        lines.append(f"  {name}: span {m['graph_span_s']:.1f} s (start-up {m['startup_s']} s), efficiency "
+                     f"{m['efficiency']:.3f}, bottleneck {m['bottleneck']} busy "
                      f"{m['bottleneck_utilisation']}; /segment/mask {t['/segment/mask']} of {m['n_pairs']}, /init/pose "
                      f"{t['/init/pose']} (+{m['init_refused']} refused), /register/pose {t.get('/register/pose', 0)}, "
                      f"dropped {m['dropped']}")
     say(capfd, *lines, f"results: {path}")
-    assert alone["frames"] == modes["in_process"]["topics"]["/init/pose"]
-    for m in modes.values():
+    assert all(a["frames"] == modes["in_process"]["topics"]["/init/pose"] for a in alones)
+    for m in [modes["in_process"], *runs]:
         _check(m)
     if not judged["goal_met"]:
         pytest.xfail(judged["verdict"])

@@ -21,7 +21,11 @@ to 1. The README's absolute figures (11-14x real time on one 2-core machine, 4-5
 move with the processor; this ratio does not. The 4 s walk's ratio and the ``--processes`` one are
 reported beside it, and 0 drops and every pair are asserted as before. Replays + sync + the MCAP recorder
 on the 16 s walk (issue 15: >= RECORDED_RTF_MIN = 10x real time at full resolution, an absolute figure of
-the machine) are reported in ``with_recorder``, judged in words, not asserted. The configurations alternate
+the machine) are reported in ``with_recorder``, judged in words, not asserted, beside the time bare
+``os.write`` takes for the bag's bytes after the runs (``write_floor_s``, a ceiling no recording of them
+passes) and the recorded pipeline's share of that ceiling. Measured 2026-12-24 on a 2-core EPYC: 2.24x
+recorded, the floor 3.45, 0.52 and 0.52 s for 1.67 GB (the first while the page cache still wrote back the
+runs' bags). The configurations alternate
 within each repetition, so that a change of the machine's load falls on all of them, after one
 untimed run per session that fills the page cache.
 """
@@ -47,6 +51,8 @@ REPEATS = 3
 REPLAYS, GRAPH = "mocap_replay,fluoro_replay", "mocap_replay,fluoro_replay,sync"
 RATIO_MIN = 0.5  # goal: pipeline real-time factor / the slowest node's working alone
 RECORDED_RTF_MIN = 10.0  # issues 4 and 15: replays + sync + recorder, full resolution (reported)
+FRAME_BYTES = 1296 * 1328 * 2  # one full-resolution mono16 frame
+SESSION_16S_S = 16.0
 
 
 def _figures(out: dict) -> dict:
@@ -56,6 +62,7 @@ def _figures(out: dict) -> dict:
             "dropped_detail": out["dropped_detail"], "n_pairs": out["n_pairs"],
             "replay_wall_s": mocap.get("wall_s"), "flow_control_wait_s": mocap.get("flow_control_wait_s"),
             "run_wall_s": out["wall_s"], "cpu_s": out.get("cpu_s"),
+            "recorded_bytes": (out.get("recording") or {}).get("bytes"),
             "topics": {k: v for k, v in out["topics"].items() if v}}
 
 
@@ -76,6 +83,26 @@ def _trials(session: Path, tmp: Path, configs) -> dict:
         for label, nodes, extra in configs:
             runs[label].append(_figures(run(session, tmp, "--nodes", nodes, "--fast", *extra)))
     return {label: _summary(r) for label, r in runs.items()}
+
+
+def _write_floor(tmp: Path, nbytes: int, block: int = FRAME_BYTES) -> float:
+    """Seconds this machine takes to write ``nbytes`` into a new file with bare ``os.write`` calls of ``block``
+    bytes (into the page cache, as the recorder writes; no fsync): a floor under any recording of them."""
+    import os
+    import time
+
+    buf = os.urandom(block)
+    path = tmp / "write_floor.bin"
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
+    t0 = time.perf_counter()
+    try:
+        for _ in range(max(1, nbytes // block)):
+            os.write(fd, buf)
+    finally:
+        os.close(fd)
+    seconds = time.perf_counter() - t0
+    path.unlink()
+    return seconds
 
 
 def _ratio(pipeline: dict, alone: dict) -> float | None:
@@ -107,6 +134,20 @@ def test_bench_replay_fast_full_resolution(tmp_path, capfd):
                        f"recorder, --fast: pipeline real-time factor >= {RECORDED_RTF_MIN:g} (issues 4 and 15; "
                        "machine-dependent, reported)", rec["pipeline_real_time_factor_median"], RECORDED_RTF_MIN,
                        below=False, what="the pipeline real-time factor with the recorder (median)")
+    # the floor under that figure on this machine: the bag's bytes (both image topics, /fluoro/image and
+    # /sync/image, carry every frame) written with nothing else running, after the runs, three times
+    bag_bytes = int(np.median([r["recorded_bytes"] for r in rec["runs"]]))
+    floors = [_write_floor(tmp_path, bag_bytes) for _ in range(REPEATS)]
+    recorded["bag_bytes"] = bag_bytes
+    recorded["write_floor_s"] = floors
+    floor_rtf = SESSION_16S_S / float(np.median(floors))
+    recorded["write_floor_real_time_factor"] = floor_rtf
+    recorded["ratio_to_write_floor"] = rec["pipeline_real_time_factor_median"] / floor_rtf
+    recorded["verdict"] += (f" The bag holds {bag_bytes / 1e9:.2f} GB; bare os.write of as many bytes took "
+                            f"{', '.join(f'{f:.2f}' for f in floors)} s here (the first while the page cache "
+                            "still writes back the runs' bags), a ceiling of "
+                            f"{floor_rtf:.1f}x real time at the median; the recorded pipeline reaches "
+                            f"{recorded['ratio_to_write_floor']:.2f} of it.")
     BENCH.mkdir(parents=True, exist_ok=True)
     out = BENCH / "replay_fast.json"
     out.write_text(json.dumps(
