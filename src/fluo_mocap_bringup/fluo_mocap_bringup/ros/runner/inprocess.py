@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from functools import partial
 
 from fluo_common.plugins import RoleSpec
@@ -22,10 +23,49 @@ from fluo_mocap_bringup.ros.runner.summary import (
     summarize,
 )
 
-__all__ = ["run_in_process"]
+__all__ = ["SWITCH_INTERVAL_S", "run_in_process", "switch_interval"]
+
+#: The interpreter's thread switch interval while a graph runs in this process (CPython's default: 5 ms).
+#: Every node shares one GIL here. A thread coming back from work done without it (the registration's
+#: renders, a DDS wait) waits up to this long for a thread that holds it and runs Python. The pipeline
+#: benchmark's graph (10 s walk, every default node, ``--fast``), each run against the registration alone
+#: just before and after it: efficiency 0.821 at 5 ms; 0.915 and 0.874 at 1 ms (2026-12-24, 2 cores).
+SWITCH_INTERVAL_S = 0.001
+
+
+@contextmanager
+def switch_interval(seconds: float) -> Iterator[None]:
+    """``sys.setswitchinterval(seconds)`` for the block; the previous interval afterwards."""
+    before = sys.getswitchinterval()
+    sys.setswitchinterval(seconds)
+    try:
+        yield
+    finally:
+        sys.setswitchinterval(before)
 
 
 def run_in_process(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: list[str]) -> dict:
+    """Run the graph in this process until it is over, at :data:`SWITCH_INTERVAL_S`; returns the summary.
+
+    Parameters
+    ----------
+    config : RunConfig
+        The run.
+    roles : Mapping[str, RoleSpec]
+        The roles to start, in start order.
+    skipped : list of str
+        Roles left out (for the summary).
+
+    Returns
+    -------
+    dict
+        :func:`_run`'s summary.
+    """
+    with switch_interval(SWITCH_INTERVAL_S):
+        return _run(config, roles, skipped)
+
+
+def _run(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: list[str]) -> dict:
     """Run the graph in this process until it is over; returns the summary.
 
     Parameters
