@@ -59,30 +59,15 @@ def run_in_process(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: li
     Returns
     -------
     dict
-        :func:`_run`'s summary.
+        :func:`fluo_mocap_bringup.ros.runner.summary.summarize`, with ``cpu_s`` (every node's CPU) and
+        ``executor_errors``.
     """
     with switch_interval(SWITCH_INTERVAL_S):
         return _run(config, roles, skipped)
 
 
 def _run(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: list[str]) -> dict:
-    """Run the graph in this process until it is over; returns the summary.
-
-    Parameters
-    ----------
-    config : RunConfig
-        The run.
-    roles : Mapping[str, RoleSpec]
-        The roles to start, in start order.
-    skipped : list of str
-        Roles left out (for the summary).
-
-    Returns
-    -------
-    dict
-        :func:`fluo_mocap_bringup.ros.runner.summary.summarize`, with ``cpu_s`` (every node's CPU) and
-        ``executor_errors``.
-    """
+    """:func:`run_in_process` itself, at whatever switch interval the caller set."""
     import gc
 
     import rclpy
