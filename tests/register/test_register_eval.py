@@ -57,3 +57,59 @@ def test_every_miss_names_its_cause_from_the_two_scores(evaluated):
         assert r["failure_cause"] == expected
         # the search's own fine score and the re-scored result are the same cost of the same pose
         assert r["result_score_fine"] == pytest.approx(r["score"], abs=0.02)
+
+
+
+@pytest.fixture(scope="module")
+def realistic_walk(tmp_path_factory):
+    """A realistic phantom: its principal point is off the image centre, which the box calibration does
+    not estimate."""
+    root = tmp_path_factory.mktemp("reg_eval_realistic")
+    (s,) = make_calibrated_phantoms([(root / "walk", ["--difficulty", "realistic", "--seed", "5", "--scale", "0.25",
+                                                      "--seconds", "0.5", "--one-leg"])])
+    return s
+
+
+@pytest.mark.timeout(400)
+def test_the_answer_key_is_the_truth_in_the_lab_frame_and_the_calibration_floor_is_reported(realistic_walk):
+    """The registration works in the calibrated camera; the truth is in the true one. Carried through
+    the lab frame, the true pose projects in the calibrated camera close to where the true camera saw it;
+    read as is, it is off by the calibration's principal-point error (the in-plane error the evaluation
+    used to put on every frame); the projection-equivalent pose (a perfect registration) projects there
+    exactly, and its distance from the answer key is the reported floor. Measured (seed 5, scale 0.25, two
+    frames): 0.055 and 0.049 px carried, 1.17 px as is, 0.0016 and 0.0017 px for the projection-equivalent
+    pose."""
+    from fluo_common.camera import project_points
+    from fluo_common.io.volume import read_volume
+    from fluo_common.session import load_session
+    from fluo_common.truth import load_truth
+    from fluo_init.evaluate import lab_initial_poses
+    from fluo_register.evaluate import _projection_equivalent, _truth_for_comparison
+    from fluo_register.render import RenderModel
+
+    session = load_session(realistic_walk)
+    lab = lab_initial_poses(session)
+    truth = load_truth(realistic_walk)
+    acq = [int(k) for k in truth.frame_indices[:2]]
+    K_true = truth.intrinsics
+    K = lab.intrinsics
+    if K.width_px != K_true.width_px:
+        K = K.scaled(K_true.width_px / K.width_px)
+    assert abs(K.cx_px - K_true.cx_px) + abs(K.cy_px - K_true.cy_px) > 0.5  # the case this is about
+    vol = read_volume(session.bone_path)
+    pts = vol.voxel_to_bone(np.argwhere(vol.data > 0.5)[::50].astype(float))
+    centre = RenderModel.from_volume(vol).centre_mm
+    key, camera_frame = _truth_for_comparison(session, acq, lab.T_cam_from_mocap, K, pts, centre)
+    carried, as_is, best = [], [], []
+    for i, k in enumerate(acq):
+        raw = truth.T_cam_from_bone_at(i)
+        seen = project_points(pts, K_true, raw)
+        px = lambda T: float(np.mean(np.linalg.norm(project_points(pts, K, T) - seen, axis=1)))  # noqa: E731
+        carried.append(px(key[k]))
+        as_is.append(px(raw))
+        best.append(px(_projection_equivalent(pts, K_true, raw, K, key[k])))
+    assert max(carried) < 0.08 and min(as_is) > 1.0 and max(best) < 0.005, (carried, as_is, best)
+    assert camera_frame["error_vs_truth_mm"] > 0
+    floor, read_as_is = camera_frame["floor_knee"], camera_frame["as_is_knee"]
+    assert set(floor) == set(read_as_is) == {"x", "y", "z", "rx", "ry", "rz"}
+    assert np.hypot(read_as_is["x"], read_as_is["z"]) > 3 * np.hypot(floor["x"], floor["z"]), camera_frame

@@ -265,14 +265,12 @@ def _run(args: argparse.Namespace) -> int:
         info["registration"] = {"optimised": False}
         print(f"rendering {model.source} at the start pose ({start.source_field}): {_fmt(T_start)}")
     else:
-        from fluo_register.metrics import FixedImage, MetricConfig
+        from fluo_register.metrics import MetricConfig
         from fluo_register.optimise import RegisterConfig, Registrar
 
         pixel_mm = _metric_pixel_mm(args.pixel_mm, camera, model, T_start)
         registrar = Registrar(model, intr, RegisterConfig(metric=args.metric, bounds=args.bounds))
-        metric_cfg = MetricConfig.for_pixel_mm(pixel_mm)
-        fixed = {s: FixedImage.from_image(image.pixels, scale=s, mask=mask, config=metric_cfg)
-                 for s in (registrar.config.coarse_scale, registrar.config.fine_scale)}
+        fixed = registrar.prepare(image.pixels, mask=mask, metric_config=MetricConfig.for_pixel_mm(pixel_mm))
         result = registrar.register(image.pixels, T_start, mask=mask, fixed=fixed)
         summary = {k: v for k, v in result.as_dict().items() if not k.startswith(("T_", "pose6"))}
         info["registration"] = {"optimised": True, "bounds": args.bounds, "metric_pixel_mm": pixel_mm, **summary}

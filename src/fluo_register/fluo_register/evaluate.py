@@ -18,8 +18,10 @@ Strategies (thesis 2.2.5; ``tracking`` is ours):
   falling back to the initial pose after a "poor" or failed frame; Normal bounds.
 
 What it reads from truth/, and only in ``_truth_for_comparison``: the true ``T_cam_from_bone`` of each
-frame (matched by acquisition index), (1) to compare and (2) as the centre of the Reference starts (that
-strategy is *defined* by the truth; the others never see it).
+frame (matched by acquisition index) and the true camera's ``T_cam_from_mocap``, which carries the true
+pose into the calibrated camera through the lab frame (the registration's frame; the calibration's own
+error is reported beside it as ``camera_frame``), (1) to compare and (2) as the centre of the Reference
+starts (that strategy is *defined* by the truth; the others never see it).
 
 Errors, per frame and DoF (signed; JSON reports mean absolute, SD, success rates):
 
@@ -51,6 +53,7 @@ from pathlib import Path
 
 import numpy as np
 
+from fluo_common.camera import Intrinsics
 from fluo_common.session import Session, load_session
 from fluo_common.transforms import Pose6, RigidTransform
 from fluo_register.metrics import METRICS, parse_metric
@@ -112,9 +115,73 @@ def _load_masks(session: Session, masks_dir: Path) -> dict[int, np.ndarray]:
     return out
 
 
-def _truth_for_comparison(session: Session, acq: list[int]) -> dict[int, RigidTransform]:
-    """The answer key: true ``T_cam_from_bone`` of frames ``acq`` (acquisition indices), in the frame of
-    ``files.bone``. The only function that reads truth."""
+def _projection_equivalent(points_mm: np.ndarray, K_true: Intrinsics, T_true: RigidTransform, K: Intrinsics,
+                           T_guess: RigidTransform) -> RigidTransform:
+    """The pose that projects ``points_mm`` (bone frame, shape (N, 3)) through ``K`` where ``K_true`` at
+    ``T_true`` projects them: what a perfect registration finds in a calibrated camera that is not the
+    true one (least squares over the points' pixel positions, from ``T_guess``)."""
+    from scipy.optimize import least_squares
+    from scipy.spatial.transform import Rotation
+
+    from fluo_common.camera import project_points
+
+    seen = project_points(points_mm, K_true, T_true)
+    ok = np.all(np.isfinite(seen), axis=1)
+    pts, seen = points_mm[ok], seen[ok]
+
+    def pose(p):
+        return RigidTransform(Rotation.from_rotvec(p[:3]).as_matrix() @ T_guess.R, T_guess.t_mm + p[3:],
+                              T_guess.to_frame, T_guess.from_frame)
+
+    def residual(p):
+        return (project_points(pts, K, pose(p)) - seen).ravel()
+
+    return pose(least_squares(residual, np.zeros(6), x_scale=np.r_[1e-3, 1e-3, 1e-3, 1.0, 1.0, 1.0],
+                              xtol=1e-12, ftol=1e-12).x)
+
+
+def _truth_for_comparison(session: Session, acq: list[int], T_cam_from_mocap: RigidTransform,
+                          intrinsics: Intrinsics, points_mm: np.ndarray, centre_mm: np.ndarray
+                          ) -> tuple[dict[int, RigidTransform], dict]:
+    """The answer key: the true femur pose of frames ``acq`` (acquisition indices), in the frame of
+    ``files.bone``, carried into the *calibrated* camera through the lab (MoCap) frame, and what the
+    calibration's own error does to it. The only function that reads truth.
+
+    The registration works in the camera the lab calibrated; the phantom's truth is in the true camera.
+    The two differ by the calibration's error (on a realistic phantom chiefly the principal point, which
+    the box calibration does not estimate: 0.56 and 1.03 px off the image centre with seed 5 at scale
+    0.25, absorbed by a 0.07 deg turn of the solved camera). The true ``T_cam_from_bone`` read as is in
+    the calibrated camera is therefore not the pose the image shows there: scored that way, the seed-5
+    frames carried an in-plane error of x -0.52, z +1.17 mm at the knee that no registration could
+    remove, beyond the 1 mm success band. Scored in the lab frame, ``T_calcam_from_bone =
+    T_calcam_from_mocap T_truecam_from_mocap^-1 T_truecam_from_bone``, the registration is judged
+    against the truth honestly (what a lab gets is the bone in its lab frame), and the calibration's share
+    is reported beside it: ``floor_knee``, the error of the pose a perfect registration would find in the
+    calibrated camera (:func:`_projection_equivalent`; with ``--sid-error-pct`` chiefly depth).
+
+    Parameters
+    ----------
+    session : Session
+    acq : list of int
+    T_cam_from_mocap : RigidTransform
+        The calibrated camera of the trial (the registration's).
+    intrinsics : Intrinsics
+        The calibrated intrinsics at the frames' size.
+    points_mm : ndarray, shape (N, 3)
+        Bone points (``files.bone`` frame) for the projection-equivalent pose.
+    centre_mm : ndarray, shape (3,)
+        The knee centre the errors are measured at.
+
+    Returns
+    -------
+    poses : dict
+        ``T_cam_from_bone`` (calibrated camera) by acquisition index.
+    camera_frame : dict
+        ``error_vs_truth_mm`` / ``error_vs_truth_deg`` of the calibrated camera; ``floor_knee`` (mean over
+        the frames, signed) and ``floor_knee_max_abs``: the perfect registration's error at the knee (x, y,
+        z mm along the camera axes, rotations deg about the bone axes); ``as_is_knee``: the true pose read
+        as is minus the answer key (the error the comparison in the true camera put on every frame).
+    """
     from fluo_common.truth import load_truth
 
     if not session.has_truth:
@@ -128,7 +195,23 @@ def _truth_for_comparison(session: Session, acq: list[int]) -> dict[int, RigidTr
     missing = [k for k in acq if k not in pos]
     if missing:
         raise ValueError(f"{session.root}: truth has no pose for acquisition indices {missing[:5]}")
-    return {k: truth.T_cam_from_bone_at(pos[k]) for k in acq}
+    K_true = truth.intrinsics
+    if (K_true.width_px, K_true.height_px) != (intrinsics.width_px, intrinsics.height_px):
+        K_true = K_true.scaled(intrinsics.width_px / K_true.width_px)
+    cal_from_true = T_cam_from_mocap @ truth.T_cam_from_mocap.inverse()  # calibrated cam <- true cam
+    key, floor, as_is = {}, [], []
+    for k in acq:
+        raw = truth.T_cam_from_bone_at(pos[k])
+        key[k] = cal_from_true @ raw
+        best = _projection_equivalent(points_mm, K_true, raw, intrinsics, key[k])
+        floor.append(perturbation_of(best, key[k], centre_mm))
+        as_is.append(perturbation_of(raw, key[k], centre_mm))
+    dt, dr = T_cam_from_mocap.distance_to(truth.T_cam_from_mocap)
+    floor, as_is = np.array(floor), np.array(as_is)
+    return key, {"error_vs_truth_mm": round(float(dt), 4), "error_vs_truth_deg": round(float(dr), 5),
+                 "floor_knee": dict(zip(_DOF, np.round(floor.mean(0), 3).tolist(), strict=True)),
+                 "floor_knee_max_abs": dict(zip(_DOF, np.round(np.abs(floor).max(0), 3).tolist(), strict=True)),
+                 "as_is_knee": dict(zip(_DOF, np.round(as_is.mean(0), 3).tolist(), strict=True))}
 
 
 def _errors(T: RigidTransform, T_true: RigidTransform, centre_mm: np.ndarray) -> dict[str, np.ndarray]:
@@ -237,14 +320,18 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
     if not usable:
         raise ValueError(f"{session.root}: no frame has an initial pose (see unused_frames)")
     # errors and Reference starts about one centre for every metric: that of files.bone's model
-    centre = RenderModel.from_volume(read_volume(session.bone_path)).centre_mm
+    bone_volume = read_volume(session.bone_path)
+    centre = RenderModel.from_volume(bone_volume).centre_mm
     models: dict[str, SessionModel] = {}
     K = lab.intrinsics
     img0 = series.frame(pos[usable[0][0]])
     if (K.height_px, K.width_px) != img0.shape:
         K = K.scaled(img0.shape[1] / K.width_px)
     # the answer key: compared with, and the centre of the Reference starts (module docstring)
-    answer_key = _truth_for_comparison(session, [k for k, _ in usable])
+    ijk = np.argwhere(np.asarray(bone_volume.data) > 0.5)
+    points = bone_volume.voxel_to_bone(ijk[:: max(1, len(ijk) // 4000)].astype(float))
+    answer_key, camera_frame = _truth_for_comparison(session, [k for k, _ in usable], lab.T_cam_from_mocap,
+                                                     K, points, centre)
     rng = np.random.default_rng(seed)
     registrars = {}
     rows: list[dict] = []
@@ -314,7 +401,7 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
         "session": str(session.root), "frames": len(usable), "frame_indices": [k for k, _ in usable],
         "unused_frames": unused, "camera": lab.camera, "strategies": list(strategies), "metrics": list(metrics),
         "success_thresholds": SUCCESS, "reference_range": REFERENCE_RANGE, "table": cells,
-        "failed_registrations": len(failed), "notes": notes, "thesis": THESIS,
+        "failed_registrations": len(failed), "notes": notes, "thesis": THESIS, "camera_frame": camera_frame,
         "wall_s": round(time.perf_counter() - t_start, 1), "euler_order": "ZXY",
         "models": {m: sm.source for m, sm in models.items()},
     }
@@ -390,6 +477,13 @@ def _table(report: dict) -> str:
     t = THESIS["tsai_2010_wems"]
     lines.append(f"Tsai 2010 (WEMS): in-plane {t['in_plane_mm']} mm, out-of-plane {t['out_of_plane_mm']} mm, "
                  f"{t['rotation_deg']} deg")
+    cf = report.get("camera_frame")
+    if cf:
+        f, o = cf["floor_knee"], cf["as_is_knee"]
+        lines.append(f"errors in the lab frame; calibrated camera vs true: {cf['error_vs_truth_mm']:.2f} mm, "
+                     f"{cf['error_vs_truth_deg']:.3f} deg; a perfect registration's error (calibration floor): "
+                     f"x {f['x']:+.2f}, y {f['y']:+.2f}, z {f['z']:+.2f} mm; the truth read as is in the "
+                     f"calibrated camera: x {o['x']:+.2f}, y {o['y']:+.2f}, z {o['z']:+.2f} mm")
     lines += report["notes"]
     return "\n".join(lines)
 

@@ -45,7 +45,7 @@ depth half-width below ``depth_halfwidth_ok_mm``; "check" with one issue; "poor"
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 from scipy.optimize import minimize
@@ -53,7 +53,7 @@ from scipy.spatial.transform import Rotation
 
 from fluo_common.camera import Intrinsics
 from fluo_common.transforms import Pose6, RigidTransform
-from fluo_register.metrics import METRICS, FixedImage, cost, parse_metric
+from fluo_register.metrics import METRICS, FixedImage, MetricConfig, cost, parse_metric
 from fluo_register.render import RenderModel, explainable_mask, project_bounds, render
 
 __all__ = [
@@ -153,6 +153,8 @@ class RegisterConfig:
     fine_scale: float = 1.0
     depth_starts_mm: tuple[float, ...] = ()
     translations_first: bool = False
+    first_stages: str = ""
+    coarse_highpass_factor: float = 1.0
     fine_fraction: float = 0.15
     xtol: float = 5e-3
     xtol_coarse: float = 0.02
@@ -176,6 +178,10 @@ class RegisterConfig:
             v = getattr(self, name)
             if not 0 < v <= 1:
                 raise ValueError(f"RegisterConfig.{name} must be in (0, 1], got {v}")
+        for g in self.first_stages.split(";"):
+            for d in (d.strip() for d in g.split(",")):
+                if d and d not in DOF:
+                    raise ValueError(f"RegisterConfig.first_stages: {d!r} is not one of {', '.join(DOF)}")
         if not 0 < self.fine_fraction <= 1:
             raise ValueError(f"RegisterConfig.fine_fraction must be in (0, 1], got {self.fine_fraction}")
         for name in ("max_evals_stage", "max_evals_fine"):
@@ -334,6 +340,13 @@ class Registrar:
             return self._cost_at(T, fixed, K, metric, level)
         return f
 
+    def _first_stages(self) -> list[tuple[str, ...]]:
+        stages = [tuple(d.strip() for d in g.split(",") if d.strip()) for g in self.config.first_stages.split(";")
+                  if g.strip()]
+        if self.config.translations_first:
+            stages.insert(0, ("tx", "ty", "tz"))
+        return stages
+
     def _cost_at(self, T, fixed, K, metric, level):
         box = project_bounds(self.model, T, K, margin_px=3)
         r = None if box is None else render(self.model, T, K, level=level, box=box,
@@ -361,8 +374,8 @@ class Registrar:
         mask : ndarray, shape (H, W), optional
             Femur segmentation (``/segment/mask``), needed by the ``sm`` metric.
         fixed : dict, optional
-            Prepared :class:`FixedImage` per scale (from :meth:`prepare`), to share between several
-            registrations of the same frame.
+            Prepared :class:`FixedImage` of each stage (``{"coarse": ..., "fine": ...}``, from
+            :meth:`prepare`), to share between several registrations of the same frame.
 
         Returns
         -------
@@ -391,19 +404,19 @@ class Registrar:
         iters = 0
         one = np.ones(6)
         free6 = np.ones(6, dtype=bool)
-        f_coarse = self._objective(T_start, fixed[scales[0]], Kc, cfg.metric, counter, -one, one, lev_c, free6)
-        f_fine = self._objective(T_start, fixed[scales[1]], Kf, cfg.metric, counter, -one, one, lev_f, free6)
+        f_coarse = self._objective(T_start, fixed["coarse"], Kc, cfg.metric, counter, -one, one, lev_c, free6)
+        f_fine = self._objective(T_start, fixed["fine"], Kf, cfg.metric, counter, -one, one, lev_f, free6)
         candidates = [np.zeros(6)]  # the start itself: a search must never end worse than it began
         for dy in (0.0, *(d for d in cfg.depth_starts_mm if d != 0.0)):
             z0 = np.zeros(6)
             z0[1] = np.clip(dy / self.bounds[1], -0.95, 0.95)
-            if cfg.translations_first:
-                # the thesis's first stage: translations only, then all six DoF from there
-                free_t = np.array([True, True, True, False, False, False])
-                f_t = self._objective(T_start, fixed[scales[0]], Kc, cfg.metric, counter, -one, one, lev_c, free_t)
-                zt, _, nit = self._powell(f_t, z0[:3], -one[:3], one[:3], counter)
+            for names in self._first_stages():
+                # the thesis's first stage (translations only) or the in-plane DoFs, then all six from there
+                free_t = np.array([d in names for d in DOF])
+                f_t = self._objective(T_start, fixed["coarse"], Kc, cfg.metric, counter, -one, one, lev_c, free_t)
+                zt, _, nit = self._powell(f_t, z0[free_t], -one[free_t], one[free_t], counter)
                 iters += nit
-                z0[:3] = zt
+                z0[free_t] = zt
             z, _, nit = self._powell(f_coarse, z0, -one, one, counter)
             iters += nit
             candidates.append(z)
@@ -412,13 +425,13 @@ class Registrar:
         z6 = min(candidates, key=f_fine)
         lo = np.maximum(z6 - cfg.fine_fraction, -1.0)
         hi = np.minimum(z6 + cfg.fine_fraction, 1.0)
-        f3 = self._objective(T_start, fixed[scales[1]], Kf, cfg.metric, counter, lo, hi, lev_f, free6)
+        f3 = self._objective(T_start, fixed["fine"], Kf, cfg.metric, counter, lo, hi, lev_f, free6)
         z6, score, nit = self._powell(f3, z6, lo, hi, counter, self.config.max_evals_fine, self.config.xtol)
         iters += nit
         x = z6 * self.bounds
         T = perturb(T_start, x, self.model.centre_mm)
         n_search = counter.n
-        basis = self._quality_basis(T, T_start, x, score, fixed[scales[1]], Kf, lev_f, counter)
+        basis = self._quality_basis(T, T_start, x, score, fixed["fine"], Kf, lev_f, counter)
         on_bound = tuple(d for d, v in zip(DOF, np.abs(z6), strict=True) if v >= 0.98)
         issues = int(bool(on_bound)) + int(not basis["metrics_agree"]) + int(
             not basis["depth_halfwidth_mm"] <= cfg.depth_halfwidth_ok_mm)
@@ -447,12 +460,33 @@ class Registrar:
         """
         cfg = self.config
         K = self.intrinsics.scaled(cfg.fine_scale)
-        return self._cost_at(T, fixed[cfg.fine_scale], K, cfg.metric, self._level(K, T))
+        return self._cost_at(T, fixed["fine"], K, cfg.metric, self._level(K, T))
 
-    def prepare(self, image: np.ndarray, *, mask: np.ndarray | None = None) -> dict[float, FixedImage]:
-        """The fixed image at both pyramid scales (shared by several registrations of one frame)."""
+    def prepare(self, image: np.ndarray, *, mask: np.ndarray | None = None,
+                metric_config: MetricConfig | None = None) -> dict[float, FixedImage]:
+        """The fixed image of both stages, ``{"coarse": ..., "fine": ...}`` (shared by several registrations
+        of one frame).
+
+        Parameters
+        ----------
+        image : ndarray, shape (H, W)
+        mask : ndarray, shape (H, W), optional
+        metric_config : MetricConfig, optional
+            The fine scale's metric settings (default :class:`MetricConfig`; a real image's pixel size:
+            :meth:`MetricConfig.for_pixel_mm`). The coarse scale takes the same with NCC's high-pass
+            widened by :attr:`RegisterConfig.coarse_highpass_factor` (:meth:`coarse_metric_config`).
+        """
         cfg = self.config
-        return {s: FixedImage.from_image(image, scale=s, mask=mask) for s in (cfg.coarse_scale, cfg.fine_scale)}
+        fine = metric_config or MetricConfig()
+        return {"coarse": FixedImage.from_image(image, scale=cfg.coarse_scale, mask=mask,
+                                                config=self.coarse_metric_config(fine)),
+                "fine": FixedImage.from_image(image, scale=cfg.fine_scale, mask=mask, config=fine)}
+
+    def coarse_metric_config(self, fine: MetricConfig) -> MetricConfig:
+        """The coarse stage's metric settings: ``fine`` with NCC's high-pass sigma times
+        :attr:`RegisterConfig.coarse_highpass_factor` and the box padded by at least 3 of those sigmas."""
+        hp = fine.ncc_highpass_px * self.config.coarse_highpass_factor
+        return replace(fine, ncc_highpass_px=hp, pad_px=max(fine.pad_px, 3.0 * hp))
 
     def _quality_basis(self, T, T_start, x, score, fixed, K, level, counter) -> dict:
         cfg = self.config
