@@ -96,12 +96,13 @@ def test_converges_from_a_reference_start(scene, metric):
     res = Registrar(model, K, RegisterConfig(metric=metric)).register(image, T0, mask=mask)
     assert res.ok, res.reason
     e = perturbation_of(res.T_cam_from_bone, T_true, model.centre_mm)
-    # in-plane and the rotations are found, depth only roughly, even against the model's own rendering:
-    # measured in-plane <= 0.32 mm, depth +4.3 / +6.3 mm, rotations <= 1.05 deg (ncc / sm+ned; ned alone
-    # ended 27 mm off in depth, wems 18, sm 24 with 8 deg). Single-plane depth comes from the
-    # silhouette's scale only (+-3 % in size over the whole +-40 mm bound).
+    # in-plane and the rotations are found; depth is not, even against the model's own rendering: the
+    # coarse stage holds it (on realistic frames a free depth wandered 13-40 mm) and the fine stage moves
+    # it little. Measured in-plane <= 0.29 mm, rotations <= 1.03 deg, depth 14.5 / 9.0 mm from the
+    # start's 15 (ncc / sm+ned). Single-plane depth comes from the silhouette's scale only (+-3 % in size
+    # over the whole +-40 mm bound). A depth that got worse than the start's would fail here.
     assert max(abs(e[0]), abs(e[2])) < 0.5, e
-    assert abs(e[1]) < 8.0, e
+    assert abs(e[1]) < 15.0, e
     assert np.max(np.abs(e[3:])) < 1.5, e
     assert res.n_evals > 0 and res.time_s > 0 and res.quality in ("good", "check")
     assert res.on_bound == ()
@@ -117,3 +118,27 @@ def test_a_result_on_a_bound_is_flagged(scene):
     T0 = perturb(T_true, [16.0, 0, 0, 0, 0, 0], model.centre_mm)
     res = Registrar(model, K, RegisterConfig(metric="sm")).register(image, T0, mask=mask)
     assert res.ok and "tx" in res.on_bound and res.quality != "good"
+
+
+def test_search_options_are_checked():
+    for bad, match in (({"coarse_dofs": "tx,depth"}, "coarse_dofs must name"),
+                       ({"fine_dofs": ""}, "fine_dofs must name"),
+                       ({"probe_dofs": "tx,tz", "probe_step": (3.0,)}, "one probe_step each"),
+                       ({"probe_levels": -1}, "probe_levels must be >= 0"),
+                       ({"powell_step": 0.0}, "powell_step must be positive"),
+                       ({"first_stages": "tx;roll"}, "'roll' is not one of"),
+                       ({"coarse_highpass_factor": 0.0}, "coarse_highpass_factor must be positive")):
+        with pytest.raises(ValueError, match=match):
+            RegisterConfig(**bad)
+    RegisterConfig(powell_step=None, probe_starts=0, first_stages="tx,tz,rx;ry,rz", fine_dofs="tx,tz")
+
+
+def test_each_stage_searches_only_its_dofs(scene):
+    """Depth (ty) is held by the coarse stage and, with fine_dofs without it, by the fine one too: the
+    result keeps the start's depth exactly, while the other DoFs move."""
+    model, T_true, image, _mask = scene
+    x0 = np.array([2.0, 6.0, -2.0, 2.0, -2.0, 1.5])
+    T0 = perturb(T_true, x0, model.centre_mm)
+    res = Registrar(model, K, RegisterConfig(fine_dofs="tx,tz,rx,ry,rz")).register(image, T0)
+    assert res.ok and res.x[1] == 0.0
+    assert np.abs(res.x[[0, 2]]).max() > 1.0

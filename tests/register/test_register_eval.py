@@ -104,10 +104,8 @@ def test_the_answer_key_is_the_truth_in_the_lab_frame_and_the_calibration_floor_
     for i, k in enumerate(acq):
         raw = truth.T_cam_from_bone_at(i)
         seen = project_points(pts, K_true, raw)
-        px = lambda T: float(np.mean(np.linalg.norm(project_points(pts, K, T) - seen, axis=1)))  # noqa: E731
-        carried.append(px(key[k]))
-        as_is.append(px(raw))
-        best.append(px(_projection_equivalent(pts, K_true, raw, K, key[k])))
+        for out, T in ((carried, key[k]), (as_is, raw), (best, _projection_equivalent(pts, K_true, raw, K, key[k]))):
+            out.append(float(np.mean(np.linalg.norm(project_points(pts, K, T) - seen, axis=1))))
     assert max(carried) < 0.08 and min(as_is) > 1.0 and max(best) < 0.005, (carried, as_is, best)
     assert camera_frame["error_vs_truth_mm"] > 0
     floor, read_as_is = camera_frame["floor_knee"], camera_frame["as_is_knee"]

@@ -91,6 +91,8 @@ See docs/registration.md."""
 
 
 def build_parser(prog: str = "fluo register") -> argparse.ArgumentParser:
+    from fluo_register.optimise import RegisterConfig  # its defaults are the CLI's
+
     p = argparse.ArgumentParser(
         prog=prog, formatter_class=argparse.RawDescriptionHelpFormatter,
         description="Register a bone model (CT, mask or mesh) to one radiograph from a start pose, or render "
@@ -101,8 +103,8 @@ def build_parser(prog: str = "fluo register") -> argparse.ArgumentParser:
     p.add_argument("--bone", required=True, help="bone model: NIfTI, DICOM folder, TIFF stack or mesh")
     p.add_argument("--camera", required=True, help="fluo calibration .yaml or MayaCam .txt")
     p.add_argument("--start", required=True, help="start pose JSON (T_cam_from_bone or T_world_from_bone)")
-    p.add_argument("--metric", choices=("ned", "wems", "sm", "ncc"), default="ned",
-                   help="similarity metric (default ned; sm needs --mask)")
+    p.add_argument("--metric", choices=("ned", "wems", "sm", "ncc"), default=RegisterConfig.metric,
+                   help=f"similarity metric (default {RegisterConfig.metric}; sm needs --mask)")
     p.add_argument("--bounds", choices=("normal", "large"), default="normal",
                    help="search range about the start (thesis Table 2.2; default normal)")
     p.add_argument("--pixel-mm", type=float, default=None,

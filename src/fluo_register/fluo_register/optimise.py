@@ -23,15 +23,30 @@ pivot). A rotation vector has no wrap-around; Euler angles appear only at the in
 
 Stages
 ------
-1. All six DoF at the coarse pyramid scale, from the start and from optional depth starts
-   (``depth_starts_mm``: single-plane fluoroscopy sees depth only through the silhouette's scale). With
-   ``translations_first`` each start first searches the translations alone, as the thesis did; that is
-   off by default (measured: see :class:`RegisterConfig`).
-2. All six DoF at the fine scale (a narrower box: ``fine_fraction`` of each bound about the best
-   candidate, still clipped to the overall bounds), from the best *at the fine scale* of the coarse
-   results and the start: the coarse scale's minimum is not always the fine one's (on a realistic phantom
-   frame started at the truth, NCC's coarse search moved 7 mm in depth and 4 deg to a pose whose
-   full-resolution cost was 0.93 against the truth's 0.82), and a search must not end worse than it began.
+1. The coarse stage, at the coarse pyramid scale, with NCC's high-pass widened
+   (``coarse_highpass_factor``) so that its basin is wider than the fine metric's, over the DoFs the
+   image fixes (``coarse_dofs``: all but depth), from the start, from optional depth starts
+   (``depth_starts_mm``) and from the best of a grid of in-plane probes about the start (``probe_*``,
+   :meth:`Registrar._best_probes`). Each line search is local (``powell_step``): scipy's bounded Powell
+   searches every line over the whole box and jumped to far minima (depth +-30-40 mm on realistic
+   frames). With ``first_stages`` (or the thesis's ``translations_first``) each start first searches a
+   subset of the DoFs alone.
+2. All six DoF (``fine_dofs``) at the fine scale, in a narrower box (``fine_fraction`` of each bound
+   about the best candidate, still clipped to the overall bounds), from the best *at the fine scale* of
+   the coarse results and the start: the coarse scale's minimum is not always the fine one's, and a
+   search must not end worse than it began.
+
+Why this shape (realistic phantom, seed 5, scale 0.25, NCC, frames scored in the lab frame): the fine
+NCC is right at the truth (of 900 random poses outside the success band within +-6.2 mm in-plane,
++-30 mm in depth, +-6 deg, one scored as well as the truth), but its basin is narrow: at the thesis's
+Reference starts (+-6.2 mm / +-4.2 deg) the cost is on its plateau (~1.0, no correlation), and along the
+straight line to the truth it falls only in the nearer half. Along the beam the cost profile (the other
+five DoFs re-optimised at each depth) is flat to 0.003-0.01 over +-15 mm, also at 0.64 mm pixels, so
+the coarse stage holds depth: a free depth wandered 13-40 mm. Success from Reference starts (6 frames x
+3 starts, start seeds 0 and 7): 7/18 and 4/18 with the local coarse search alone, 10/18 and 10/18 with a
+3 x 3 x 3 probe grid (3 mm, 3 mm, 4 deg), 8/18 and 11/18 with the 5 x 5 x 5 grid (the default; mean
+in-plane errors 0.72-0.85 mm against 1.08-1.25); with the coarse high-pass at 1x, 3x, 6x: 2, 7, 2 of 18;
+line steps of 0.05 and 0.1 of the bounds: 7 and 2 of 18; depth held in the fine stage too: 7/18, 10/18.
 
 Quality
 -------
@@ -119,6 +134,27 @@ class RegisterConfig:
         Depth (camera y) offsets of extra coarse starts (the start itself is always one), clipped to the y
         bound. None by default: with -15 and +15 mm the four-frame test above ended on the same poses in
         twice the time.
+    first_stages : str
+        Subsets of the DoFs each coarse start searches alone first, in order: ``"tx,tz,rx"`` or
+        ``"tx,tz,rx;ry,rz"`` (empty: none). Measured: ``"tx,tz,rx"`` did not help (1/12 against 2/12, four
+        frames, with the earlier bounded coarse search).
+    coarse_highpass_factor : float
+        The coarse stage's NCC high-pass sigma, times the fine one's (:meth:`Registrar.coarse_metric_config`).
+    coarse_dofs, fine_dofs : str
+        The DoFs each stage searches (comma-separated names of :data:`DOF`); the others keep their value.
+    powell_step : float or None
+        Initial step of Powell's line searches, bound-normalised (0.05 = 0.5 mm in-plane, 2 mm in depth,
+        0.5-1 deg); the box is kept by clipping plus a penalty outside it. None: scipy's bounded Powell,
+        whose every line search spans the whole box.
+    probe_starts : int
+        How many of the best probes of the grid become extra coarse starts (0: no probing).
+    probe_dofs : str
+        The probed DoFs (comma-separated).
+    probe_step : tuple of float
+        Grid spacing of each probed DoF, mm or degrees.
+    probe_levels : int
+        The grid runs over ``-n..n`` steps per DoF: ``(2n + 1) ** len(probe_dofs)`` coarse evaluations
+        (125 by default, ~0.3 s).
     translations_first : bool
         The thesis's order: each coarse start first searches the translations alone, then all six DoF.
         Off by default: with a start that is off in rotation, the translations "correct" the rotation
@@ -147,19 +183,26 @@ class RegisterConfig:
         Depth half-width above which the result is flagged.
     """
 
-    metric: str = "ned"
+    metric: str = "ncc"
     bounds: str = "normal"
     coarse_scale: float = 0.5
     fine_scale: float = 1.0
     depth_starts_mm: tuple[float, ...] = ()
     translations_first: bool = False
     first_stages: str = ""
-    coarse_highpass_factor: float = 1.0
+    coarse_highpass_factor: float = 3.0
+    coarse_dofs: str = "tx,tz,rx,ry,rz"
+    fine_dofs: str = "tx,ty,tz,rx,ry,rz"
+    powell_step: float | None = 0.05
+    probe_starts: int = 1
+    probe_dofs: str = "tx,tz,rx"
+    probe_step: tuple[float, ...] = (3.0, 3.0, 4.0)
+    probe_levels: int = 2
     fine_fraction: float = 0.15
     xtol: float = 5e-3
     xtol_coarse: float = 0.02
     ftol: float = 1e-4
-    max_evals_stage: int = 200
+    max_evals_stage: int = 400
     max_evals_fine: int = 150
     max_cell_px: float = 2.0
     max_px_per_voxel: float = 2.5
@@ -178,6 +221,22 @@ class RegisterConfig:
             v = getattr(self, name)
             if not 0 < v <= 1:
                 raise ValueError(f"RegisterConfig.{name} must be in (0, 1], got {v}")
+        probed = [d.strip() for d in self.probe_dofs.split(",") if d.strip()]
+        if any(d not in DOF for d in probed) or len(self.probe_step) != len(probed):
+            raise ValueError(f"RegisterConfig.probe_dofs ({self.probe_dofs!r}) must name DoFs of {', '.join(DOF)}, "
+                             f"one probe_step each (got {len(self.probe_step)})")
+        if self.probe_starts < 0 or self.probe_levels < 0:
+            raise ValueError("RegisterConfig.probe_starts and probe_levels must be >= 0")
+        if self.powell_step is not None and not self.powell_step > 0:
+            raise ValueError(f"RegisterConfig.powell_step must be positive or None, got {self.powell_step!r}")
+        if not self.coarse_highpass_factor > 0:
+            raise ValueError("RegisterConfig.coarse_highpass_factor must be positive, got "
+                             f"{self.coarse_highpass_factor}")
+        for name in ("coarse_dofs", "fine_dofs"):
+            names = [d.strip() for d in getattr(self, name).split(",") if d.strip()]
+            if not names or any(d not in DOF for d in names):
+                raise ValueError(f"RegisterConfig.{name} must name some of {', '.join(DOF)}; "
+                                 f"got {getattr(self, name)!r}")
         for g in self.first_stages.split(";"):
             for d in (d.strip() for d in g.split(",")):
                 if d and d not in DOF:
@@ -294,6 +353,10 @@ def tracking_start(T_registered_prev: RigidTransform, T_init_prev: RigidTransfor
     return motion @ T_registered_prev
 
 
+#: Cost per squared bound-normalised unit outside the search box (local Powell, ``powell_step``).
+_BOX_PENALTY = 10.0
+
+
 class _Counter:
     def __init__(self):
         self.n = 0
@@ -327,10 +390,11 @@ class Registrar:
         px_mm = depth / K.fx_px
         return self.model.level_for_scale(1.0, pixel_mm_at_bone=px_mm, max_cell_px=self.config.max_cell_px)
 
-    def _objective(self, T0, fixed, K, metric, counter, lo, hi, level, free):
-        """f(z): z are the free DoFs in bound-normalised units (x = z * bound)."""
+    def _objective(self, T0, fixed, K, metric, counter, lo, hi, level, free, base=None):
+        """f(z): z are the free DoFs in bound-normalised units (x = z * bound); the others keep ``base``
+        (bound-normalised, default the start)."""
         centre = self.model.centre_mm
-        base = np.zeros(6)
+        base = np.zeros(6) if base is None else np.asarray(base, float) * self.bounds
 
         def f(z):
             counter.n += 1
@@ -347,6 +411,30 @@ class Registrar:
             stages.insert(0, ("tx", "ty", "tz"))
         return stages
 
+    def _best_probes(self, T_start, fixed, K, level, counter) -> list[np.ndarray]:
+        """Extra coarse starts: the ``probe_starts`` best of a grid of offsets of the probed DoFs
+        (``probe_dofs``, each at ``-n..n`` times its ``probe_step``, ``n = probe_levels``) at the coarse
+        scale, so that a start outside the metric's narrow basin still gets a start inside it."""
+        cfg = self.config
+        names = [d.strip() for d in cfg.probe_dofs.split(",") if d.strip()]
+        idx = [DOF.index(d) for d in names]
+        steps = np.asarray(cfg.probe_step, float)
+        levels = np.arange(-cfg.probe_levels, cfg.probe_levels + 1, dtype=float)
+        grids = np.meshgrid(*([levels] * len(idx)), indexing="ij")
+        offsets = np.stack([g.ravel() for g in grids], axis=1) * steps[: len(idx)]
+        scored = []
+        for off in offsets:
+            if not np.any(off):
+                continue
+            x = np.zeros(6)
+            x[idx] = off
+            x = np.clip(x, -self.bounds, self.bounds)
+            counter.n += 1
+            v = self._cost_at(perturb(T_start, x, self.model.centre_mm), fixed, K, cfg.metric, level)
+            scored.append((v, x / self.bounds))
+        scored.sort(key=lambda t: t[0])
+        return [z for _, z in scored[: cfg.probe_starts]]
+
     def _cost_at(self, T, fixed, K, metric, level):
         box = project_bounds(self.model, T, K, margin_px=3)
         r = None if box is None else render(self.model, T, K, level=level, box=box,
@@ -357,8 +445,19 @@ class Registrar:
     def _powell(self, f, z0, lo, hi, counter, maxfev=None, xtol=None):
         opts = {"xtol": xtol or self.config.xtol_coarse, "ftol": self.config.ftol,
                 "maxfev": maxfev or self.config.max_evals_stage}
-        res = minimize(f, z0, method="Powell", bounds=list(zip(lo, hi, strict=True)), options=opts)
-        return np.clip(res.x, lo, hi), float(res.fun), int(res.nit)
+        step = self.config.powell_step
+        if step is None:  # scipy's bounded Powell: each line search spans the whole box
+            res = minimize(f, z0, method="Powell", bounds=list(zip(lo, hi, strict=True)), options=opts)
+            return np.clip(res.x, lo, hi), float(res.fun), int(res.nit)
+        lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+
+        def g(z):  # local line searches; the box is kept by clipping, and leaving it costs
+            zc = np.clip(z, lo, hi)
+            return f(zc) + _BOX_PENALTY * float(np.sum((z - zc) ** 2))
+
+        res = minimize(g, np.clip(z0, lo, hi), method="Powell", options=opts | {"direc": np.eye(len(z0)) * step})
+        zc = np.clip(res.x, lo, hi)
+        return zc, float(f(zc)), int(res.nit)
 
     # ------------------------------------------------------------------ the search
     def register(self, image: np.ndarray, T_start: RigidTransform, *, mask: np.ndarray | None = None,
@@ -404,29 +503,43 @@ class Registrar:
         iters = 0
         one = np.ones(6)
         free6 = np.ones(6, dtype=bool)
-        f_coarse = self._objective(T_start, fixed["coarse"], Kc, cfg.metric, counter, -one, one, lev_c, free6)
+        coarse_free = np.array([d in cfg.coarse_dofs.replace(" ", "").split(",") for d in DOF])
         f_fine = self._objective(T_start, fixed["fine"], Kf, cfg.metric, counter, -one, one, lev_f, free6)
         candidates = [np.zeros(6)]  # the start itself: a search must never end worse than it began
-        for dy in (0.0, *(d for d in cfg.depth_starts_mm if d != 0.0)):
+        starts = [np.zeros(6)]
+        for dy in (d for d in cfg.depth_starts_mm if d != 0.0):
             z0 = np.zeros(6)
             z0[1] = np.clip(dy / self.bounds[1], -0.95, 0.95)
+            starts.append(z0)
+        if cfg.probe_starts > 0:
+            starts += self._best_probes(T_start, fixed["coarse"], Kc, lev_c, counter)
+        for z_start in starts:
+            z0 = z_start.copy()
             for names in self._first_stages():
                 # the thesis's first stage (translations only) or the in-plane DoFs, then all six from there
                 free_t = np.array([d in names for d in DOF])
-                f_t = self._objective(T_start, fixed["coarse"], Kc, cfg.metric, counter, -one, one, lev_c, free_t)
+                f_t = self._objective(T_start, fixed["coarse"], Kc, cfg.metric, counter, -one, one, lev_c, free_t,
+                                      base=z0)
                 zt, _, nit = self._powell(f_t, z0[free_t], -one[free_t], one[free_t], counter)
                 iters += nit
                 z0[free_t] = zt
-            z, _, nit = self._powell(f_coarse, z0, -one, one, counter)
+            f_c = self._objective(T_start, fixed["coarse"], Kc, cfg.metric, counter, -one, one, lev_c, coarse_free,
+                                  base=z0)
+            zc, _, nit = self._powell(f_c, z0[coarse_free], -one[coarse_free], one[coarse_free], counter)
             iters += nit
-            candidates.append(z)
+            z0[coarse_free] = zc
+            candidates.append(z0)
         # the fine stage starts from the best candidate AT THE FINE SCALE: the coarse scale's minimum is not
         # always the fine one's
         z6 = min(candidates, key=f_fine)
         lo = np.maximum(z6 - cfg.fine_fraction, -1.0)
         hi = np.minimum(z6 + cfg.fine_fraction, 1.0)
-        f3 = self._objective(T_start, fixed["fine"], Kf, cfg.metric, counter, lo, hi, lev_f, free6)
-        z6, score, nit = self._powell(f3, z6, lo, hi, counter, self.config.max_evals_fine, self.config.xtol)
+        fine_free = np.array([d in cfg.fine_dofs.replace(" ", "").split(",") for d in DOF])
+        f3 = self._objective(T_start, fixed["fine"], Kf, cfg.metric, counter, lo, hi, lev_f, fine_free, base=z6)
+        zf, score, nit = self._powell(f3, z6[fine_free], lo[fine_free], hi[fine_free], counter,
+                                      self.config.max_evals_fine, self.config.xtol)
+        z6 = z6.copy()
+        z6[fine_free] = zf
         iters += nit
         x = z6 * self.bounds
         T = perturb(T_start, x, self.model.centre_mm)

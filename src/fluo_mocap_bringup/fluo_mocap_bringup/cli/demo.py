@@ -321,7 +321,7 @@ def _pipeline(args, out: Path, log, model: Path | None) -> list[Step]:
     if _has(stages, "register"):
         # a taste (~30 s): the full table is `fluo eval register` with its defaults (docs/registration.md)
         steps.append(_run(Step("eval register", ["eval", "register", str(walk), "--frames", "3", "--strategies",
-                                                 "mocap_normal,tracking", "--metrics", "ned", "--json",
+                                                 "mocap_normal,tracking", "--metrics", "ncc", "--json",
                                                  "--plots", str(plots / "register")],
                                stage="register", plots=plots / "register"), log))
     return steps
