@@ -2,7 +2,7 @@
 
 A realistic phantom frame (324x332, the femur nearest the image centre) is cropped to 256x256 around the
 bone (the principal point moves with the crop), and registered with the default configuration
-(:class:`fluo_register.optimise.RegisterConfig`, metric ``ned``, rendering the session's CT as the node
+(:class:`fluo_register.optimise.RegisterConfig`, metric ``ncc``, rendering the session's CT as the node
 does) from five Reference starts (each DoF
 uniform in +-6.2 mm / +-4.2 deg about the true pose, thesis 2.2.5). Recorded: seconds and cost
 evaluations per frame, and DiffDRR 0.6.1's time for the same search (its Siddon render of the same
@@ -94,7 +94,7 @@ def test_bench_one_frame_registration(tmp_path, capfd):
     out.write_text(json.dumps({**budget, "speed_vs_diffdrr": speed, "seconds_per_frame": s_frame,
                                "evals_per_frame": evals, "diffdrr_seconds_per_render": t_diffdrr,
                                "diffdrr_seconds_same_search": diffdrr_search_s, "detector": f"{SIZE}x{SIZE}",
-                               "config": "RegisterConfig() defaults (metric ned, Normal bounds)",
+                               "config": f"RegisterConfig() defaults (metric {RegisterConfig().metric}, Normal bounds)",
                                "starts": rows, "machine": describe_machine()}, indent=2))
     say(capfd, budget["verdict"], speed["verdict"],
         f"  {s_frame:.2f} s and {evals:.0f} evaluations per frame; DiffDRR {t_diffdrr:.2f} s per render, "

@@ -150,10 +150,10 @@ CONVERGED_DEPTH_MM = 10.0
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
-    "issue 14's optimiser does not converge back on the real wrist: from the five starts (14-27 px mean "
-    "reprojection from the reference) NED ends 4.3, 24.6, 18.1, 36.5 and 19.9 px from it, rotations 3.1-8.2 "
-    "deg, depths -24..+41 mm, every cost >= the reference's (0.1486-0.1764 vs 0.1485: other local minima); "
-    "NCC ends 3 of 5 43-44 px away, 2 with rz on its bound (docs/registration.md, 'The wrist case')"))
+    "issue 14's search comes back to the same place in the image but not to the same 3D rotation on the real "
+    "wrist: from the five starts (14-27 px mean reprojection from the reference) NCC ends 1.3, 1.4, 0.9, 3.4 and "
+    "1.3 px from it, depth within 3.4 mm, but rotations 2.24, 2.29, 1.42, 5.66 and 2.00 deg (out-of-plane tilts "
+    "of the shaft; the goal is 2 deg) (docs/registration.md, 'The wrist case')"))
 def test_registration_converges_from_perturbed_starts(wrist, tmp_path, capsys):
     """Register from the hand start (the reference), then from five starts within +-5 mm / +-4 deg of it;
     every run must come back to the reference."""

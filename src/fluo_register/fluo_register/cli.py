@@ -81,7 +81,7 @@ examples:
   fluo register ../shared/data/xray/wrist/xr_rad_uln_cam01_UND.0099.tif \\
       --bone ../shared/data/xray/wrist_volumes/rad_dcm_cropped.tif --voxel-size-mm 0.39625 0.39625 0.625 \\
       --bone-kind ct --threshold 1024 --camera ../shared/data/xray/calibration/xr_calib_wrist_cam01.txt \\
-      --start tests/register/data/wrist_radius_start.json --metric ned --out radius.json \\
+      --start tests/register/data/wrist_radius_start.json --pixel-mm 0.22 --out radius.json \\
       --overlay radius.png --crop
   # look at that result in a second camera of the same lab (its T_world_from_bone is used)
   fluo register cam02_0099.tif --bone ... --camera cam02.txt --start radius.json --no-optimise \\

@@ -59,6 +59,7 @@ depth half-width below ``depth_halfwidth_ok_mm``; "check" with one issue; "poor"
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import asdict, dataclass, field, replace
 
@@ -197,7 +198,8 @@ class RegisterConfig:
     probe_starts: int = 1
     probe_dofs: str = "tx,tz,rx"
     probe_step: tuple[float, ...] = (3.0, 3.0, 4.0)
-    probe_levels: int = 2
+    probe_levels: int = 1
+    probe_keep_start: bool = False
     fine_fraction: float = 0.15
     xtol: float = 5e-3
     xtol_coarse: float = 0.02
@@ -311,6 +313,17 @@ class RegistrationResult:
         return d
 
 
+def _rotvec_matrix(r: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula: the rotation matrix of rotation vector ``r`` (rad), shape (3, 3); ~10x faster
+    than scipy's Rotation for one vector (the search calls it once per cost evaluation)."""
+    a = math.sqrt(float(r[0] * r[0] + r[1] * r[1] + r[2] * r[2]))
+    if a < 1e-12:
+        return np.eye(3)
+    k = r / a
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + math.sin(a) * K + (1.0 - math.cos(a)) * (K @ K)
+
+
 def perturb(T0: RigidTransform, x: np.ndarray, centre_mm: np.ndarray) -> RigidTransform:
     """The start pose ``T0`` (``T_cam_from_bone``) moved by ``x = (tx, ty, tz, rx, ry, rz)``.
 
@@ -330,7 +343,7 @@ def perturb(T0: RigidTransform, x: np.ndarray, centre_mm: np.ndarray) -> RigidTr
     """
     x = np.asarray(x, float).reshape(6)
     c = np.asarray(centre_mm, float).reshape(3)
-    Rd = Rotation.from_rotvec(np.radians(x[3:])).as_matrix()
+    Rd = _rotvec_matrix(np.radians(x[3:]))
     R = T0.R @ Rd
     t = T0.t_mm + T0.R @ c - R @ c + x[:3]
     return RigidTransform(R, t, T0.to_frame, T0.from_frame)
@@ -432,6 +445,9 @@ class Registrar:
             counter.n += 1
             v = self._cost_at(perturb(T_start, x, self.model.centre_mm), fixed, K, cfg.metric, level)
             scored.append((v, x / self.bounds))
+        if not cfg.probe_keep_start:  # the start competes with the probes for the coarse searches
+            counter.n += 1
+            scored.append((self._cost_at(T_start, fixed, K, cfg.metric, level), np.zeros(6)))
         scored.sort(key=lambda t: t[0])
         return [z for _, z in scored[: cfg.probe_starts]]
 
@@ -506,7 +522,7 @@ class Registrar:
         coarse_free = np.array([d in cfg.coarse_dofs.replace(" ", "").split(",") for d in DOF])
         f_fine = self._objective(T_start, fixed["fine"], Kf, cfg.metric, counter, -one, one, lev_f, free6)
         candidates = [np.zeros(6)]  # the start itself: a search must never end worse than it began
-        starts = [np.zeros(6)]
+        starts = [np.zeros(6)] if cfg.probe_keep_start or cfg.probe_starts == 0 else []
         for dy in (d for d in cfg.depth_starts_mm if d != 0.0):
             z0 = np.zeros(6)
             z0[1] = np.clip(dy / self.bounds[1], -0.95, 0.95)
