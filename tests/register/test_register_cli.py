@@ -24,9 +24,10 @@ IOU_MIN = 0.83
 PRECISION_MIN = 0.98
 #: The optimising path from a start ~3 mm / ~3 deg off the truth. What this file holds is the CLI's
 #: contract (a result inside the bounds, better than the start by its own metric, every statistic
-#: written); the optimiser's accuracy is tests/register/test_optimise.py's. Measured with the optimiser of
-#: this issue: in-plane error at the rotation centre 2.8 mm (start 2.5 mm), depth 35 mm towards the source.
-IN_PLANE_MAX_MM = 4.0
+#: written); the optimiser's accuracy is tests/register/test_optimise.py's. Measured with the default NCC
+#: search: in-plane error at the rotation centre 0.26 mm (start 2.5 mm), depth 0.19 mm, 481 evaluations
+#: (the previous NED search: 2.8 mm in-plane, 35 mm in depth).
+IN_PLANE_MAX_MM = 0.5
 
 
 @pytest.fixture(scope="module")
@@ -210,7 +211,7 @@ def test_registration_from_a_perturbed_start(phantom, tmp_path, capsys):
     """The optimising path: start 3 mm / 3 deg off the truth; the result is written with its statistics
     and lands near the truth in the image plane."""
     from fluo_register.inputs import read_bone_model
-    from fluo_register.optimise import BOUNDS, perturb
+    from fluo_register.optimise import BOUNDS, RegisterConfig, perturb
 
     s = phantom["session"]
     model, _ = read_bone_model(s / "bone" / "femur.nii.gz")
@@ -223,7 +224,7 @@ def test_registration_from_a_perturbed_start(phantom, tmp_path, capsys):
     assert rc == 0, capsys.readouterr().err
     data = json.loads(out.read_text())
     reg = data["registration"]
-    assert reg["optimised"] and reg["ok"] and reg["metric"] == "ned" and reg["bounds"] == "normal"
+    assert reg["optimised"] and reg["ok"] and reg["metric"] == RegisterConfig.metric and reg["bounds"] == "normal"
     assert reg["n_evals"] > 0 and reg["time_s"] > 0 and reg["quality"] in ("good", "check", "poor")
     assert reg["metric_pixel_mm"] == pytest.approx(1.28)  # the calibration file's pixel spacing
     assert isinstance(reg["on_bound"], list) and "score" in reg and "quality_basis" in reg

@@ -99,8 +99,13 @@ def test_registration_node_registers_each_frame_with_an_initial_pose(ctx, sessio
             assert stamp == 1_000_000_000 + index and T.to_frame == CAM
             got[index] = T
         assert sorted(got) == [3, 5]
-        # the node is plumbing: its poses are the core's for the same inputs (accuracy has its own tests)
-        reg = Registrar(model, K, RegisterConfig(metric="ned", max_evals_stage=60))
+        # the node is plumbing: its poses are the core's for the same inputs (accuracy has its own tests),
+        # the model read from the same file (NIfTI stores the spacing as float32: 0.8 + 1.2e-8 mm, which
+        # the search's local line searches carry into a 0.1 mm different result)
+        from fluo_common.io.volume import read_volume
+
+        same = RenderModel.from_volume(read_volume(root / "bone" / "femur.nii.gz"))
+        reg = Registrar(same, K, RegisterConfig(metric="ned", max_evals_stage=60))
         for k, T in got.items():
             T0, _, _ = pose_msg_to_transform(transform_to_pose_msg(starts[k], 0, index=k), child_frame="bone")
             expected = reg.register(images[k], T0).T_cam_from_bone

@@ -25,12 +25,12 @@ Stages
 ------
 1. The coarse stage, at the coarse pyramid scale, with NCC's high-pass widened
    (``coarse_highpass_factor``) so that its basin is wider than the fine metric's, over the DoFs the
-   image fixes (``coarse_dofs``: all but depth), from the start, from optional depth starts
-   (``depth_starts_mm``) and from the best of a grid of in-plane probes about the start (``probe_*``,
-   :meth:`Registrar._best_probes`). Each line search is local (``powell_step``): scipy's bounded Powell
-   searches every line over the whole box and jumped to far minima (depth +-30-40 mm on realistic
-   frames). With ``first_stages`` (or the thesis's ``translations_first``) each start first searches a
-   subset of the DoFs alone.
+   image fixes (``coarse_dofs``: all but depth), from the best of the start and a grid of in-plane
+   probes about it (``probe_*``, :meth:`Registrar._best_probes`; with ``probe_keep_start`` from the start
+   *and* the best probe) and from optional depth starts (``depth_starts_mm``). Each line search is
+   local (``powell_step``): scipy's bounded Powell searches every line over the whole box and jumped
+   to far minima (depth +-30-40 mm on realistic frames). With ``first_stages`` (or the thesis's
+   ``translations_first``) each start first searches a subset of the DoFs alone.
 2. All six DoF (``fine_dofs``) at the fine scale, in a narrower box (``fine_fraction`` of each bound
    about the best candidate, still clipped to the overall bounds), from the best *at the fine scale* of
    the coarse results and the start: the coarse scale's minimum is not always the fine one's, and a
@@ -156,6 +156,10 @@ class RegisterConfig:
     probe_levels : int
         The grid runs over ``-n..n`` steps per DoF: ``(2n + 1) ** len(probe_dofs)`` coarse evaluations
         (125 by default, ~0.3 s).
+    probe_keep_start : bool
+        Search from the start as well as from the best probes (twice the coarse work). Off: the start
+        competes with the probes. Measured (6 frames x 3 starts, two start seeds, 5 x 5 x 5 grid): 8/18
+        and 11/18 with it, 7/18 and 11/18 without, in 516 instead of ~795 evaluations.
     translations_first : bool
         The thesis's order: each coarse start first searches the translations alone, then all six DoF.
         Off by default: with a start that is off in rotation, the translations "correct" the rotation
