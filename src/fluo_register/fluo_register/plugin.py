@@ -19,7 +19,8 @@ REGISTRATION_ROLE = RoleSpec(
     node="fluo_register.nodes.registration_node:RegistrationNode",
     order=ORDER_REGISTRATION,
     help="2D-3D registration of the bone model to each image (/register/pose, /register/overlay)",
-    params={"queue_size": GRAPH_QUEUE_SIZE, "max_evals_stage": 120, "max_evals_fine": 80},
+    # the search's own defaults (RegisterConfig): the graph registers as `fluo eval register` measured
+    params={"queue_size": GRAPH_QUEUE_SIZE},
     frame_topics=("/init/pose", "/register/pose"),
     fast_backlog=2,  # --fast: seconds per frame; the replay holds back once two frames wait here (issue 15)
 )
