@@ -142,3 +142,23 @@ def test_each_stage_searches_only_its_dofs(scene):
     res = Registrar(model, K, RegisterConfig(fine_dofs="tx,tz,rx,ry,rz")).register(image, T0)
     assert res.ok and res.x[1] == 0.0
     assert np.abs(res.x[[0, 2]]).max() > 1.0
+
+
+def test_the_probe_grid_finds_a_start_inside_the_basin(scene):
+    """A start 3 mm off in x and 4 deg in rx, exactly one grid step each: of the 3 x 3 x 3 in-plane probes
+    (and the start itself, which competes), the best is the one that lands on the truth."""
+    from fluo_register.optimise import _Counter
+
+    model, T_true, image, _mask = scene
+    T0 = perturb(T_true, [3.0, 0.0, 0.0, 4.0, 0.0, 0.0], model.centre_mm)
+    cfg = RegisterConfig()
+    assert cfg.probe_dofs == "tx,tz,rx" and cfg.probe_step == (3.0, 3.0, 4.0) and cfg.probe_levels == 1
+    reg = Registrar(model, K, cfg)
+    fixed = reg.prepare(image)
+    counter = _Counter()
+    Kc = K.scaled(cfg.coarse_scale)
+    (best,) = reg._best_probes(T0, fixed["coarse"], Kc, reg._level(Kc, T0), counter)
+    assert counter.n == 27  # 26 probes and the start
+    x = best * reg.bounds
+    # the probe undoes the offset about the start's own frame: -3 mm in x and -4 deg in rx
+    np.testing.assert_allclose(x, [-3.0, 0.0, 0.0, -4.0, 0.0, 0.0], atol=1e-9)

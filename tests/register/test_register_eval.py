@@ -111,3 +111,30 @@ def test_the_answer_key_is_the_truth_in_the_lab_frame_and_the_calibration_floor_
     floor, read_as_is = camera_frame["floor_knee"], camera_frame["as_is_knee"]
     assert set(floor) == set(read_as_is) == {"x", "y", "z", "rx", "ry", "rz"}
     assert np.hypot(read_as_is["x"], read_as_is["z"]) > 3 * np.hypot(floor["x"], floor["z"]), camera_frame
+
+
+@pytest.fixture(scope="module")
+def realistic_walk_two_legs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("reg_eval_guard")
+    (s,) = make_calibrated_phantoms([(root / "walk", ["--difficulty", "realistic", "--seed", "5", "--scale", "0.25",
+                                                      "--seconds", "1.0"])])
+    return s
+
+
+@pytest.mark.timeout(600)
+def test_reference_accuracy_on_a_realistic_phantom_holds(realistic_walk_two_legs):
+    """A guard on the search's accuracy (issue 14), NCC from the thesis's Reference starts, 4 frames x 3
+    starts of a realistic phantom (both legs, cables, exposure blur), scored in the lab frame. Measured
+    with this round's search: success 3/12, mean |error| x 1.15, z 0.34, depth 4.09 mm, rx 1.06 deg; the
+    previous search (bounded six-DoF Powell, no probes) on the same starts: 1/12, x 2.70, z 3.37, depth
+    11.9 mm, rx 5.8 deg. The bounds sit a little past the measured values (the search is deterministic,
+    but a path of local line searches can move with the last bits of a floating-point sum)."""
+    from fluo_register.evaluate import evaluate_session
+
+    report, _ = evaluate_session(realistic_walk_two_legs, strategies=("reference",), metrics=("ncc",), frames=4,
+                                 reference_starts=3, seed=0, progress=False)
+    cell = report["table"]["reference"]["ncc"]
+    e = cell["mean_abs_error_knee"]
+    assert cell["registrations"] == 12
+    assert cell["success_rate"] >= 2 / 12, cell
+    assert e["x"] <= 1.5 and e["z"] <= 0.6 and e["y"] <= 5.5 and e["rx"] <= 1.5, e
