@@ -43,10 +43,12 @@ Reference starts (+-6.2 mm / +-4.2 deg) the cost is on its plateau (~1.0, no cor
 straight line to the truth it falls only in the nearer half. Along the beam the cost profile (the other
 five DoFs re-optimised at each depth) is flat to 0.003-0.01 over +-15 mm, also at 0.64 mm pixels, so
 the coarse stage holds depth: a free depth wandered 13-40 mm. Success from Reference starts (6 frames x
-3 starts, start seeds 0 and 7): 7/18 and 4/18 with the local coarse search alone, 10/18 and 10/18 with a
-3 x 3 x 3 probe grid (3 mm, 3 mm, 4 deg), 8/18 and 11/18 with the 5 x 5 x 5 grid (the default; mean
-in-plane errors 0.72-0.85 mm against 1.08-1.25); with the coarse high-pass at 1x, 3x, 6x: 2, 7, 2 of 18;
-line steps of 0.05 and 0.1 of the bounds: 7 and 2 of 18; depth held in the fine stage too: 7/18, 10/18.
+3 starts, start seeds 0 and 7): 7/18 and 4/18 with the local coarse search alone; with a 3 x 3 x 3 probe
+grid (3 mm, 3 mm, 4 deg) 10/18 and 10/18 searching from the start and the best probe, 10/18 and 10/18 from
+the best of the two (the default: 407-468 evaluations); with the 5 x 5 x 5 grid 8/18 and 11/18 (mean
+in-plane errors 0.72-0.85 mm against 1.08-1.25, ~795 evaluations); with the coarse high-pass at 1x, 3x,
+6x: 2, 7, 2 of 18; line steps of 0.05 and 0.1 of the bounds: 7 and 2 of 18; depth held in the fine stage
+too: 7/18, 10/18; fewer evaluations (300 coarse, 100 fine): 8/18, 8/18.
 
 Quality
 -------
@@ -155,7 +157,7 @@ class RegisterConfig:
         Grid spacing of each probed DoF, mm or degrees.
     probe_levels : int
         The grid runs over ``-n..n`` steps per DoF: ``(2n + 1) ** len(probe_dofs)`` coarse evaluations
-        (125 by default, ~0.3 s).
+        (27 by default).
     probe_keep_start : bool
         Search from the start as well as from the best probes (twice the coarse work). Off: the start
         competes with the probes. Measured (6 frames x 3 starts, two start seeds, 5 x 5 x 5 grid): 8/18
