@@ -64,6 +64,14 @@ def test_tracking_start_carries_the_previous_correction():
     start = tracking_start(reg_prev, init_prev, init_cur)
     motion = init_cur @ init_prev.inverse()
     assert np.allclose(start.as_matrix(), (motion @ reg_prev).as_matrix())
+    # depth from the current initial pose: the centre keeps its viewing ray (its image position) and
+    # takes the initial pose's depth; the orientation is the carried one
+    c = np.array([3.0, -2.0, -60.0])
+    d = tracking_start(reg_prev, init_prev, init_cur, depth_from_init_at_mm=c)
+    p, q = d.apply(c), start.apply(c)
+    assert p[1] == pytest.approx(init_cur.apply(c)[1], abs=1e-9)
+    assert np.allclose(p[[0, 2]] / p[1], q[[0, 2]] / q[1], atol=1e-12)
+    assert np.allclose(d.R, start.R)
 
 
 def test_bounds_are_table_2_2_and_config_is_checked():

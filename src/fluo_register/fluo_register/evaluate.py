@@ -15,7 +15,8 @@ Strategies (thesis 2.2.5; ``tracking`` is ours):
 * ``mocap_normal`` / ``mocap_large``: from the MoCap-based initial pose, Table 2.2's bounds;
 * ``tracking``: the first frame from its initial pose, every next one from the previous registered
   pose moved by the MoCap motion between the two exposures (:func:`fluo_register.optimise.tracking_start`),
-  falling back to the initial pose after a "poor" or failed frame; Normal bounds.
+  with the current initial pose's depth (:attr:`fluo_register.stream.StreamConfig.tracking_depth`, as the
+  node), falling back to the initial pose after a "poor" or failed frame; Normal bounds.
 
 What it reads from truth/, and only in ``_truth_for_comparison``: the true ``T_cam_from_bone`` of each
 frame (matched by acquisition index) and the true camera's ``T_cam_from_mocap``, which carries the true
@@ -60,6 +61,7 @@ from fluo_register.metrics import METRICS, parse_metric
 from fluo_register.model import SessionModel, session_model
 from fluo_register.optimise import RegisterConfig, Registrar, perturb, perturbation_of, tracking_start
 from fluo_register.render import RenderModel
+from fluo_register.stream import StreamConfig
 
 __all__ = ["STRATEGIES", "SUCCESS", "THESIS", "evaluate_session", "main", "write_plots"]
 
@@ -364,7 +366,9 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
                 elif strategy == "tracking" and metric in prev and prev[metric][2].ok \
                         and prev[metric][2].quality in ("good", "check"):
                     _, p_init, p_res = prev[metric]
-                    starts = [tracking_start(p_res.T_cam_from_bone, p_init, est.T_cam_from_bone)]
+                    at = centre if StreamConfig.tracking_depth == "init" else None
+                    starts = [tracking_start(p_res.T_cam_from_bone, p_init, est.T_cam_from_bone,
+                                             depth_from_init_at_mm=at)]
                 else:
                     starts = [est.T_cam_from_bone]
                 for T0 in starts:

@@ -61,7 +61,7 @@ class SessionModel:
     @property
     def centre_in_bone_mm(self) -> np.ndarray:
         """The model's rotation centre in ``files.bone``'s frame (mm)."""
-        return self.T_bone_from_model.apply(self.model.centre_mm)[0]
+        return self.T_bone_from_model.apply(self.model.centre_mm)
 
 
 def _scanner_centre(v: Volume) -> np.ndarray:

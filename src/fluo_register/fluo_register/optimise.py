@@ -365,11 +365,31 @@ def perturbation_of(T: RigidTransform, T0: RigidTransform, centre_mm: np.ndarray
 
 
 def tracking_start(T_registered_prev: RigidTransform, T_init_prev: RigidTransform,
-                   T_init_cur: RigidTransform) -> RigidTransform:
+                   T_init_cur: RigidTransform, *, depth_from_init_at_mm: np.ndarray | None = None
+                   ) -> RigidTransform:
     """Start pose for frame k from frame k-1's registered pose, moved by the MoCap motion between the
-    two exposures: ``T_start = T_init_k T_init_{k-1}^-1 T_reg_{k-1}`` (all ``T_cam_from_bone``)."""
+    two exposures: ``T_start = T_init_k T_init_{k-1}^-1 T_reg_{k-1}`` (all ``T_cam_from_bone``).
+
+    Parameters
+    ----------
+    T_registered_prev, T_init_prev, T_init_cur : RigidTransform
+    depth_from_init_at_mm : ndarray, shape (3,), optional
+        A bone point (the model's rotation centre): the start is then slid along the viewing ray through
+        that point until the point's depth (camera y) is the current initial pose's. Single-plane
+        registration does not determine depth (``docs/registration.md``), so carried from frame to frame
+        it drifts (11 mm mean on a realistic phantom with NCC); the MoCap pose's depth does not drift.
+        The image position of the point, which the registration does determine, is kept.
+    """
     motion = T_init_cur @ T_init_prev.inverse()  # cam <- cam
-    return motion @ T_registered_prev
+    T = motion @ T_registered_prev
+    if depth_from_init_at_mm is None:
+        return T
+    c = np.asarray(depth_from_init_at_mm, float).reshape(3)
+    p = T.apply(c)
+    y_init = float(T_init_cur.apply(c)[1])
+    if not (p[1] > 0 and y_init > 0):
+        return T
+    return RigidTransform(T.R, T.t_mm + p * (y_init / p[1] - 1.0), T.to_frame, T.from_frame)
 
 
 #: Cost per squared bound-normalised unit outside the search box (local Powell, ``powell_step``).

@@ -24,10 +24,12 @@ from fluo_register.metrics import parse_metric
 from fluo_register.optimise import RegisterConfig, Registrar, RegistrationResult, tracking_start
 from fluo_register.render import RenderModel
 
-__all__ = ["STARTS", "FrameJob", "RegisterStream", "StreamConfig"]
+__all__ = ["STARTS", "TRACKING_DEPTHS", "FrameJob", "RegisterStream", "StreamConfig"]
 
 #: Start-pose strategies.
 STARTS = ("init", "tracking")
+#: Where a tracking start takes its depth from (:attr:`StreamConfig.tracking_depth`).
+TRACKING_DEPTHS = ("init", "registered")
 
 
 @dataclass(frozen=True)
@@ -41,17 +43,24 @@ class StreamConfig:
         stream each must start from the initial pose, so the split does not change results.
     tracking_max_gap : int
         Largest index gap bridged by tracking.
+    tracking_depth : {"init", "registered"}
+        Where a tracking start takes its depth from: the current initial pose (along the viewing ray of
+        the model's rotation centre, :func:`fluo_register.optimise.tracking_start`) or the previous
+        registered pose, as the rest of the start.
     keep : int
         Frames kept waiting for their missing parts before the oldest is reported as never ready.
     """
 
     start: str = "init"
     tracking_max_gap: int = 2
+    tracking_depth: str = "init"
     keep: int = 256
 
     def __post_init__(self) -> None:
         if self.start not in STARTS:
             raise ValueError(f"start must be one of {', '.join(STARTS)}; got {self.start!r}")
+        if self.tracking_depth not in TRACKING_DEPTHS:
+            raise ValueError(f"tracking_depth must be one of {', '.join(TRACKING_DEPTHS)}; got {self.tracking_depth!r}")
         if self.tracking_max_gap < 1 or self.keep < 1:
             raise ValueError("tracking_max_gap and keep must be >= 1")
 
@@ -172,7 +181,10 @@ class RegisterStream:
             if prev:
                 d = self._done[max(prev)]
                 if d.result.ok and d.result.quality in ("good", "check"):
-                    return tracking_start(d.result.T_cam_from_bone, d.T_init, job.T_init), "tracking"
+                    at = (self.T_bone_from_model.apply(self.model.centre_mm)
+                          if self.stream.tracking_depth == "init" else None)
+                    return tracking_start(d.result.T_cam_from_bone, d.T_init, job.T_init,
+                                          depth_from_init_at_mm=at), "tracking"
         return job.T_init, "init"
 
     def run(self, job: FrameJob) -> tuple[RegistrationResult, str]:
