@@ -90,6 +90,17 @@ __all__ = [
 DOF = ("tx", "ty", "tz", "rx", "ry", "rz")
 
 
+def _dof_names(text: str) -> list[str]:
+    """The DoF names of a comma-separated list (``"tx, tz,rx"``), blanks dropped."""
+    return [d.strip() for d in text.split(",") if d.strip()]
+
+
+def _dof_mask(text: str) -> np.ndarray:
+    """Boolean mask over :data:`DOF` of the names in ``text``, shape (6,)."""
+    names = _dof_names(text)
+    return np.array([d in names for d in DOF])
+
+
 @dataclass(frozen=True)
 class Bounds:
     """Search range about the start pose (thesis Table 2.2, ``max_error``).
@@ -229,7 +240,7 @@ class RegisterConfig:
             v = getattr(self, name)
             if not 0 < v <= 1:
                 raise ValueError(f"RegisterConfig.{name} must be in (0, 1], got {v}")
-        probed = [d.strip() for d in self.probe_dofs.split(",") if d.strip()]
+        probed = _dof_names(self.probe_dofs)
         if any(d not in DOF for d in probed) or len(self.probe_step) != len(probed):
             raise ValueError(f"RegisterConfig.probe_dofs ({self.probe_dofs!r}) must name DoFs of {', '.join(DOF)}, "
                              f"one probe_step each (got {len(self.probe_step)})")
@@ -241,12 +252,12 @@ class RegisterConfig:
             raise ValueError("RegisterConfig.coarse_highpass_factor must be positive, got "
                              f"{self.coarse_highpass_factor}")
         for name in ("coarse_dofs", "fine_dofs"):
-            names = [d.strip() for d in getattr(self, name).split(",") if d.strip()]
+            names = _dof_names(getattr(self, name))
             if not names or any(d not in DOF for d in names):
                 raise ValueError(f"RegisterConfig.{name} must name some of {', '.join(DOF)}; "
                                  f"got {getattr(self, name)!r}")
         for g in self.first_stages.split(";"):
-            for d in (d.strip() for d in g.split(",")):
+            for d in _dof_names(g):
                 if d and d not in DOF:
                     raise ValueError(f"RegisterConfig.first_stages: {d!r} is not one of {', '.join(DOF)}")
         if not 0 < self.fine_fraction <= 1:
@@ -444,7 +455,7 @@ class Registrar:
         return f
 
     def _first_stages(self) -> list[tuple[str, ...]]:
-        stages = [tuple(d.strip() for d in g.split(",") if d.strip()) for g in self.config.first_stages.split(";")
+        stages = [tuple(_dof_names(g)) for g in self.config.first_stages.split(";")
                   if g.strip()]
         if self.config.translations_first:
             stages.insert(0, ("tx", "ty", "tz"))
@@ -455,7 +466,7 @@ class Registrar:
         (``probe_dofs``, each at ``-n..n`` times its ``probe_step``, ``n = probe_levels``) at the coarse
         scale, so that a start outside the metric's narrow basin still gets a start inside it."""
         cfg = self.config
-        names = [d.strip() for d in cfg.probe_dofs.split(",") if d.strip()]
+        names = _dof_names(cfg.probe_dofs)
         idx = [DOF.index(d) for d in names]
         steps = np.asarray(cfg.probe_step, float)
         levels = np.arange(-cfg.probe_levels, cfg.probe_levels + 1, dtype=float)
@@ -545,7 +556,7 @@ class Registrar:
         iters = 0
         one = np.ones(6)
         free6 = np.ones(6, dtype=bool)
-        coarse_free = np.array([d in cfg.coarse_dofs.replace(" ", "").split(",") for d in DOF])
+        coarse_free = _dof_mask(cfg.coarse_dofs)
         f_fine = self._objective(T_start, fixed["fine"], Kf, cfg.metric, counter, -one, one, lev_f, free6)
         candidates = [np.zeros(6)]  # the start itself: a search must never end worse than it began
         starts = [np.zeros(6)] if cfg.probe_keep_start or cfg.probe_starts == 0 else []
@@ -576,7 +587,7 @@ class Registrar:
         z6 = min(candidates, key=f_fine)
         lo = np.maximum(z6 - cfg.fine_fraction, -1.0)
         hi = np.minimum(z6 + cfg.fine_fraction, 1.0)
-        fine_free = np.array([d in cfg.fine_dofs.replace(" ", "").split(",") for d in DOF])
+        fine_free = _dof_mask(cfg.fine_dofs)
         f3 = self._objective(T_start, fixed["fine"], Kf, cfg.metric, counter, lo, hi, lev_f, fine_free, base=z6)
         zf, score, nit = self._powell(f3, z6[fine_free], lo[fine_free], hi[fine_free], counter,
                                       self.config.max_evals_fine, self.config.xtol)
