@@ -76,8 +76,8 @@ def test_ideal_markers_with_the_calibrated_camera(ideal_session, tmp_path, capsy
     for m in ("AD_AP", "THI"):
         s = r["methods"][m]
         assert s["frames"] == r["frames"] and s["frames_refused"] == 0
-        # what is left with ideal markers: the calibration's error and the chord error of the linear
-        # marker rule (fluo_common.markers) at 100 Hz
+        # what is left with ideal markers (the truth carried into the calibrated camera): the chord error of
+        # the linear marker rule (fluo_common.markers) at 100 Hz; measured 0.158 mm, 0.086 deg
         assert max(s["max_abs_translation_error_mm"].values()) <= MAX_IDEAL_MM
         assert max(s["max_abs_rotation_error_deg"].values()) <= MAX_IDEAL_DEG
         assert set(s["translation_error_mm"]) == {"x", "y", "z"}
@@ -85,6 +85,29 @@ def test_ideal_markers_with_the_calibrated_camera(ideal_session, tmp_path, capsy
     assert r["method_difference"]["translation_mm"] < 0.01
     assert r["bias_corrected"] is None and "no registered poses" in r["bias_corrected_note"]
     assert (tmp_path / "plots" / "init_errors.png").is_file()
+
+
+def test_the_calibration_error_stays_out_of_the_table(ideal_session, tmp_path, capsys):
+    """The truth is carried into the calibrated camera through the lab frame: a calibration 5 mm off (the
+    camera moved along its x axis) is reported as the camera's error, and the table keeps only the MoCap
+    estimate's own (ideal markers: as small as with the lab's calibration). Read in the true camera as is,
+    every row would carry the 5 mm."""
+    import yaml
+
+    cal = yaml.safe_load((ideal_session.parent / "walk_box" / "calibration.yaml").read_text())
+    T = np.asarray(cal["T_cam_from_mocap"], float)
+    T[0, 3] += 5.0
+    cal["T_cam_from_mocap"] = T.tolist()
+    cal["T_mocap_from_cam"] = np.linalg.inv(T).tolist()
+    moved = tmp_path / "calibration_moved.yaml"
+    moved.write_text(yaml.safe_dump(cal))
+    assert main([str(ideal_session), "--json", "--calibration", str(moved)]) == 0
+    r = json.loads(capsys.readouterr().out)
+    assert 4.5 < r["camera"]["error_vs_truth_mm"] < 5.5
+    assert r["camera"]["truth"].startswith("carried into the calibrated camera")
+    s = r["methods"]["AD_AP"]
+    assert max(s["max_abs_translation_error_mm"].values()) <= MAX_IDEAL_MM
+    assert max(s["max_abs_rotation_error_deg"].values()) <= MAX_IDEAL_DEG
 
 
 def _registered_from_truth(session, path, n):

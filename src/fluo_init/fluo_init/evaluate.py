@@ -457,8 +457,17 @@ def evaluate_session(
 
 def _truth_for_comparison(session: Session, acq: np.ndarray, T_cam_from_mocap: RigidTransform
                           ) -> tuple[np.ndarray, dict]:
-    """The answer key: the true pose6 of the frames ``acq`` (acquisition indices, shape (N, 6)) and the
-    calibrated camera's error against the true camera. The only function that reads truth."""
+    """The answer key: the true bone poses of the frames ``acq`` (acquisition indices), carried into the
+    calibrated camera through the lab frame, as pose6 (shape (N, 6), this evaluation's Euler order), and the
+    calibrated camera's error against the true camera. The only function that reads truth.
+
+    The estimate is ``T_calcam_from_mocap T_mocap_from_bone``: the bone's pose in the lab, seen by the
+    calibrated camera. Its answer key is the true bone's pose in the lab seen by the same camera,
+    ``T_calcam_from_mocap T_truecam_from_mocap^-1 T_truecam_from_bone``, so that the table holds the
+    MoCap estimate's own error and the calibration's share is reported beside it (``camera``:
+    ``error_vs_truth_mm`` / ``_deg``), as ``fluo eval register`` does. Reading the true camera's pose as is
+    put the calibration's error into every row (1.38 mm, 0.076 deg on the realistic seed-5 walk).
+    """
     truth = _load_truth(session)
     pos = {int(k): i for i, k in enumerate(truth.frame_indices)}
     missing = [int(k) for k in acq if int(k) not in pos]
@@ -466,8 +475,12 @@ def _truth_for_comparison(session: Session, acq: np.ndarray, T_cam_from_mocap: R
         raise ValueError(f"{session.root}: truth has no pose for acquisition indices {missing[:5]}")
     sel = [pos[int(k)] for k in acq]
     dt, dr = T_cam_from_mocap.distance_to(truth.T_cam_from_mocap)
-    # _Truth.pose6 is computed from the true transforms in this evaluation's Euler order
-    return truth.pose6[sel].reshape(-1, 6), {"error_vs_truth_mm": dt, "error_vs_truth_deg": dr}
+    carry = T_cam_from_mocap.as_matrix() @ np.linalg.inv(truth.T_cam_from_mocap.as_matrix())
+    pose6 = [Pose6.from_T_cam_from_bone(RigidTransform.from_matrix(carry @ truth.T_cam_from_bone[i].as_matrix(),
+                                                                   to_frame=CAM, from_frame="bone"),
+                                        order=EULER_ORDER).as_array() for i in sel]
+    return np.asarray(pose6, float).reshape(-1, 6), {"error_vs_truth_mm": dt, "error_vs_truth_deg": dr,
+                                                     "truth": "carried into the calibrated camera (lab frame)"}
 
 
 def write_plots(per_frame: dict, out_dir: str | Path) -> list[Path]:
