@@ -30,6 +30,7 @@ empty): an earlier ``--processes`` run lost its first 5 frames to the initialize
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import time
@@ -80,9 +81,9 @@ def _alone(session: Path, bag: Path) -> dict:
     s = load_session(session)
     series = read_fluoro(s.fluoro_path)
     pos = {int(k): i for i, k in enumerate(series.acquisition_indices)}
-    params = dict(REGISTRATION_ROLE.params)
-    config = RegisterConfig(max_evals_stage=int(params["max_evals_stage"]),
-                            max_evals_fine=int(params["max_evals_fine"]))
+    # the node's configuration: RegisterConfig's defaults with what the graph's role sets of its fields
+    fields = {f.name for f in dataclasses.fields(RegisterConfig)}
+    config = RegisterConfig(**{k: v for k, v in REGISTRATION_ROLE.params.items() if k in fields})
     sm = session_model(s, config.metric)
     stream = RegisterStream(sm.model, config, T_bone_from_model=sm.T_bone_from_model)
     stream.set_intrinsics(K)
