@@ -6,7 +6,9 @@ What a file holds (ENVIRONMENT.md, "MCAP the way rosbag2 writes it"):
   :func:`fluo_mocap_bringup.bag.schema.msg_definition`) and one channel (message encoding ``cdr``)
   whose metadata carries ``offered_qos_profiles`` (YAML, the rosbag2 Jazzy "version 9" form made by
   :func:`qos_profiles_yaml`) and ``topic_type_hash`` (``RIHS01_...``);
-- messages in chunks of about ``chunk_size_bytes`` with a CRC of each chunk, optionally zstd;
+- messages in chunks of about ``chunk_size_bytes`` with a CRC of each chunk, optionally zstd; a message at
+  least that large (a full-resolution image) is a chunk of its own, written straight from its bytes
+  (:class:`fluo_mocap_bringup.bag.mcap_file.McapFileWriter`);
 - log_time = receive time, publish_time = send time (integer nanoseconds);
 - a ``rosbag2`` metadata record (``serialized_metadata``) and the usual summary, indexes, statistics.
 
@@ -21,14 +23,14 @@ Splitting: with ``split_size_mb`` or ``split_duration_s`` the output ``OUT.mcap`
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mcap.writer import CompressionType, Writer
-
 from fluo_common.constants import NS_PER_S
+from fluo_mocap_bringup.bag.mcap_file import McapFileWriter
 
 __all__ = [
     "BagWriter",
@@ -38,7 +40,7 @@ __all__ = [
     "qos_profiles_yaml",
 ]
 
-LIBRARY = "fluo_mocap_bringup/0.1 (mcap-python)"
+LIBRARY = "fluo_mocap_bringup/0.2"
 #: ``rmw`` "infinite" duration (INT64_MAX ns) as rosbag2 Jazzy writes it.
 _INFINITE_NS = 2**63 - 1
 
@@ -161,25 +163,23 @@ class _File:
 
     def __init__(self, path: Path, config: WriterConfig):
         self.path = path
-        self.stream = open(path, "wb")
-        self.writer = Writer(
-            self.stream,
-            chunk_size=config.chunk_size_bytes,
-            compression=CompressionType.ZSTD if config.zstd else CompressionType.NONE,
-            enable_crcs=True,
-        )
+        self.fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self.writer = McapFileWriter(self.fd, chunk_size=config.chunk_size_bytes,
+                                     compression="zstd" if config.zstd else "", enable_crcs=True)
         self.writer.start(profile="ros2", library=LIBRARY)
         self.channels: dict[str, int] = {}
         self.counts: dict[str, int] = {}
         self.first_log_ns: int | None = None
         self.last_log_ns: int | None = None
         self.bytes_added = 0
-        self.last_tell = self.stream.tell()
+        self.last_tell = self.writer.tell()
 
     def close(self, bag_metadata: str) -> int:
-        self.writer.add_metadata("rosbag2", {"serialized_metadata": bag_metadata})
-        self.writer.finish()
-        self.stream.close()
+        try:
+            self.writer.add_metadata("rosbag2", {"serialized_metadata": bag_metadata})
+            self.writer.finish()
+        finally:
+            os.close(self.fd)
         return self.path.stat().st_size
 
 
@@ -334,9 +334,8 @@ class BagWriter:
         self._bytes_in += len(data)
         self._first_log_ns = log_time_ns if self._first_log_ns is None else min(self._first_log_ns, log_time_ns)
         self._last_log_ns = log_time_ns if self._last_log_ns is None else max(self._last_log_ns, log_time_ns)
-        tell = f.stream.tell()
-        if tell != f.last_tell:  # the writer closed a chunk: push it to the OS now
-            f.stream.flush()
+        tell = f.writer.tell()
+        if tell != f.last_tell:  # the writer wrote a chunk (straight to the OS)
             f.last_tell = tell
             self._chunk_open_since = None
         elif self._chunk_open_since is None:
@@ -360,7 +359,7 @@ class BagWriter:
         if f is None:
             return
         f.writer.flush()
-        f.last_tell = f.stream.tell()
+        f.last_tell = f.writer.tell()
         self._chunk_open_since = None
 
     # -- closing ------------------------------------------------------------------------------
