@@ -32,7 +32,7 @@ from fluo_common.ros.messages import (
 )
 from fluo_common.ros.node_main import run_node
 from fluo_common.ros.params import declare_config
-from fluo_common.ros.qos import IMAGE_BURST_DEPTH, deep_qos, qos_for
+from fluo_common.ros.qos import IMAGE_BURST_DEPTH, deep_qos
 from fluo_common.ros.raw_publish import RawPublisher
 from fluo_common.ros.raw_take import RawReader
 from fluo_common.ros.ready import PeerWait, announce_endpoints, ready_peers_of
@@ -159,8 +159,14 @@ class SyncNode(Node):
         # the end of __init__, so no callback runs on a half-built node
         self._lock = threading.RLock()
         self._lock.acquire()
-        self._image_pub = RawPublisher(self.create_publisher(Image, "/sync/image", qos_for("/sync/image")))
-        self._markers_pub = self.create_publisher(MarkerArray, "/sync/markers", qos_for("/sync/markers"))
+        # writer histories as deep as the image reader's: a reliable KEEP_LAST writer drops what a slow reader
+        # (another process) has not acknowledged once its history is full; with the contract's 10, a
+        # --fast --processes --record run at full resolution lost 1-2 /sync/markers to the runner's process
+        # (its recorder busy with the images) in 1 of 17 runs
+        self._image_pub = RawPublisher(self.create_publisher(Image, "/sync/image",
+                                                            deep_qos("/sync/image", IMAGE_BURST_DEPTH)))
+        self._markers_pub = self.create_publisher(MarkerArray, "/sync/markers",
+                                                  deep_qos("/sync/markers", IMAGE_BURST_DEPTH))
         self.status = StatusReporter(self, ROLE)
         # pulses and images on a reader thread of their own (RawReader), pulses first: an image is
         # handled only once the pulses queued before it are in. Images raw, taken with their 3 MB copies

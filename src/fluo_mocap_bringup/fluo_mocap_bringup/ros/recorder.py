@@ -44,6 +44,9 @@ IMAGE_TYPE = "sensor_msgs/msg/Image"
 REPORT_EVERY_IMAGES = 16
 #: Subscription depth for streams: a recorder must ride out bursts (images at 15 Hz, markers at 100 Hz).
 _STREAM_DEPTH = 100
+#: Seconds of a stream of small messages (markers, pulses, poses) its subscription holds: 3000 marker frames
+#: at 100 Hz, about 15 MB of a 30-marker set.
+SMALL_STREAM_S = 30
 
 
 def default_topics() -> list[str]:
@@ -228,8 +231,12 @@ class RecorderNode(Node):
         if spec is not None:
             qos = qos_profile(spec.qos)
             if spec.qos.durability == "volatile":
-                # at least 4 s of a fast stream (a --fast replay bursts 1.5 s of markers at once)
-                qos.depth = max(qos.depth, _STREAM_DEPTH, int(4 * (spec.rate_hz or 0)))
+                # at least 4 s of a fast stream (a --fast replay bursts 1.5 s of markers at once); small
+                # messages (not images) SMALL_STREAM_S of it: --fast paces the replay by the recorder's image
+                # backlog only, and while this process is busy with two full-resolution image streams its
+                # executor fell behind /mocap/markers by more than 400 (4 s at 100 Hz) in 2 of 20 runs
+                seconds = 4 if type_name == IMAGE_TYPE else SMALL_STREAM_S
+                qos.depth = max(qos.depth, _STREAM_DEPTH, int(seconds * (spec.rate_hz or 0)))
         else:
             offered = [profile_dict(i.qos_profile) for i in self.get_publishers_info_by_topic(topic)]
             qos = adapted_profile(offered, depth=_STREAM_DEPTH)
