@@ -1,13 +1,15 @@
 """The floor under a recorded ``--fast`` replay at full resolution: the image bytes' moves, and nothing else.
 
-Three processes, as in ``fluo run --processes --record``: a replay publishes ``n`` prebuilt full-resolution
-images; a sync takes each raw and publishes it again; a recorder takes both streams raw, CRCs each message
-and writes it to a file (the two passes over every byte that any MCAP recording with chunk CRCs makes).
+Three processes, as in ``fluo run --processes --record``, paced as ``--fast`` is (the replay at most
+:data:`WINDOW` frames ahead of the recorder): a replay publishes ``n`` prebuilt serialised
+full-resolution images (``RawPublisher``, as the fluoroscopy replay does); a sync takes each raw and publishes
+it again the same way; a recorder takes both streams raw (as the recorder does), CRCs each message and writes
+it to a file (the two passes over every byte that any MCAP recording with chunk CRCs makes).
 No DICOM decoding, no pairing, no markers, no MCAP records: what is left is the DDS transport of the run's
 three image hops (Fast DDS with the run's own profile: shared memory, 64 MB segment) and the recorder's
 write. Its wall time and CPU time (every process) bound what the whole graph can reach on this machine:
-a real-time factor above ``span / max(wall, cpu / cores)`` is out of reach for any graph that moves the
-same bytes the same way.
+``span / max(wall, cpu / cores)`` is the real-time factor these moves alone allow; the graph's own nodes do
+the same moves with more work around them.
 """
 
 from __future__ import annotations
@@ -32,23 +34,35 @@ def _cpu_s() -> float:
     return t.user + t.system
 
 
-def _replay(n: int, ready, start, done, out) -> None:
+#: Frames the replay may be ahead of the recorder (both of a frame's images received): paced as ``--fast`` is,
+#: so that no history or shared-memory segment overflows (unpaced, 240 images sent at once ran 20-40 % slower).
+WINDOW = 8
+
+
+def _replay(n: int, ready, start, done, out, received) -> None:
     import numpy as np
     import rclpy
+    from rclpy.serialization import serialize_message
     from sensor_msgs.msg import Image
+
+    from fluo_common.ros.raw_publish import RawPublisher
 
     rclpy.init()
     node = rclpy.create_node("floor_replay")
-    pub = node.create_publisher(Image, "/floor/fluoro", _qos(n))
+    raw = node.create_publisher(Image, "/floor/fluoro", _qos(n))
+    pub = RawPublisher(raw)  # the replay's own way: serialised bytes, one copy, the GIL released
     m = Image()
     m.height, m.width, m.encoding, m.step = ROWS, COLS, "mono16", COLS * 2
     m.data = np.random.default_rng(0).integers(0, 4096, ROWS * COLS, dtype=np.uint16).tobytes()
-    while pub.get_subscription_count() < 2:
+    m = serialize_message(m)
+    while raw.get_subscription_count() < 2:
         time.sleep(0.02)
     ready.set()
     start.wait()
     c0 = _cpu_s()
-    for _ in range(n):
+    for i in range(n):
+        while i - received.value // 2 > WINDOW and not done.is_set():
+            time.sleep(0.0002)
         pub.publish(m)
     done.wait(120)
     out.put(("replay", _cpu_s() - c0))
@@ -60,17 +74,20 @@ def _sync(n: int, ready, done, out) -> None:
     import rclpy
     from sensor_msgs.msg import Image
 
+    from fluo_common.ros.raw_publish import RawPublisher
+
     rclpy.init()
     node = rclpy.create_node("floor_sync")
-    pub = node.create_publisher(Image, "/floor/sync", _qos(n))
+    raw = node.create_publisher(Image, "/floor/sync", _qos(n))
+    pub = RawPublisher(raw)
     seen = [0]
 
     def on_image(data: bytes) -> None:
-        pub.publish(data)  # raw in, raw out
+        pub.publish(data)  # raw in, raw out, as the sync republishes
         seen[0] += 1
 
     node.create_subscription(Image, "/floor/fluoro", on_image, _qos(n), raw=True)
-    while pub.get_subscription_count() < 1:
+    while raw.get_subscription_count() < 1:
         rclpy.spin_once(node, timeout_sec=0.02)
     ready.set()
     c0 = None
@@ -83,7 +100,7 @@ def _sync(n: int, ready, done, out) -> None:
     rclpy.shutdown()
 
 
-def _recorder(n: int, path: str, ready, done, out) -> None:
+def _recorder(n: int, path: str, ready, done, out, received) -> None:
     import rclpy
     from sensor_msgs.msg import Image
 
@@ -99,6 +116,7 @@ def _recorder(n: int, path: str, ready, done, out) -> None:
         stamps.append(time.perf_counter())
         zlib.crc32(data)
         os.write(fd, data)
+        received.value = len(stamps)
 
     node.create_subscription(Image, "/floor/fluoro", on_image, _qos(n), raw=True)
     node.create_subscription(Image, "/floor/sync", on_image, _qos(n), raw=True)
@@ -136,11 +154,11 @@ def byte_floor(n_frames: int, folder: Path, env: dict[str, str]) -> dict:
     os.environ.update(env)
     ctx = mp.get_context("spawn")
     ready = [ctx.Event() for _ in range(3)]
-    start, done, out = ctx.Event(), ctx.Event(), ctx.Queue()
+    start, done, out, received = ctx.Event(), ctx.Event(), ctx.Queue(), ctx.Value("q", 0, lock=False)
     path = str(folder / "byte_floor.bin")
-    procs = [ctx.Process(target=_recorder, args=(n_frames, path, ready[0], done, out)),
+    procs = [ctx.Process(target=_recorder, args=(n_frames, path, ready[0], done, out, received)),
              ctx.Process(target=_sync, args=(n_frames, ready[1], done, out)),
-             ctx.Process(target=_replay, args=(n_frames, ready[2], start, done, out))]
+             ctx.Process(target=_replay, args=(n_frames, ready[2], start, done, out, received))]
     try:
         for p, r in zip(procs, ready, strict=True):
             p.start()

@@ -25,7 +25,12 @@ the machine) are reported in ``with_recorder``, judged in words, not asserted, b
 ``os.write`` takes for the bag's bytes after the runs (``write_floor_s``, a ceiling no recording of them
 passes) and the recorded pipeline's share of that ceiling. Measured 2026-12-24 on a 2-core EPYC: 2.24x
 recorded, the floor 3.45, 0.52 and 0.52 s for 1.67 GB (the first while the page cache still wrote back the
-runs' bags). The configurations alternate
+runs' bags). The same recorded graph with ``--processes`` is reported too, and beside both the floor of the
+images' bytes' moves (``tests/bench/_byte_floor.py``: the three image hops between processes with the
+project's raw publishers and takes, paced as ``--fast``, CRC and write, nothing else) as the real-time
+factor it allows (``byte_floor_real_time_factor``). Measured by hand later that day, three runs: 3.2, 2.2
+and 2.4 s, 6.3, 3.9 and 4.3 CPU-s for the 240 frames: 5.0-7.2x, below the 10x goal on 2 cores (10x leaves
+1.6 s and 3.2 CPU-s); the recorded graph reached 4.1x with ``--processes``. The configurations alternate
 within each repetition, so that a change of the machine's load falls on all of them, after one
 untimed run per session that fills the page cache.
 """
@@ -33,6 +38,7 @@ untimed run per session that fills the page cache.
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -40,8 +46,9 @@ import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from _byte_floor import byte_floor
 from _goal import say, verdict
-from _graph_helpers import BENCH, cached_phantom, run
+from _graph_helpers import BENCH, cached_phantom, domain_id, run
 from _machine import describe_machine
 
 # the first run renders both sessions (the 16 s one takes many minutes on 2 busy cores): past the
@@ -118,7 +125,9 @@ def test_bench_replay_fast_full_resolution(tmp_path, capfd):
     long_session = cached_phantom("walk16s_scale1_seed2", seconds=16.0, scale=1.0, seed=2)
     res |= _trials(long_session, tmp_path, (("replays_only_16s", REPLAYS, ()), ("replays_sync_16s", GRAPH, ()),
                                             ("replays_sync_recorder_16s", GRAPH,
-                                             ("--record", str(tmp_path / "bench.mcap")))))
+                                             ("--record", str(tmp_path / "bench.mcap"))),
+                                            ("replays_sync_recorder_processes_16s", GRAPH,
+                                             ("--record", str(tmp_path / "bench_p.mcap"), "--processes"))))
     ratios = {"replays_sync_16s": _ratio(res["replays_sync_16s"], res["replays_only_16s"]),
               "replays_sync": _ratio(res["replays_sync"], res["replays_only"]),
               "replays_sync_processes": _ratio(res["replays_sync_processes"], res["replays_only"])}
@@ -143,6 +152,26 @@ def test_bench_replay_fast_full_resolution(tmp_path, capfd):
     floor_rtf = SESSION_16S_S / float(np.median(floors))
     recorded["write_floor_real_time_factor"] = floor_rtf
     recorded["ratio_to_write_floor"] = rec["pipeline_real_time_factor_median"] / floor_rtf
+    # the floor of the image bytes' moves alone (three DDS hops between processes, CRC and write; no decoding,
+    # no pairing, no MCAP records), as a ceiling on the real-time factor of any graph that moves them so
+    from fluo_mocap_bringup.ros.runner.processes import dds_env
+
+    n_frames = rec["runs"][0]["n_pairs"]
+    moves = [byte_floor(n_frames, tmp_path, {"ROS_DOMAIN_ID": str(domain_id()), **dds_env(tmp_path)})
+             for _ in range(REPEATS)]
+    cores = os.cpu_count() or 1
+    ceilings = [SESSION_16S_S / max(m["wall_s"], m["cpu_total_s"] / cores) for m in moves]
+    recorded["byte_floor"] = moves
+    recorded["byte_floor_real_time_factor"] = float(np.median(ceilings))
+    recorded["processes"] = res["replays_sync_recorder_processes_16s"]["pipeline_real_time_factor_median"]
+    walls = ", ".join(f"{m['wall_s']:.2f}" for m in moves)
+    cpus = ", ".join(f"{m['cpu_total_s']:.2f}" for m in moves)
+    recorded["verdict"] += (f" Moving the images' bytes alone ({n_frames} frames over the three image hops "
+                            "between processes, CRC and write, nothing else) took "
+                            f"{walls} s and {cpus} CPU-s on {cores} cores: these moves alone allow "
+                            f"{recorded['byte_floor_real_time_factor']:.1f}x real time (median); with --processes "
+                            "the recorded pipeline reached "
+                            f"{recorded['processes']:.2f}x.")
     recorded["verdict"] += (f" The bag holds {bag_bytes / 1e9:.2f} GB; bare os.write of as many bytes took "
                             f"{', '.join(f'{f:.2f}' for f in floors)} s here (the first while the page cache "
                             "still writes back the runs' bags), a ceiling of "
@@ -168,6 +197,8 @@ def test_bench_replay_fast_full_resolution(tmp_path, capfd):
     assert all(r["n_pairs"] == 60 for r in res["replays_sync"]["runs"])
     assert res["replays_sync_16s"]["dropped_max"] == 0
     assert res["replays_sync_recorder_16s"]["dropped_max"] == 0
+    assert res["replays_sync_recorder_processes_16s"]["dropped_max"] == 0
+    assert all(m["messages_received"] == 2 * m["frames"] for m in moves)
     assert all(r["n_pairs"] == 240 for r in res["replays_sync_recorder_16s"]["runs"])
     assert all(r["n_pairs"] == 240 for r in res["replays_sync_16s"]["runs"])
     assert judged["goal_met"], judged["verdict"]

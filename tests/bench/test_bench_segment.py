@@ -17,6 +17,11 @@ predictor on the same model and frames, both timed in this run (``vs_stock``: th
 table in docs/segmentation.md). That one is not asserted: on cores that another busy process shares,
 the single-model path's two torch threads can lose to the stock path's one (1769 against 393 ms a
 frame, measured beside an nnU-Net training).
+
+Issue 15 (150 ms per 256x256 frame on the development machine) is judged in words, not asserted, for the
+network the pipeline trains by default (``issue15_default_network``: the fast plan with nnU-Net's own
+features) and for the light plan (``light``). Measured 2026-12-24 on a 2-core EPYC, one run: the default
+network 85 ms (0.57 of 150 ms; nnU-Net's stock predictor 168 ms on the same model), the light plan 41 ms.
 """
 
 from __future__ import annotations
@@ -134,6 +139,13 @@ def test_bench_inference_ms_per_256_frame(tmp_path, repo_root, capfd):
                        f"FemurSegmenter's median time per frame / nnU-Net's stock predictor's, same model, frames "
                        f"and run, < {VS_STOCK_MAX:g}", ms / results["stock_nnunet"]["median_ms"], VS_STOCK_MAX,
                        below=True, what="single-model / stock median ms per frame")
+    # issue 15's 150 ms for the network the pipeline trains by default (full features): judged in words, the
+    # figure moves with the processor (185-200 ms on a 2.0 GHz Xeon, 2026-12-17; 85 ms on a 2-core EPYC,
+    # 2026-12-24)
+    default_150 = verdict("segmentation default network (issue 15)", f"median time per 256x256 frame ({plan}, "
+                          f"nnU-Net's own features) / the {ISSUE15_TARGET_MS:.0f} ms of issue 15 < 1",
+                          ms / ISSUE15_TARGET_MS, 1.0, below=True,
+                          what=f"{ms:.0f} ms per frame / {ISSUE15_TARGET_MS:.0f} ms")
     light = None
     if "light_plan" in results:
         lms = results["light_plan"]["median_ms"]
@@ -144,7 +156,7 @@ def test_bench_inference_ms_per_256_frame(tmp_path, repo_root, capfd):
         light["vs_fast_plan"] = lms / ms  # the ratio to the current path, same run
         light["keeps_up_ratio"] = lms / FRAME_PERIOD_MS
     results = {**judged, "frame_period_ms": FRAME_PERIOD_MS, "ms_per_frame": ms, "vs_stock": vs_stock,
-               "light": light,
+               "issue15_default_network": default_150, "light": light,
                "earlier_target": {"ms": EARLIER_TARGET_MS, "met": ms <= EARLIER_TARGET_MS,
                                   "note": "absolute target of docs/segmentation.md, machine-dependent; not judged"},
                **results}
@@ -152,8 +164,8 @@ def test_bench_inference_ms_per_256_frame(tmp_path, repo_root, capfd):
     out.mkdir(parents=True, exist_ok=True)
     (out / "segment_inference.json").write_text(json.dumps(results, indent=2))
     print(json.dumps(results, indent=2))
-    say(capfd, judged["verdict"], vs_stock["verdict"], *([light["verdict"], f"  light / fast plan "
-        f"{light['vs_fast_plan']:.2f}"] if light else []),
+    say(capfd, judged["verdict"], vs_stock["verdict"], default_150["verdict"],
+        *([light["verdict"], f"  light / fast plan {light['vs_fast_plan']:.2f}"] if light else []),
         f"  earlier absolute target {EARLIER_TARGET_MS:.0f} ms: {'met' if ms <= EARLIER_TARGET_MS else 'not met'} "
         f"({ms:.0f} ms), not judged", f"results: {out / 'segment_inference.json'}")
     if not judged["goal_met"]:
