@@ -20,8 +20,9 @@ frame, measured beside an nnU-Net training).
 
 Issue 15 (150 ms per 256x256 frame on the development machine) is judged in words, not asserted, for the
 network the pipeline trains by default (``issue15_default_network``: the fast plan with nnU-Net's own
-features) and for the light plan (``light``). Measured 2026-12-24 on a 2-core EPYC, one run: the default
-network 85 ms (0.57 of 150 ms; nnU-Net's stock predictor 168 ms on the same model), the light plan 41 ms.
+features) and for the light plan (``light``). Measured 2026-12-24 on a 2-core EPYC, two runs on idle cores:
+the default network 85 and 106 ms (0.57 and 0.71 of 150 ms; nnU-Net's stock predictor 168 and 193 ms on the
+same model), the light plan 41 and 51 ms; beside other work on the same cores, 258 ms.
 """
 
 from __future__ import annotations

@@ -144,3 +144,21 @@ def test_float32_voxel_size_does_not_move_the_epicondyles():
     a = epicondyles_from_points(f.points_mm, leg="left")
     b = epicondyles_from_points(f.points_mm * np.float32(0.8) / 0.8, leg="left")
     np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+def test_epicondyles_are_searched_on_the_distal_block():
+    """A femur whose shaft flares further lateral than the lateral epicondyle, 50 mm above it (as on one
+    realistic phantom femur, 26 mm there): the thesis' whole band takes the flare, the distal block the
+    epicondyle."""
+    g = np.mgrid[-44:45:2, -8:9:2, -80:121:2].reshape(3, -1).T.astype(float)
+    condyles = g[(g[:, 2] <= -40) & (np.abs(g[:, 0]) <= 38)]           # distal block, 76 mm wide
+    shaft = g[(g[:, 2] > -40) & (np.abs(g[:, 0] + 4) <= 14)]            # the shaft, off-centre
+    flare = g[(np.abs(g[:, 2] + 10) <= 6) & (g[:, 0] <= -40)]           # lateral, 50 mm above the epicondyle
+    pts = np.concatenate([condyles, shaft, flare])
+    _, l_all = epicondyles_from_points(pts, leg="left", distal_mm=None)
+    m, lat = epicondyles_from_points(pts, leg="left")  # default: the distal DISTAL_MM
+    assert l_all[0] < -39 and l_all[2] > -20  # the flare
+    assert lat[0] == pytest.approx(-38) and lat[2] == pytest.approx(-60) and m[0] == pytest.approx(38)
+    assert m[2] == pytest.approx(lat[2])  # the epicondylar axis level in the frontal plane
+    with pytest.raises(ValueError, match="distal_mm"):
+        epicondyles_from_points(pts, leg="left", distal_mm=0.0)

@@ -68,9 +68,11 @@ def test_without_calibration_it_refuses_naming_the_field(tmp_path, capsys):
 
 
 def test_ideal_markers_with_the_calibrated_camera(ideal_session, tmp_path, capsys):
-    assert main([str(ideal_session), "--json", "--plots", str(tmp_path / "plots")]) == 0
+    # ideal markers sit where the thesis' epicondyle rule (the whole band) puts the epicondyles
+    assert main([str(ideal_session), "--json", "--plots", str(tmp_path / "plots"), "--epicondyle-distal-mm", "0"]) == 0
     r = json.loads(capsys.readouterr().out)
     assert r["camera"]["source"] == "calibration" and r["camera"]["file"].endswith("calibration.yaml")
+    assert r["config"]["epicondyle_distal_mm"] is None
     assert r["frames"] >= 10 and r["frames_estimated"] == r["frames"] and r["unused_frames"] == []
     assert r["timing"].startswith("markers at the paired exposure pulse")
     for m in ("AD_AP", "THI"):
@@ -101,7 +103,7 @@ def test_the_calibration_error_stays_out_of_the_table(ideal_session, tmp_path, c
     cal["T_mocap_from_cam"] = np.linalg.inv(T).tolist()
     moved = tmp_path / "calibration_moved.yaml"
     moved.write_text(yaml.safe_dump(cal))
-    assert main([str(ideal_session), "--json", "--calibration", str(moved)]) == 0
+    assert main([str(ideal_session), "--json", "--calibration", str(moved), "--epicondyle-distal-mm", "0"]) == 0
     r = json.loads(capsys.readouterr().out)
     assert 4.5 < r["camera"]["error_vs_truth_mm"] < 5.5
     assert r["camera"]["truth"].startswith("carried into the calibrated camera")

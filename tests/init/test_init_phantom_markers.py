@@ -59,11 +59,15 @@ SESSIONS = {
 IDEAL_MAX = {"auto": (0.2, 0.09), "ras_superior": (0.12, 0.02)}
 
 #: Realistic session (seed 7, 2 s, 30 frames), mean absolute error per DoF over the estimated frames:
-#: rotations (alpha, beta, gamma) in deg, translations (x, y, z) in mm. Measured:
-#: AD_AP (25 frames): 6.191 0.815 4.992 deg, 7.042 0.694 3.104 mm;
-#: THI   (24 frames): 6.192 0.275 3.992 deg, 6.197 0.654 3.077 mm.
-REALISTIC_MAX_ROT_DEG = {"AD_AP": (6.6, 0.9, 5.4), "THI": (6.6, 0.30, 4.4)}
-REALISTIC_MAX_TRANS_MM = {"AD_AP": (7.6, 0.77, 3.4), "THI": (6.7, 0.72, 3.4)}
+#: rotations (alpha, beta, gamma) in deg, translations (x, y, z) in mm, with the bone-model epicondyles
+#: searched on the distal block (the default, fluo_init.cubes.DISTAL_MM). Measured:
+#: AD_AP (25 frames): 6.465 1.332 4.666 deg, 6.304 1.039 2.418 mm;
+#: THI   (24 frames): 6.463 0.750 3.666 deg, 5.461 0.746 2.342 mm.
+#: With the thesis' whole band: AD_AP 6.191 0.815 4.992 deg, 7.042 0.694 3.104 mm; THI 6.192 0.275
+#: 3.992 deg, 6.197 0.654 3.077 mm (on another realistic femur, seed 8, the whole band's epicondylar axis
+#: was 20 deg off and the initial poses 26 deg: fluo_init.cubes.epicondyles_from_points).
+REALISTIC_MAX_ROT_DEG = {"AD_AP": (6.9, 1.45, 5.0), "THI": (6.9, 0.83, 4.0)}
+REALISTIC_MAX_TRANS_MM = {"AD_AP": (6.8, 1.15, 2.7), "THI": (5.9, 0.82, 2.6)}
 #: Each realistic per-DoF mean error is at least this many times the ideal one (the artefacts are
 #: really there); the smallest measured ratio is 14 (THI beta: 0.275 deg against 0.020 deg).
 ARTEFACT_RATIO = 5.0
@@ -80,7 +84,8 @@ def sessions(tmp_path_factory):
 class _Run:
     """One session read as the initializer sees it, plus its answer key."""
 
-    def __init__(self, session, leg: str):
+    def __init__(self, session, leg: str, *, ideal: bool = False):
+        self.ideal = ideal
         self.truth = load_truth(session)
         self.trial = read_c3d(session / "trial.c3d")
         self.volume = read_volume(session / "bone" / "femur.nii.gz")
@@ -93,7 +98,10 @@ class _Run:
 
     def initializer(self, bone_axis: str = "auto") -> Initializer:
         if bone_axis not in self._inits:
-            cfg = InitConfig(leg=self.leg, bone_axis=bone_axis)
+            # ideal markers sit where the thesis rule (the whole band) puts the epicondyles: the rule they
+            # are exact for; the realistic session runs the default (the distal block, DISTAL_MM)
+            kw = {"epicondyle_distal_mm": None} if self.ideal else {}
+            cfg = InitConfig(leg=self.leg, bone_axis=bone_axis, **kw)
             self._inits[bone_axis] = Initializer(BoneModel.from_volume(self.volume, cfg), cfg)
         return self._inits[bone_axis]
 
@@ -121,7 +129,8 @@ class _Run:
 
 @pytest.fixture(scope="module")
 def runs(sessions):
-    return {name: _Run(path, SESSIONS[name].get("leg", "left")) for name, path in sessions.items()}
+    return {name: _Run(path, SESSIONS[name].get("leg", "left"), ideal=SESSIONS[name].get("ideal_markers", False))
+            for name, path in sessions.items()}
 
 
 # ---------------------------------------------------------------- ideal markers, both legs
@@ -168,7 +177,7 @@ def test_realistic_artefacts_give_bounded_but_clearly_larger_errors(runs, method
     msg = f"{method}: mean |rot| {np.round(mean_rot, 3)} deg, mean |t| {np.round(mean_tr, 3)} mm"
     assert np.all(mean_rot < REALISTIC_MAX_ROT_DEG[method]), msg
     assert np.all(mean_tr < REALISTIC_MAX_TRANS_MM[method]), msg
-    ideal = runs["ideal_left"]  # same leg, same default configuration
+    ideal = runs["ideal_left"]  # same leg; the thesis rule its markers are exact for
     _, irot, itr = ideal.errors(ideal.estimate(method))
     assert np.all(mean_rot > ARTEFACT_RATIO * np.mean(np.abs(irot), axis=0)), msg
     assert np.all(mean_tr > ARTEFACT_RATIO * np.mean(np.abs(itr), axis=0)), msg

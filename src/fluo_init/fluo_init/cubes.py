@@ -46,6 +46,7 @@ from fluo_common.frames import BONE, MOCAP
 __all__ = [
     "ANCHORS",
     "CONSTRUCTIONS",
+    "DISTAL_MM",
     "LEGS",
     "SHAFT_METHODS",
     "MissingMarkersError",
@@ -214,6 +215,11 @@ def cube_anchors(construction: str) -> tuple[str, str]:
 
 
 # ---------------------------------------------------------------- bone cube
+#: Height of the distal block searched for the epicondyles, mm above the bone's distal end (the epicondyles of
+#: an adult femur sit about 20-35 mm above it).
+DISTAL_MM = 50.0
+
+
 def epicondyles_from_points(
     points_mm: np.ndarray,
     *,
@@ -221,6 +227,7 @@ def epicondyles_from_points(
     band_halfwidth_mm: float = 10.0,
     band_centre_y_mm: float | None = 0.0,
     fraction: float = 0.01,
+    distal_mm: float | None = DISTAL_MM,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Medial and lateral epicondyle points of a segmented femur (thesis 2.2.4).
 
@@ -238,6 +245,13 @@ def epicondyles_from_points(
         of the distal 20 mm of the bone instead, which stays on the condyles when it is not.
     fraction : float
         Share of the band's points taken at each x extreme (thesis: the top 1 %).
+    distal_mm : float or None
+        Search only the bone within this many mm of its distal end (smallest z), the condyles and
+        epicondyles; None = the whole band, as the thesis. Default :data:`DISTAL_MM`: on one realistic
+        phantom femur (seed 8) the whole band's most lateral voxels lay on the shaft 26 mm above the
+        lateral epicondyle, which tilted the epicondylar axis by 20 deg in the frontal plane and the
+        initial poses by 26 deg; within the distal 40-60 mm the axis tilted 2.1-2.4 deg, and on another
+        (seed 5) it moved by 0.2-0.4 deg.
 
     Returns
     -------
@@ -256,6 +270,10 @@ def epicondyles_from_points(
     p = np.asarray(points_mm, float)
     if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] == 0:
         raise ValueError(f"points_mm must have shape (N, 3) with N > 0, got {p.shape}")
+    if distal_mm is not None:
+        if not distal_mm > 0:
+            raise ValueError(f"distal_mm must be positive or None, got {distal_mm}")
+        p = p[p[:, 2] <= p[:, 2].min() + distal_mm]
     if band_centre_y_mm is None:
         distal = p[p[:, 2] <= p[:, 2].min() + 20.0]
         band_centre_y_mm = float(np.median(distal[:, 1]))
@@ -285,6 +303,7 @@ def bone_cube(
     band_halfwidth_mm: float = 10.0,
     band_centre_y_mm: float | None = 0.0,
     fraction: float = 0.01,
+    distal_mm: float | None = DISTAL_MM,
 ) -> ReferenceCube:
     """The bone-model reference cube (thesis 2.2.4) in frame ``bone``.
 
@@ -298,12 +317,12 @@ def bone_cube(
         :func:`fluo_init.shaft_axis.bone_shaft_axis` for a better one.
     anchor : {"midpoint", "medial"}
         See :func:`build_cube`.
-    band_halfwidth_mm, band_centre_y_mm, fraction
+    band_halfwidth_mm, band_centre_y_mm, fraction, distal_mm
         See :func:`epicondyles_from_points`.
     """
     medial, lateral = epicondyles_from_points(
         points_mm, leg=leg, band_halfwidth_mm=band_halfwidth_mm, band_centre_y_mm=band_centre_y_mm,
-        fraction=fraction,
+        fraction=fraction, distal_mm=distal_mm,
     )
     h = np.array([0.0, 0.0, 1.0]) if shaft_direction is None else np.asarray(shaft_direction, float)
     return build_cube(medial, lateral, h, frame=BONE, anchor=anchor)

@@ -52,7 +52,7 @@ from fluo_common.markers import marker_dicts, markers_at
 from fluo_common.session import Session, load_session
 from fluo_common.transforms import Pose6, RigidTransform
 from fluo_init.bias import BIAS_MODES, DepthBiasCorrector
-from fluo_init.cubes import CONSTRUCTIONS, SHAFT_METHODS, required_markers
+from fluo_init.cubes import CONSTRUCTIONS, DISTAL_MM, SHAFT_METHODS, required_markers
 from fluo_init.pose import BONE_AXES, BoneModel, InitConfig, Initializer
 from fluo_init.smoothing import smooth_poses
 
@@ -291,6 +291,7 @@ def evaluate_session(
     calibration: str | Path | None = None,
     construction: str = "midpoint",
     bone_axis: str = "auto",
+    epicondyle_distal_mm: float | None = DISTAL_MM,
     registered: str | Path | None = None,
     bias_mode: str = "camera",
     bias_reference: str = "running",
@@ -337,7 +338,8 @@ def evaluate_session(
                          "(fluo phantom OUT --kind walk)")
     trial = read_c3d(session.c3d_path)
     T_cam_from_mocap, cam_info, _ = _camera(session, trial, calibration)
-    cfg = InitConfig(leg=session.leg, construction=construction, bone_axis=bone_axis)
+    cfg = InitConfig(leg=session.leg, construction=construction, bone_axis=bone_axis,
+                     epicondyle_distal_mm=epicondyle_distal_mm)
     if session.bone_path is None:
         raise ValueError(f"{session.root / 'session.yaml'}: field 'files.bone' is missing: "
                          "`fluo eval init` needs the segmented femur")
@@ -430,6 +432,7 @@ def evaluate_session(
         "view": session.view,
         "camera": cam_info,
         "config": {"construction": construction, "bone_axis": bone_axis, "euler_order": EULER_ORDER,
+                   "epicondyle_distal_mm": epicondyle_distal_mm,
                    "bone_axis_used": bone.shaft.method, "bone_axis_reason": bone.shaft.reason,
                    "bone_axis_tilt_deg": bone.shaft.tilt_deg,
                    "epicondylar_width_mm": bone.cube.length_mm},
@@ -573,6 +576,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--bone-axis", default="auto", choices=BONE_AXES,
                    help="bone-cube shaft axis: principal axis of the shaft part with fallback (auto, "
                         "default) or the RAS superior axis (the thesis)")
+    p.add_argument("--epicondyle-distal-mm", type=float, default=DISTAL_MM, metavar="MM",
+                   help=f"search the bone-model epicondyles within MM of the bone's distal end (default "
+                        f"{DISTAL_MM:g}); 0 = the whole band, as the thesis")
     p.add_argument("--bias-mode", default="camera", choices=BIAS_MODES,
                    help="bias model: camera-frame translation (default) or rigid bone-frame offset")
     p.add_argument("--bias-reference", default="running", choices=("running", "first"),
@@ -584,7 +590,7 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv)
     report, per_frame = evaluate_session(
         a.session, calibration=a.calibration, construction=a.construction, bone_axis=a.bone_axis,
-        registered=a.registered,
+        epicondyle_distal_mm=a.epicondyle_distal_mm or None, registered=a.registered,
         bias_mode=a.bias_mode, bias_reference=a.bias_reference, bias_frames=a.bias_frames,
         smooth_sigma_s=a.smooth_sigma_s)
     if a.plots:

@@ -22,6 +22,7 @@ from fluo_common.frames import BONE, CAM, MOCAP
 from fluo_common.transforms import AlignmentResult, Pose6, RigidTransform, kabsch
 from fluo_init.cubes import (
     CONSTRUCTIONS,
+    DISTAL_MM,
     LEGS,
     SHAFT_METHODS,
     MissingMarkersError,
@@ -67,6 +68,9 @@ class InitConfig:
     band_centre_y_mm : float or None
         0 = the thesis' band about the volume centre; None = centred on the distal bone (see
         :func:`fluo_init.cubes.epicondyles_from_points`).
+    epicondyle_distal_mm : float or None
+        The epicondyles are searched within this many mm of the bone's distal end
+        (:data:`fluo_init.cubes.DISTAL_MM`, 50); None = the whole band, as the thesis.
     """
 
     leg: str = "left"
@@ -76,6 +80,7 @@ class InitConfig:
     band_halfwidth_mm: float = 10.0
     band_centre_y_mm: float | None = 0.0
     fraction: float = 0.01
+    epicondyle_distal_mm: float | None = DISTAL_MM
 
     def __post_init__(self) -> None:
         for name, allowed in (("leg", LEGS), ("shaft_method", SHAFT_METHODS),
@@ -87,6 +92,9 @@ class InitConfig:
             raise ValueError(f"InitConfig.band_halfwidth_mm must be positive, got {self.band_halfwidth_mm}")
         if not 0 < self.fraction <= 0.5:
             raise ValueError(f"InitConfig.fraction must be in (0, 0.5], got {self.fraction}")
+        if self.epicondyle_distal_mm is not None and not self.epicondyle_distal_mm > 0:
+            raise ValueError(f"InitConfig.epicondyle_distal_mm must be positive or None, got "
+                             f"{self.epicondyle_distal_mm}")
 
     @property
     def prefix(self) -> str:
@@ -119,7 +127,7 @@ class BoneModel:
         cube = bone_cube(
             points_mm, leg=config.leg, shaft_direction=shaft.direction, anchor=anchor,
             band_halfwidth_mm=config.band_halfwidth_mm, band_centre_y_mm=config.band_centre_y_mm,
-            fraction=config.fraction,
+            fraction=config.fraction, distal_mm=config.epicondyle_distal_mm,
         )
         return cls(cube, shaft)
 
