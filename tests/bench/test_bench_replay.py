@@ -30,7 +30,8 @@ images' bytes' moves (``tests/bench/_byte_floor.py``: the three image hops betwe
 project's raw publishers and takes, paced as ``--fast``, CRC and write, nothing else) as the real-time
 factor it allows (``byte_floor_real_time_factor``). Measured by hand later that day, three runs: 3.2, 2.2
 and 2.4 s, 6.3, 3.9 and 4.3 CPU-s for the 240 frames: 5.0-7.2x, below the 10x goal on 2 cores (10x leaves
-1.6 s and 3.2 CPU-s); the recorded graph reached 4.1x with ``--processes``. The configurations alternate
+1.6 s and 3.2 CPU-s); the benchmark's own three runs then 2.50, 2.12 and 2.17 s (median 7.4x), the recorded
+graph 4.1x in one process and 3.9x with ``--processes``. The configurations alternate
 within each repetition, so that a change of the machine's load falls on all of them, after one
 untimed run per session that fills the page cache.
 """
