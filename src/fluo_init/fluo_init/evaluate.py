@@ -131,7 +131,6 @@ class _Truth:
     frame_indices: np.ndarray
     exposure_ns: np.ndarray
     T_cam_from_bone: list[RigidTransform]
-    pose6: np.ndarray
     T_cam_from_mocap: RigidTransform
 
 
@@ -165,11 +164,10 @@ def _load_truth(session: Session) -> _Truth:
     if exp.shape[0] != Ts.shape[0]:  # exposures listed by acquisition index, poses per written frame
         exp = exp[idx]
     T_list = [RigidTransform.from_matrix(M, to_frame=CAM, from_frame="bone") for M in Ts]
-    pose6 = np.array([Pose6.from_T_cam_from_bone(T, order=EULER_ORDER).as_array() for T in T_list])
     T_cm = tr.T_cam_from_mocap
     if not isinstance(T_cm, RigidTransform):
         T_cm = RigidTransform.from_matrix(np.asarray(T_cm), to_frame=CAM, from_frame=MOCAP)
-    return _Truth(idx, exp, T_list, pose6, T_cm)
+    return _Truth(idx, exp, T_list, T_cm)
 
 
 def _camera(session: Session, trial, calibration: str | Path | None) -> tuple[RigidTransform, dict, object]:
@@ -478,10 +476,9 @@ def _truth_for_comparison(session: Session, acq: np.ndarray, T_cam_from_mocap: R
         raise ValueError(f"{session.root}: truth has no pose for acquisition indices {missing[:5]}")
     sel = [pos[int(k)] for k in acq]
     dt, dr = T_cam_from_mocap.distance_to(truth.T_cam_from_mocap)
-    carry = T_cam_from_mocap.as_matrix() @ np.linalg.inv(truth.T_cam_from_mocap.as_matrix())
-    pose6 = [Pose6.from_T_cam_from_bone(RigidTransform.from_matrix(carry @ truth.T_cam_from_bone[i].as_matrix(),
-                                                                   to_frame=CAM, from_frame="bone"),
-                                        order=EULER_ORDER).as_array() for i in sel]
+    cal_from_true = T_cam_from_mocap @ truth.T_cam_from_mocap.inverse()  # calibrated cam <- true cam
+    pose6 = [Pose6.from_T_cam_from_bone(cal_from_true @ truth.T_cam_from_bone[i], order=EULER_ORDER).as_array()
+             for i in sel]
     return np.asarray(pose6, float).reshape(-1, 6), {"error_vs_truth_mm": dt, "error_vs_truth_deg": dr,
                                                      "truth": "carried into the calibrated camera (lab frame)"}
 
