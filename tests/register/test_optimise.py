@@ -132,7 +132,9 @@ def test_search_options_are_checked():
     for bad, match in (({"coarse_dofs": "tx,depth"}, "coarse_dofs must name"),
                        ({"fine_dofs": ""}, "fine_dofs must name"),
                        ({"probe_dofs": "tx,tz", "probe_step": (3.0,)}, "one probe_step each"),
-                       ({"probe_levels": -1}, "probe_levels must be >= 0"),
+                       ({"probe_levels": -1}, "probe_levels and fine_restarts must be >= 0"),
+                       ({"fine_restarts": -1}, "fine_restarts must be >= 0"),
+                       ({"restart_dofs": "rx,roll"}, "restart_dofs must name"),
                        ({"powell_step": 0.0}, "powell_step must be positive"),
                        ({"first_stages": "tx;roll"}, "'roll' is not one of"),
                        ({"coarse_highpass_factor": 0.0}, "coarse_highpass_factor must be positive")):
@@ -150,6 +152,20 @@ def test_each_stage_searches_only_its_dofs(scene):
     res = Registrar(model, K, RegisterConfig(fine_dofs="tx,tz,rx,ry,rz")).register(image, T0)
     assert res.ok and res.x[1] == 0.0
     assert np.abs(res.x[[0, 2]]).max() > 1.0
+
+
+def test_the_rotation_restart_improves_and_keeps_the_fine_depth(scene):
+    """The restart (stage 3) searches the rotations again from the fine result: the score never gets
+    worse than the fine stage's, and depth (not a restart DoF) stays where the fine stage put it."""
+    model, T_true, image, _mask = scene
+    T0 = perturb(T_true, [2.0, 6.0, -2.0, 2.0, -2.0, 1.5], model.centre_mm)
+    without = Registrar(model, K, RegisterConfig(fine_restarts=0)).register(image, T0)
+    with_ = Registrar(model, K, RegisterConfig(fine_restarts=2)).register(image, T0)
+    assert RegisterConfig().fine_restarts == 1 and RegisterConfig().restart_dofs == "rx,ry,rz"
+    assert without.ok and with_.ok
+    assert with_.score <= without.score
+    assert with_.x[1] == without.x[1] and np.array_equal(with_.x[[0, 2]], without.x[[0, 2]])
+    assert with_.n_evals > without.n_evals
 
 
 def test_the_probe_grid_finds_a_start_inside_the_basin(scene):

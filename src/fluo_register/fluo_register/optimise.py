@@ -35,6 +35,9 @@ Stages
    about the best candidate, still clipped to the overall bounds), from the best *at the fine scale* of
    the coarse results and the start: the coarse scale's minimum is not always the fine one's, and a
    search must not end worse than it began.
+3. ``fine_restarts`` further fine searches over the rotations (``restart_dofs``), each from the last
+   result with a fresh direction set, while they improve the score: Powell's directions collapse onto
+   the DoFs that moved first, and the weak rotations (about the long axis above all) were left short.
 
 Why this shape (realistic phantom, seed 5, scale 0.25, NCC, frames scored in the lab frame): the fine
 NCC is right at the truth (of 900 random poses outside the success band within +-6.2 mm in-plane,
@@ -49,6 +52,15 @@ the best of the two (the default: 407-468 evaluations); with the 5 x 5 x 5 grid 
 in-plane errors 0.72-0.85 mm against 1.08-1.25, ~795 evaluations); with the coarse high-pass at 1x, 3x,
 6x: 2, 7, 2 of 18; line steps of 0.05 and 0.1 of the bounds: 7 and 2 of 18; depth held in the fine stage
 too: 7/18, 10/18; fewer evaluations (300 coarse, 100 fine): 8/18, 8/18.
+
+The rotation restart (stage 3), measured the same way (start seeds 0 and 7, then the 6 MoCap-Normal
+starts): without it 10/18, 10/18 and 3/6, mean |rz| 1.85 and 1.65 deg, 469 and 408 evaluations; with
+one restart of the rotations 10/18, 10/18 and 5/6, mean |rz| 1.45 and 1.53 deg (median 0.89 and 0.65
+against 1.24 and 0.90), 537 and 477 evaluations; one restart of the five DoFs but depth 11/18, 10/18 and
+5/6 in 591 and 523 evaluations (1.9 s on the benchmark frame against 1.7 s); two restarts of all six DoFs
+10/18 on seed 0 with depth drifting (mean |ty| 6.33 against 4.11 mm); a wider fine box instead
+(``fine_fraction`` 0.3) 10/18 with depth drifting too (5.83 mm); 100 instead of 150 fine evaluations
+with the restart 8/18 on seed 7.
 
 Quality
 -------
@@ -180,6 +192,13 @@ class RegisterConfig:
         starts: rotations off by 10-18 deg on three of four with it, on one of four without it).
     fine_fraction : float
         Stage 3 searches this fraction of each bound about the stage-2 result.
+    fine_restarts : int
+        Further fine searches over ``restart_dofs``, each from the previous one's result with a fresh
+        direction set in a box re-centred on it, while they improve the score by more than ``ftol``
+        (module docstring: measured).
+    restart_dofs : str
+        The DoFs the restarts search (comma-separated names of :data:`DOF`; those of ``fine_dofs``). Depth is left out: it is
+        flat along the beam, and a restart that may move it lets it drift (module docstring).
     xtol, xtol_coarse, ftol : float
         Powell's tolerances: ``xtol`` (fine stage) and ``xtol_coarse`` (stages 1-2) in bound-normalised
         units (0.02 of Normal's bounds = 0.2 mm in-plane, 0.8 mm in depth, 0.2-0.4 deg), ``ftol``
@@ -218,6 +237,8 @@ class RegisterConfig:
     probe_levels: int = 1
     probe_keep_start: bool = False
     fine_fraction: float = 0.15
+    fine_restarts: int = 1
+    restart_dofs: str = "rx,ry,rz"
     xtol: float = 5e-3
     xtol_coarse: float = 0.02
     ftol: float = 1e-4
@@ -244,14 +265,14 @@ class RegisterConfig:
         if any(d not in DOF for d in probed) or len(self.probe_step) != len(probed):
             raise ValueError(f"RegisterConfig.probe_dofs ({self.probe_dofs!r}) must name DoFs of {', '.join(DOF)}, "
                              f"one probe_step each (got {len(self.probe_step)})")
-        if self.probe_starts < 0 or self.probe_levels < 0:
-            raise ValueError("RegisterConfig.probe_starts and probe_levels must be >= 0")
+        if self.probe_starts < 0 or self.probe_levels < 0 or self.fine_restarts < 0:
+            raise ValueError("RegisterConfig.probe_starts, probe_levels and fine_restarts must be >= 0")
         if self.powell_step is not None and not self.powell_step > 0:
             raise ValueError(f"RegisterConfig.powell_step must be positive or None, got {self.powell_step!r}")
         if not self.coarse_highpass_factor > 0:
             raise ValueError("RegisterConfig.coarse_highpass_factor must be positive, got "
                              f"{self.coarse_highpass_factor}")
-        for name in ("coarse_dofs", "fine_dofs"):
+        for name in ("coarse_dofs", "fine_dofs", "restart_dofs"):
             names = _dof_names(getattr(self, name))
             if not names or any(d not in DOF for d in names):
                 raise ValueError(f"RegisterConfig.{name} must name some of {', '.join(DOF)}; "
@@ -594,6 +615,21 @@ class Registrar:
         z6 = z6.copy()
         z6[fine_free] = zf
         iters += nit
+        restart_free = _dof_mask(cfg.restart_dofs) & fine_free
+        for _ in range(cfg.fine_restarts if restart_free.any() else 0):
+            # Powell's direction set has collapsed onto the DoFs it moved last: a fresh set, in a box
+            # re-centred on the result (still inside the overall bounds), takes up the weak DoFs again
+            lo = np.maximum(z6 - cfg.fine_fraction, -1.0)
+            hi = np.minimum(z6 + cfg.fine_fraction, 1.0)
+            f3 = self._objective(T_start, fixed["fine"], Kf, cfg.metric, counter, lo, hi, lev_f, restart_free,
+                                 base=z6)
+            zr, s_r, nit = self._powell(f3, z6[restart_free], lo[restart_free], hi[restart_free], counter,
+                                        self.config.max_evals_fine, self.config.xtol)
+            iters += nit
+            if not s_r < score - cfg.ftol * abs(score):
+                break
+            z6[restart_free] = zr
+            score = s_r
         x = z6 * self.bounds
         T = perturb(T_start, x, self.model.centre_mm)
         n_search = counter.n

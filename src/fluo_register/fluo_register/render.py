@@ -410,8 +410,11 @@ def render(model: RenderModel, T_cam_from_bone: RigidTransform, intrinsics: Intr
 #: two images that are then summed.
 RENDER_THREADS = 2
 #: Cells (after splitting) from which a render runs on :data:`RENDER_THREADS` threads; below it the
-#: threads' start-up and the extra image sum cost more than they save.
-PARALLEL_MIN_CELLS = 100_000
+#: threads' start-up and the extra image sum cost more than they save. Measured on the registration
+#: benchmark's frame (5 starts, 2-core development machine, two runs each): 1.32-1.45 s per registration
+#: from 5,000 cells against 2.0-2.2 s from 100,000 (every fine render serial); 1.0k, 5k, 12k and 30k
+#: gave 2.02, 1.95-1.97, 2.08-2.26 and 2.16-2.33 s with one fine restart.
+PARALLEL_MIN_CELLS = 5_000
 
 #: Widest splat box (px): a cell projecting wider is squeezed to it (mass is kept; only close-ups of
 #: a coarse level get there, and ``max_px_per_voxel`` splits those first).

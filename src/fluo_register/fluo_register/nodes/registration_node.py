@@ -59,9 +59,10 @@ class RegistrationNode(Node):
     ----------
     session : string
         Session folder (``files.bone``: the segmented femur, the same model as the initializer's).
-    metric, bounds, coarse_scale, fine_scale, depth_starts_mm, fine_fraction, xtol, ftol,
-    max_evals_stage, curvature_rise, depth_halfwidth_ok_mm
-        The fields of :class:`fluo_register.optimise.RegisterConfig` (same names, types, defaults).
+    metric, bounds, coarse_scale, fine_scale, depth_starts_mm, fine_fraction, fine_restarts, restart_dofs, xtol,
+    ftol, max_evals_stage, curvature_rise, depth_halfwidth_ok_mm, ...
+        The fields of :class:`fluo_register.optimise.RegisterConfig` (same names, types, defaults; every
+        field is a parameter).
     start, tracking_max_gap, keep
         The fields of :class:`fluo_register.stream.StreamConfig`; ``start:=tracking`` needs
         ``worker_count:=1``.
