@@ -151,8 +151,8 @@ CONVERGED_DEPTH_MM = 10.0
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
     "issue 14's search comes back near the same place in the image but not to the same 3D rotation on the real "
-    "wrist: from the five starts (14-27 px mean reprojection from the reference) NCC ends 2.3, 3.2, 0.6, 3.7 and "
-    "5.6 px from it, depth within 7.6 mm, rotations 3.95, 4.88, 0.86, 5.72 and 8.21 deg (the goal: 5 px, 2 deg), "
+    "wrist: from the five starts (14-27 px mean reprojection from the reference) NCC ends 2.2, 0.8, 0.7, 5.3 and "
+    "3.0 px from it, depth within 8.2 mm, rotations 3.45, 1.18, 0.82, 7.46 and 4.49 deg (the goal: 5 px, 2 deg), "
     "every cost above the reference's (docs/registration.md, 'The wrist case')"))
 def test_registration_converges_from_perturbed_starts(wrist, tmp_path, capsys):
     """Register from the hand start (the reference), then from five starts within +-5 mm / +-4 deg of it;
