@@ -1,5 +1,6 @@
 """Benchmark of the registration renderer (issue 14), ``runs/bench/render.json``: time per render of ours
-(:func:`fluo_register.render.render`, one thread) against DiffDRR 0.6.1's Siddon renderer (the thesis's)
+(:func:`fluo_register.render.render`, on two threads from ``PARALLEL_MIN_CELLS`` cells, as the registration
+renders) against DiffDRR 0.6.1's Siddon renderer (the thesis's)
 and nanodrr 0.1.7's ray marcher (torch backend, 500 samples per ray), torch on the machine's threads, all
 on the same volume (a phantom femur's bone fraction, 127x99x248 at 0.8 mm), detector and pose, at
 128x128, 256x256 and 324x332 (the phantom's detector), in one run.
@@ -14,8 +15,9 @@ most of its time on sub-pixel voxels. Also recorded: ours at levels 1 and 2 at e
 every render against DiffDRR's (ours conforms, see ``tests/register/test_render_diffdrr.py``).
 
 Timings are the best of 20 renders for ours (after one warm-up that compiles) and of 3 for the references
-(the machine is shared: the best is the render's own cost; medians are recorded too). One thread for ours,
-torch's default threads (the cores) for the references.
+(the machine is shared: the best is the render's own cost; medians are recorded too). Ours on
+``RENDER_THREADS`` threads for renders of at least ``PARALLEL_MIN_CELLS`` cells (one below), torch's default
+threads (the cores) for the references; both are recorded.
 """
 
 from __future__ import annotations
@@ -48,7 +50,7 @@ from test_render_diffdrr import (
 from fluo_common.camera import Intrinsics, T_cam_from_cam_cv
 from fluo_common.io.volume import Volume
 from fluo_common.transforms import RigidTransform
-from fluo_register.render import render
+from fluo_register.render import PARALLEL_MIN_CELLS, RENDER_THREADS, render
 
 pytestmark = [pytest.mark.bench]
 
@@ -154,6 +156,7 @@ def test_bench_render_speed_against_diffdrr_and_nanodrr(tmp_path, capfd):
          "volume": f"phantom femur bone fraction {volume.shape} at {volume.spacing_mm[0]:.1f} mm, "
                    f"{model.n_voxels} voxels", "session": PHANTOM_CONFIG,
          "pose_t_mm": T.t_mm.round(1).tolist(), "torch_threads": torch.get_num_threads(),
+         "render_threads": RENDER_THREADS, "parallel_min_cells": PARALLEL_MIN_CELLS,
          "timing": f"best of {OURS_REPEATS} (ours) and {REFERENCE_REPEATS} (references) renders",
          "machine": describe_machine(), "sizes": sizes, "half_scale": half}, indent=2))
     lines = [judged["verdict"], level0["verdict"]]

@@ -197,8 +197,9 @@ class RegisterConfig:
         direction set in a box re-centred on it, while they improve the score by more than ``ftol``
         (module docstring: measured).
     restart_dofs : str
-        The DoFs the restarts search (comma-separated names of :data:`DOF`; those of ``fine_dofs``). Depth is left out: it is
-        flat along the beam, and a restart that may move it lets it drift (module docstring).
+        The DoFs the restarts search (comma-separated names of :data:`DOF`; those of ``fine_dofs``).
+        Depth is left out: it is flat along the beam, and a restart that may move it lets it drift
+        (module docstring).
     xtol, xtol_coarse, ftol : float
         Powell's tolerances: ``xtol`` (fine stage) and ``xtol_coarse`` (stages 1-2) in bound-normalised
         units (0.02 of Normal's bounds = 0.2 mm in-plane, 0.8 mm in depth, 0.2-0.4 deg), ``ftol``
