@@ -169,6 +169,27 @@ def test_image_mass_is_the_same_at_every_level_and_is_the_bone_volume(ball_model
         assert abs(masses[0] * (T.t_mm[1] / F_PX) ** 2 / bone_mm3 - 1.0) < MASS_VOLUME_RTOL
 
 
+@pytest.mark.parametrize(("f_px", "max_px_per_voxel"), [(F_PX, 1.5), (5000.0, 1.5), (5000.0, np.inf)])
+def test_two_thread_render_equals_the_one_thread_render(ball_model, monkeypatch, f_px, max_px_per_voxel):
+    """From PARALLEL_MIN_CELLS cells the splat runs on two threads, each into its own image, summed: the
+    same image as one thread's, up to the order of the sums (measured: 2.0e-15 relative at most)."""
+    import numba
+
+    import fluo_register.render as render_module
+
+    if min(render_module.RENDER_THREADS, numba.config.NUMBA_NUM_THREADS) < 2:
+        pytest.skip("numba has one thread here: no two-thread render to compare")
+    K = _camera(f_px=f_px)
+    for T in _random_poses(K, 3, seed=310):
+        monkeypatch.setattr(render_module, "PARALLEL_MIN_CELLS", 10**12)
+        one = render(ball_model, T, K, max_px_per_voxel=max_px_per_voxel)
+        monkeypatch.setattr(render_module, "PARALLEL_MIN_CELLS", 1)
+        two = render(ball_model, T, K, max_px_per_voxel=max_px_per_voxel)
+        assert (one.row0, one.col0, one.path_mm.shape) == (two.row0, two.col0, two.path_mm.shape)
+        assert one.path_mm.max() > 0
+        np.testing.assert_allclose(two.path_mm, one.path_mm, rtol=1e-14, atol=1e-14 * one.path_mm.max())
+
+
 @pytest.mark.parametrize(("f_px", "max_px_per_voxel"), [
     (F_PX, 1.5),  # a voxel projects to ~0.9 px: 3 x 3 pixel kernels
     (5000.0, np.inf),  # a close-up: ~4 px voxels, wider kernels
