@@ -60,7 +60,10 @@ against 1.24 and 0.90), 537 and 477 evaluations; one restart of the five DoFs bu
 5/6 in 591 and 523 evaluations (1.9 s on the benchmark frame against 1.7 s); two restarts of all six DoFs
 10/18 on seed 0 with depth drifting (mean |ty| 6.33 against 4.11 mm); a wider fine box instead
 (``fine_fraction`` 0.3) 10/18 with depth drifting too (5.83 mm); 100 instead of 150 fine evaluations
-with the restart 8/18 on seed 7.
+with the restart 8/18 on seed 7. Tried and not kept, with the restart: the two best probes as coarse
+starts (``probe_starts=2``) 10/18, 9/18 and 5/6 in ~50 % more evaluations; an exhaustive in-plane search
+instead of the probe grid (one render per ``rx`` probe scored at every whole-pixel shift within +-10 mm)
+7/18 on seed 0.
 
 Quality
 -------
