@@ -194,7 +194,7 @@ class RegisterConfig:
         error and the six-DoF stage does not undo it (realistic phantom, NCC, four frames from Reference
         starts: rotations off by 10-18 deg on three of four with it, on one of four without it).
     fine_fraction : float
-        Stage 3 searches this fraction of each bound about the stage-2 result.
+        The fine stage (and each restart) searches this fraction of each bound about its start.
     fine_restarts : int
         Further fine searches over ``restart_dofs``, each from the previous one's result with a fresh
         direction set in a box re-centred on it, while they improve the score by more than ``ftol``
@@ -610,30 +610,30 @@ class Registrar:
         # the fine stage starts from the best candidate AT THE FINE SCALE: the coarse scale's minimum is not
         # always the fine one's
         z6 = min(candidates, key=f_fine)
-        lo = np.maximum(z6 - cfg.fine_fraction, -1.0)
-        hi = np.minimum(z6 + cfg.fine_fraction, 1.0)
+
+        def fine_search(z, free):
+            """Powell over the ``free`` DoFs in a box of ``fine_fraction`` about ``z`` (inside the bounds),
+            the others held at ``z``: ``(z with the result, score, iterations)``."""
+            lo = np.maximum(z - cfg.fine_fraction, -1.0)
+            hi = np.minimum(z + cfg.fine_fraction, 1.0)
+            f = self._objective(T_start, fixed["fine"], Kf, cfg.metric, counter, lo, hi, lev_f, free, base=z)
+            zf, s, nit = self._powell(f, z[free], lo[free], hi[free], counter, cfg.max_evals_fine, cfg.xtol)
+            z = z.copy()
+            z[free] = zf
+            return z, s, nit
+
         fine_free = _dof_mask(cfg.fine_dofs)
-        f3 = self._objective(T_start, fixed["fine"], Kf, cfg.metric, counter, lo, hi, lev_f, fine_free, base=z6)
-        zf, score, nit = self._powell(f3, z6[fine_free], lo[fine_free], hi[fine_free], counter,
-                                      self.config.max_evals_fine, self.config.xtol)
-        z6 = z6.copy()
-        z6[fine_free] = zf
+        z6, score, nit = fine_search(z6, fine_free)
         iters += nit
         restart_free = _dof_mask(cfg.restart_dofs) & fine_free
         for _ in range(cfg.fine_restarts if restart_free.any() else 0):
             # Powell's direction set has collapsed onto the DoFs it moved last: a fresh set, in a box
             # re-centred on the result (still inside the overall bounds), takes up the weak DoFs again
-            lo = np.maximum(z6 - cfg.fine_fraction, -1.0)
-            hi = np.minimum(z6 + cfg.fine_fraction, 1.0)
-            f3 = self._objective(T_start, fixed["fine"], Kf, cfg.metric, counter, lo, hi, lev_f, restart_free,
-                                 base=z6)
-            zr, s_r, nit = self._powell(f3, z6[restart_free], lo[restart_free], hi[restart_free], counter,
-                                        self.config.max_evals_fine, self.config.xtol)
+            zr, s_r, nit = fine_search(z6, restart_free)
             iters += nit
             if not s_r < score - cfg.ftol * abs(score):
                 break
-            z6[restart_free] = zr
-            score = s_r
+            z6, score = zr, s_r
         x = z6 * self.bounds
         T = perturb(T_start, x, self.model.centre_mm)
         n_search = counter.n
