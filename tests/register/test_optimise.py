@@ -135,6 +135,8 @@ def test_search_options_are_checked():
                        ({"probe_levels": -1}, "probe_levels and fine_restarts must be >= 0"),
                        ({"fine_restarts": -1}, "fine_restarts must be >= 0"),
                        ({"restart_dofs": "rx,roll"}, "restart_dofs must name"),
+                       ({"depth_prior_mm": 0.0}, "depth_prior_mm must be positive"),
+                       ({"depth_prior_weight": -1.0}, "depth_prior_weight >= 0"),
                        ({"powell_step": 0.0}, "powell_step must be positive"),
                        ({"first_stages": "tx;roll"}, "'roll' is not one of"),
                        ({"coarse_highpass_factor": 0.0}, "coarse_highpass_factor must be positive")):
@@ -154,18 +156,59 @@ def test_each_stage_searches_only_its_dofs(scene):
     assert np.abs(res.x[[0, 2]]).max() > 1.0
 
 
-def test_the_rotation_restart_improves_and_keeps_the_fine_depth(scene):
-    """The restart (stage 3) searches the rotations again from the fine result: the score never gets
-    worse than the fine stage's, and depth (not a restart DoF) stays where the fine stage put it."""
+def _prior(cfg: RegisterConfig, x: np.ndarray) -> float:
+    """The depth prior's penalty of a result (its x is in camera axes; the depth offset is x[1] either way)."""
+    return cfg.depth_prior_weight * (x[1] / cfg.depth_prior_mm) ** 2
+
+
+def test_the_restarts_never_end_worse_and_the_score_is_the_metrics(scene):
+    """The restarts (stage 3) search all six DoFs again from the fine result: the searched cost (metric
+    plus depth prior) never ends worse than the fine stage's, and the reported score is the metric's own
+    cost at the result, without the prior."""
     model, T_true, image, _mask = scene
     T0 = perturb(T_true, [2.0, 6.0, -2.0, 2.0, -2.0, 1.5], model.centre_mm)
-    without = Registrar(model, K, RegisterConfig(fine_restarts=0)).register(image, T0)
-    with_ = Registrar(model, K, RegisterConfig(fine_restarts=2)).register(image, T0)
-    assert RegisterConfig().fine_restarts == 1 and RegisterConfig().restart_dofs == "rx,ry,rz"
+    cfg0, cfg = RegisterConfig(fine_restarts=0), RegisterConfig()
+    assert (cfg.fine_restarts, cfg.restart_dofs, cfg.depth_along_ray) == (3, "tx,ty,tz,rx,ry,rz", True)
+    without = Registrar(model, K, cfg0).register(image, T0)
+    reg = Registrar(model, K, cfg)
+    with_ = reg.register(image, T0)
     assert without.ok and with_.ok
-    assert with_.score <= without.score
-    assert with_.x[1] == without.x[1] and np.array_equal(with_.x[[0, 2]], without.x[[0, 2]])
+    assert with_.score + _prior(cfg, with_.x) <= without.score + _prior(cfg0, without.x)
     assert with_.n_evals > without.n_evals
+    assert with_.score == pytest.approx(reg.score(reg.prepare(image), with_.T_cam_from_bone), abs=1e-12)
+    assert np.allclose(perturb(T0, with_.x, model.centre_mm).as_matrix(), with_.T_cam_from_bone.as_matrix())
+
+
+def test_the_depth_prior_holds_depth_near_the_start(scene):
+    """From a start 6 mm too far, the search without a prior takes depth back towards the truth (this
+    synthetic image fixes it); a heavy prior keeps it within 0.1 mm of the start while the in-plane DoFs
+    still move."""
+    model, T_true, image, _mask = scene
+    T0 = perturb(T_true, [1.5, 6.0, -1.5, 0, 0, 0], model.centre_mm)
+    free = Registrar(model, K, RegisterConfig(depth_prior_weight=0.0)).register(image, T0)
+    held = Registrar(model, K, RegisterConfig(depth_prior_weight=10.0)).register(image, T0)
+    assert free.ok and held.ok
+    assert free.x[1] < -5.0, free.x  # measured -9.8
+    assert abs(held.x[1]) < 0.1 and np.abs(held.x[[0, 2]]).max() > 1.0, held.x
+
+
+def test_depth_along_the_ray_keeps_the_centre_on_its_image_point():
+    """The search's depth DoF slides the rotation centre along its viewing ray (``depth_along_ray``):
+    its image position stays and its camera y changes by the offset; along the camera's y axis the
+    image position of an off-axis centre moves."""
+    from fluo_common.camera import project_points
+
+    model = RenderModel.from_volume(femur_like_volume())
+    c = model.centre_mm
+    T0 = RigidTransform(np.eye(3), np.array([80.0, 1000.0, -60.0]) - c, "cam", "bone")
+    xs = np.array([0.0, 25.0, 0.0, 0.0, 0.0, 0.0])
+    uv0 = project_points(c[None], K, T0)[0]
+    T_ray = Registrar(model, K, RegisterConfig())._pose(T0, xs)
+    T_y = Registrar(model, K, RegisterConfig(depth_along_ray=False))._pose(T0, xs)
+    assert np.allclose(project_points(c[None], K, T_ray)[0], uv0, atol=1e-9)
+    assert T_ray.apply(c)[1] - T0.apply(c)[1] == pytest.approx(25.0)
+    assert np.linalg.norm(project_points(c[None], K, T_y)[0] - uv0) > 1.0
+    assert np.allclose(T_y.apply(c) - T0.apply(c), [0.0, 25.0, 0.0])
 
 
 def test_the_probe_grid_finds_a_start_inside_the_basin(scene):

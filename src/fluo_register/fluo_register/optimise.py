@@ -35,9 +35,43 @@ Stages
    about the best candidate, still clipped to the overall bounds), from the best *at the fine scale* of
    the coarse results and the start: the coarse scale's minimum is not always the fine one's, and a
    search must not end worse than it began.
-3. ``fine_restarts`` further fine searches over the rotations (``restart_dofs``), each from the last
-   result with a fresh direction set, while they improve the score: Powell's directions collapse onto
-   the DoFs that moved first, and the weak rotations (about the long axis above all) were left short.
+3. ``fine_restarts`` further fine searches over all six DoF (``restart_dofs``), each from the last
+   result with a fresh direction set in a box re-centred on it, while they improve the score by more
+   than ``restart_min_gain``: Powell's directions collapse onto the DoFs that moved first, and the weak
+   ones (the rotation about the long axis, depth with it) were left short of their minimum.
+
+Depth
+-----
+The depth DoF moves the bone along the viewing ray through its rotation centre (``depth_along_ray``), so
+a depth step changes the bone's image scale and leaves its image position alone (along the camera's y
+axis it also shifts an off-axis bone in the image, which tx and tz must then take up: Powell sees a
+valley where there is none). The searched cost adds a depth prior (``depth_prior_mm``,
+``depth_prior_weight``): where the image fixes depth, the cost gains (0.01-0.1 of NCC) outweigh it; where
+it does not (the legs crossing, a shallow frame), depth stays near the start instead of walking along the
+flat beam direction. Measured (seed 5, NCC; Reference: 6 frames x 3 starts, start seeds 0 and 7, strict
+band in brackets; MoCap-Normal: all 20 frames with an initial pose; Registrar runs):
+
+==========================================================  ==============  =============  =============
+variant                                                     Reference       MoCap-Normal   evaluations
+==========================================================  ==============  =============  =============
+one rotation restart, depth along y, no prior (before)      10, 10 (3, 5)   9/20 (5)       537, 477
+three six-DoF restarts along the ray, no prior              9, 9 (7, 8)     10/20 (8)      771, 688
+the same, depth along y, prior 0.005                        9, 12 (3, 6)    12/20 (9)      700, 642
+along the ray, prior 0.005                                  12, 13 (5, 7)   12/20 (9)      684, 623
+along the ray, prior 0.01                                   9, 13 (3, 6)    13/20 (10)     723, 634
+along the ray, prior 0.02                                   10, 12 (2, 5)   13/20 (10)     711, 638
+along the ray, prior 0.005, one rotation restart            10, 11 (6, 4)   8/20 (6)       526, 478
+**prior 0.01, restarts while they gain > 0.002 (default)**  9, 13 (3, 6)    13/20 (10)     658, 605
+==========================================================  ==============  =============  =============
+
+Without the prior the six-DoF restarts let depth drift to +14..+27 mm on the leg-crossing and shallow
+frames; with it the MoCap-Normal median depth error fell from 4.6 to 1.2 mm. On the five frames where
+the fine stage had stopped 6 mm short in depth and 4-5 deg in rz (frames 10-12, 27, 28, each scoring
+0.02-0.09 worse than the truth), three six-DoF restarts along the ray recovered 4 of 5, along y 1 of 5,
+the ray without the restarts 0 of 5. Seed 8, MoCap-Normal over its 24 frames: 6 (4 before). The
+default's restart threshold keeps the registration benchmark at 1.72 s (2.35 s with three restarts
+always run, 2.21 s with two). Of the seven MoCap-Normal misses left on seed 5, five are the metric's
+(the result scores better than the truth: frames 0, 8, 9, 24, 25) and two the search's (10, 26).
 
 Why this shape (realistic phantom, seed 5, scale 0.25, NCC, frames scored in the lab frame): the fine
 NCC is right at the truth (of 900 random poses outside the success band within +-6.2 mm in-plane,
@@ -53,17 +87,17 @@ in-plane errors 0.72-0.85 mm against 1.08-1.25, ~795 evaluations); with the coar
 6x: 2, 7, 2 of 18; line steps of 0.05 and 0.1 of the bounds: 7 and 2 of 18; depth held in the fine stage
 too: 7/18, 10/18; fewer evaluations (300 coarse, 100 fine): 8/18, 8/18.
 
-The rotation restart (stage 3), measured the same way (start seeds 0 and 7, then the 6 MoCap-Normal
-starts): without it 10/18, 10/18 and 3/6, mean |rz| 1.85 and 1.65 deg, 469 and 408 evaluations; with
-one restart of the rotations 10/18, 10/18 and 5/6, mean |rz| 1.45 and 1.53 deg (median 0.89 and 0.65
-against 1.24 and 0.90), 537 and 477 evaluations; one restart of the five DoFs but depth 11/18, 10/18 and
-5/6 in 591 and 523 evaluations (1.9 s on the benchmark frame against 1.7 s); two restarts of all six DoFs
-10/18 on seed 0 with depth drifting (mean |ty| 6.33 against 4.11 mm); a wider fine box instead
-(``fine_fraction`` 0.3) 10/18 with depth drifting too (5.83 mm); 100 instead of 150 fine evaluations
-with the restart 8/18 on seed 7. Tried and not kept, with the restart: the two best probes as coarse
-starts (``probe_starts=2``) 10/18, 9/18 and 5/6 in ~50 % more evaluations; an exhaustive in-plane search
-instead of the probe grid (one render per ``rx`` probe scored at every whole-pixel shift within +-10 mm)
-7/18 on seed 0.
+The rotation restart (stage 3 before it searched all six DoF), measured the same way (start seeds 0 and
+7, then the 6 MoCap-Normal starts): without it 10/18, 10/18 and 3/6, mean |rz| 1.85 and 1.65 deg, 469
+and 408 evaluations; with one restart of the rotations 10/18, 10/18 and 5/6, mean |rz| 1.45 and 1.53 deg
+(median 0.89 and 0.65 against 1.24 and 0.90), 537 and 477 evaluations; one restart of the five DoFs but
+depth 11/18, 10/18 and 5/6 in 591 and 523 evaluations (1.9 s on the benchmark frame against 1.7 s); two
+restarts of all six DoFs 10/18 on seed 0 with depth drifting (mean |ty| 6.33 against 4.11 mm); a wider
+fine box instead (``fine_fraction`` 0.3) 10/18 with depth drifting too (5.83 mm); 100 instead of 150
+fine evaluations with the restart 8/18 on seed 7. Tried and not kept, with the restart: the two best
+probes as coarse starts (``probe_starts=2``) 10/18, 9/18 and 5/6 in ~50 % more evaluations; an
+exhaustive in-plane search instead of the probe grid (one render per ``rx`` probe scored at every
+whole-pixel shift within +-10 mm) 7/18 on seed 0.
 
 Quality
 -------
@@ -196,13 +230,29 @@ class RegisterConfig:
     fine_fraction : float
         The fine stage (and each restart) searches this fraction of each bound about its start.
     fine_restarts : int
-        Further fine searches over ``restart_dofs``, each from the previous one's result with a fresh
-        direction set in a box re-centred on it, while they improve the score by more than ``ftol``
-        (module docstring: measured).
+        At most this many further fine searches over ``restart_dofs``, each from the previous one's
+        result with a fresh direction set in a box re-centred on it; a result is taken when it improves
+        the searched cost by more than ``ftol``, and the restarts stop after one that gained
+        ``restart_min_gain`` or less (module docstring: measured).
     restart_dofs : str
         The DoFs the restarts search (comma-separated names of :data:`DOF`; those of ``fine_dofs``).
-        Depth is left out: it is flat along the beam, and a restart that may move it lets it drift
-        (module docstring).
+        All six by default: with depth along the ray and its prior, restarts that may move depth no
+        longer let it drift (module docstring, "Depth").
+    restart_min_gain : float
+        No further restart once one improved the cost by this much or less (the result is still taken
+        when it improved by more than ``ftol``): most frames are converged after the fine stage, and a
+        restart there only costs time.
+    depth_along_ray : bool
+        The search's depth DoF moves the bone along the viewing ray through its rotation centre at the
+        start pose, so that a depth step changes the bone's image scale and not its image position
+        (``tx``, ``tz`` stay along the camera axes). Off: along the camera's y axis. The result's
+        :attr:`RegistrationResult.x` is in camera axes either way.
+    depth_prior_mm, depth_prior_weight : float
+        A penalty ``weight * (d / depth_prior_mm) ** 2`` on the depth offset ``d`` (mm) from the start
+        is added to the cost the search minimises (not to the reported :attr:`RegistrationResult.score`):
+        where the image does not fix depth, depth stays near the start instead of drifting. 0.01 at
+        10 mm is 0.0025 of NCC at 5 mm, against cost gains of 0.01-0.1 where depth is seen. Weight 0:
+        no prior.
     xtol, xtol_coarse, ftol : float
         Powell's tolerances: ``xtol`` (fine stage) and ``xtol_coarse`` (stages 1-2) in bound-normalised
         units (0.02 of Normal's bounds = 0.2 mm in-plane, 0.8 mm in depth, 0.2-0.4 deg), ``ftol``
@@ -241,8 +291,12 @@ class RegisterConfig:
     probe_levels: int = 1
     probe_keep_start: bool = False
     fine_fraction: float = 0.15
-    fine_restarts: int = 1
-    restart_dofs: str = "rx,ry,rz"
+    fine_restarts: int = 3
+    restart_min_gain: float = 0.002
+    restart_dofs: str = "tx,ty,tz,rx,ry,rz"
+    depth_along_ray: bool = True
+    depth_prior_mm: float = 10.0
+    depth_prior_weight: float = 0.01
     xtol: float = 5e-3
     xtol_coarse: float = 0.02
     ftol: float = 1e-4
@@ -285,6 +339,9 @@ class RegisterConfig:
             for d in _dof_names(g):
                 if d and d not in DOF:
                     raise ValueError(f"RegisterConfig.first_stages: {d!r} is not one of {', '.join(DOF)}")
+        if not self.depth_prior_mm > 0 or not self.depth_prior_weight >= 0:
+            raise ValueError("RegisterConfig.depth_prior_mm must be positive and depth_prior_weight >= 0, got "
+                             f"{self.depth_prior_mm} and {self.depth_prior_weight}")
         if not 0 < self.fine_fraction <= 1:
             raise ValueError(f"RegisterConfig.fine_fraction must be in (0, 1], got {self.fine_fraction}")
         for name in ("max_evals_stage", "max_evals_fine"):
@@ -468,16 +525,30 @@ class Registrar:
     def _objective(self, T0, fixed, K, metric, counter, lo, hi, level, free, base=None):
         """f(z): z are the free DoFs in bound-normalised units (x = z * bound); the others keep ``base``
         (bound-normalised, default the start)."""
-        centre = self.model.centre_mm
         base = np.zeros(6) if base is None else np.asarray(base, float) * self.bounds
 
         def f(z):
             counter.n += 1
             xs = base.copy()
             xs[free] = np.clip(z, lo[free], hi[free]) * self.bounds[free]
-            T = perturb(T0, xs, centre)
-            return self._cost_at(T, fixed, K, metric, level)
+            return self._cost_at(self._pose(T0, xs), fixed, K, metric, level) + self._prior(xs)
         return f
+
+    def _pose(self, T0: RigidTransform, xs: np.ndarray) -> RigidTransform:
+        """The pose at search coordinates ``xs`` (mm, degrees; :data:`DOF`) about ``T0``: with
+        ``depth_along_ray`` the depth offset moves the rotation centre along its viewing ray at ``T0`` (the
+        in-plane offsets follow by ``d x0 / y0`` and ``d z0 / y0``), else along the camera's y axis."""
+        if self.config.depth_along_ray and xs[1] != 0.0:
+            p0 = T0.R @ self.model.centre_mm + T0.t_mm
+            if p0[1] > 0:
+                xs = np.array(xs, dtype=float)
+                xs[0] += xs[1] * p0[0] / p0[1]
+                xs[2] += xs[1] * p0[2] / p0[1]
+        return perturb(T0, xs, self.model.centre_mm)
+
+    def _prior(self, xs: np.ndarray) -> float:
+        """The depth prior's penalty at search coordinates ``xs`` (``depth_prior_*``)."""
+        return self.config.depth_prior_weight * (float(xs[1]) / self.config.depth_prior_mm) ** 2
 
     def _first_stages(self) -> list[tuple[str, ...]]:
         stages = [tuple(_dof_names(g)) for g in self.config.first_stages.split(";")
@@ -505,7 +576,7 @@ class Registrar:
             x[idx] = off
             x = np.clip(x, -self.bounds, self.bounds)
             counter.n += 1
-            v = self._cost_at(perturb(T_start, x, self.model.centre_mm), fixed, K, cfg.metric, level)
+            v = self._cost_at(self._pose(T_start, x), fixed, K, cfg.metric, level) + self._prior(x)
             scored.append((v, x / self.bounds))
         if not cfg.probe_keep_start:  # the start competes with the probes for the coarse searches
             counter.n += 1
@@ -631,11 +702,15 @@ class Registrar:
             # re-centred on the result (still inside the overall bounds), takes up the weak DoFs again
             zr, s_r, nit = fine_search(z6, restart_free)
             iters += nit
-            if not s_r < score - cfg.ftol * abs(score):
+            gain = score - s_r
+            if gain > cfg.ftol * abs(score):
+                z6, score = zr, s_r
+            if not gain > cfg.restart_min_gain:
                 break
-            z6, score = zr, s_r
-        x = z6 * self.bounds
-        T = perturb(T_start, x, self.model.centre_mm)
+        xs = z6 * self.bounds
+        score -= self._prior(xs)  # the metric's cost, without the depth prior's penalty
+        T = self._pose(T_start, xs)
+        x = perturbation_of(T, T_start, self.model.centre_mm)  # camera axes, as documented
         n_search = counter.n
         basis = self._quality_basis(T, T_start, x, score, fixed["fine"], Kf, lev_f, counter)
         on_bound = tuple(d for d, v in zip(DOF, np.abs(z6), strict=True) if v >= 0.98)
@@ -709,8 +784,8 @@ class Registrar:
         start_score = self._cost_at(T_start, fixed, K, cfg.metric, level)
         # out-of-plane uncertainty: parabola through the cost at y -h, 0, +h
         h = 5.0
-        fm = self._cost_at(perturb(T, [0, -h, 0, 0, 0, 0], self.model.centre_mm), fixed, K, cfg.metric, level)
-        fp = self._cost_at(perturb(T, [0, h, 0, 0, 0, 0], self.model.centre_mm), fixed, K, cfg.metric, level)
+        fm = self._cost_at(self._pose(T, np.array([0, -h, 0, 0, 0, 0.0])), fixed, K, cfg.metric, level)
+        fp = self._cost_at(self._pose(T, np.array([0, h, 0, 0, 0, 0.0])), fixed, K, cfg.metric, level)
         counter.n += 3
         a = (fp + fm - 2.0 * score) / (2.0 * h * h)
         halfwidth = float(np.sqrt(cfg.curvature_rise / a)) if a > 1e-12 else float("inf")
