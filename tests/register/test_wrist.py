@@ -150,10 +150,11 @@ CONVERGED_DEPTH_MM = 10.0
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
-    "issue 14's search comes back near the same place in the image but not to the same 3D rotation on the real "
-    "wrist: from the five starts (14-27 px mean reprojection from the reference) NCC ends 2.2, 0.8, 0.7, 5.3 and "
-    "3.0 px from it, depth within 8.2 mm, rotations 3.45, 1.18, 0.82, 7.46 and 4.49 deg (the goal: 5 px, 2 deg), "
-    "every cost above the reference's (docs/registration.md, 'The wrist case')"))
+    "issue 14's search comes back to the same place in the image but not to the same 3D rotation on the real "
+    "wrist: from the five starts (14-27 px mean reprojection from the reference) NCC ends 2.2, 1.5, 0.8, 3.3 and "
+    "2.8 px from it, depth within 2.4 mm, rotations 3.78, 2.52, 1.41, 5.49 and 4.44 deg (the goal: 5 px, 2 deg); "
+    "two of them score better than the reference: NCC's valley is ~4 deg wide in the out-of-plane tilts here "
+    "(docs/registration.md, 'The wrist case')"))
 def test_registration_converges_from_perturbed_starts(wrist, tmp_path, capsys):
     """Register from the hand start (the reference), then from five starts within +-5 mm / +-4 deg of it;
     every run must come back to the reference."""
