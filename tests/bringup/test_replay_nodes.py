@@ -196,6 +196,44 @@ def test_runner_fast_settings_and_dds_profile(tmp_path, monkeypatch):
         runner.RunConfig.from_args(runner.build_parser().parse_args(["S", "--rate", "0"]))
 
 
+def test_run_param_flag_reads_ros_values_and_refuses_what_it_cannot_pass():
+    from fluo_common.plugins import roles as discovered_roles
+    from fluo_mocap_bringup.ros import runner
+    from fluo_mocap_bringup.ros.runner.config import parse_param
+    from fluo_mocap_bringup.ros.runner.params import check_params, node_params, ros_value
+
+    assert parse_param("registration.fine_restarts=0") == ("registration", "fine_restarts", 0)
+    assert parse_param("registration.metric = wems") == ("registration", "metric", "wems")
+    assert parse_param("registration.depth_along_ray=false") == ("registration", "depth_along_ray", False)
+    assert parse_param("registration.depth_starts_mm=[-10, 10.5]") == ("registration", "depth_starts_mm",
+                                                                        (-10.0, 10.5))
+    assert parse_param("segmentation.model=a=b") == ("segmentation", "model", "a=b")  # the first "=" splits
+    assert ros_value((-10.0, 10.5)) == "[-10.0, 10.5]" and ros_value(("a", "b")) == "[a, b]"
+    for bad, why in [("registration.metric", "ROLE.NAME=VALUE"), ("metric=wems", "ROLE.NAME=VALUE"),
+                     ("registration.metric=", "ROLE.NAME=VALUE"), ("registration.x={a: 1}", "no ROS parameter"),
+                     ("registration.x=[1, a]", "one type")]:
+        with pytest.raises(ValueError, match=why):
+            parse_param(bad)
+    args = ["S", "--fast", "--param", "registration.fine_restarts=0", "--param", "registration.fine_restarts=1"]
+    config = runner.RunConfig.from_args(runner.build_parser().parse_args(args))
+    registry = discovered_roles()
+    roles = {r: registry[r].spec for r in ("sync", "registration")}
+    check_params(roles, config)
+    p = node_params("registration", roles, config, processes=True, tmp=None)
+    assert p["fine_restarts"] == 1 and p["queue_size"] == roles["registration"].params["queue_size"]  # last wins
+    assert "fine_restarts" not in node_params("sync", roles, config, processes=True, tmp=None)
+    for extra, why in [("segmentation.threads=1", "role 'segmentation' is not in this run; its roles: sync, "
+                                                  "registration"),
+                       ("registration.session=x", "fluo run sets 'session' of the registration node itself"),
+                       ("registration.summary_json=x", "sets 'summary_json'")]:
+        bad = runner.RunConfig.from_args(runner.build_parser().parse_args(["S", "--processes", "--param", extra]))
+        with pytest.raises(ValueError, match=why):
+            check_params(roles, bad)
+    # a role's own spec parameter (the registration's queue) may be given
+    mine = runner.RunConfig.from_args(runner.build_parser().parse_args(["S", "--param", "registration.queue_size=9"]))
+    assert node_params("registration", roles, mine, processes=False, tmp=None)["queue_size"] == 9
+
+
 def test_executor_choice(monkeypatch):
     from rclpy.executors import SingleThreadedExecutor
 
@@ -302,6 +340,20 @@ def test_each_node_alone_in_its_own_process(walk, tmp_path):
 
     summary = json.loads((tmp_path / "sync.json").read_text())
     assert {p[0]: p[1] for p in summary["pairs"]} == truth
+
+
+@pytest.mark.ros
+def test_a_misspelt_parameter_stops_the_node_alone_and_the_run_with_its_name(walk, tmp_path):
+    from fluo_mocap_bringup.ros.runner import main
+
+    env = {**__import__("os").environ, "ROS_DOMAIN_ID": str(domain_id())}
+    r = subprocess.run([sys.executable, "-m", "fluo_mocap_bringup.nodes.sync_node", "--ros-args",
+                        "-p", f"session:={walk}", "-p", "sumary_json:=x.json"], env=env, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2 and "sync: no parameter 'sumary_json' (given with -p" in r.stderr, r.stderr[-2000:]
+    with pytest.raises(ValueError, match=r"sync: no parameter 'frame_period' \(given with --param sync\.NAME"):
+        main([str(walk), "--quiet", "--fast", "--nodes", GRAPH, "--domain-id", str(domain_id()),
+              "--param", "sync.frame_period=1"])
 
 
 @pytest.mark.ros

@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 
 import pytest
-from _graph_helpers import domain_id
+from _graph_helpers import LIGHT_REGISTRATION, domain_id
 from _segment_helpers import make_calibrated_phantoms
 
 pytestmark = pytest.mark.ros
@@ -107,7 +107,7 @@ def _run(walk, tmp_path, killer_args, *extra):
     killer = _Killer(dom, *killer_args)
     out = tmp_path / "summary.json"
     rc = main([str(walk), "--quiet", "--processes", "--fast", "--domain-id", str(dom), "--summary-json", str(out),
-               "--timeout", "240", *extra])
+               "--timeout", "240", *LIGHT_REGISTRATION, *extra])
     killer.join()
     assert killer.killed, "the fault was not injected (the node never published)"
     summary = json.loads(out.read_text())

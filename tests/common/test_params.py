@@ -162,3 +162,22 @@ def test_recorder_options_come_from_recorder_config(ctx, tmp_path):
     finally:
         node.close()
         node.destroy_node()
+
+
+def test_a_parameter_the_node_never_declared_is_refused_by_name(ctx):
+    from fluo_common.ros.params import check_declared, override_names
+
+    argv = ["node", "--ros-args", "-p", "window:=5", "--param", "widnow:=7", "-r", "a:=b", "--", "-p", "x:=1"]
+    assert override_names(argv) == ["window", "widnow"]  # remaps and what follows "--" are not parameters
+    assert override_names(["node", "-p", "window:=5"]) == []  # not ROS arguments
+    qualified = ["n", "--ros-args", "-p", "params_test:rate_hz:=2.0", "-p", "other:widnow:=1"]
+    assert override_names(qualified, "params_test") == ["rate_hz"] and override_names(qualified) == []
+    node = _node(ctx, window=5, widnow=7)
+    try:
+        declare_config(node, DemoConfig)
+        check_declared(node, ["window", "rate_hz"])  # declared: nothing to say
+        with pytest.raises(ConfigParameterError, match=r"params_test: no parameter 'widnow' \(given with -p; "
+                                                       r"ROS would ignore it\); its parameters: .*window"):
+            check_declared(node, ["window", "widnow"])
+    finally:
+        node.destroy_node()

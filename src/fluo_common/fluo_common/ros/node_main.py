@@ -35,6 +35,7 @@ def run_node(node_cls, args: list[str] | None = None, *, multithreaded: bool = F
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 
     from fluo_common.ros.executors import make_executor
+    from fluo_common.ros.params import ConfigParameterError, check_declared, override_names
     from fluo_common.ros.ready import announce_ready
 
     argv = list(sys.argv if args is None else ["node", *args])
@@ -46,6 +47,11 @@ def run_node(node_cls, args: list[str] | None = None, *, multithreaded: bool = F
     try:
         node = node_cls()
         announce_ready(node)  # the MoCap replay of a run waits for every node's "ready"
+        try:
+            check_declared(node, override_names(argv, node.get_name()))  # ROS drops a misspelt -p silently
+        except ConfigParameterError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
         executor = MultiThreadedExecutor() if multithreaded else make_executor(node=node)
         executor.add_node(node)
         freeze_heap()

@@ -28,7 +28,8 @@ import typing
 from collections.abc import Iterable, Mapping
 from typing import Any, TypeVar
 
-__all__ = ["ConfigParameterError", "ParamSpec", "config_parameters", "declare_config"]
+__all__ = ["ConfigParameterError", "ParamSpec", "check_declared", "config_parameters", "declare_config",
+           "override_names"]
 
 C = TypeVar("C")
 _SCALARS = (bool, int, float, str)
@@ -219,3 +220,66 @@ def declare_config(node, config_cls: type[C], *, prefix: str = "", names: Mappin
         hint = f" ({'; '.join(renamed)})" if renamed else ""
         raise ConfigParameterError(f"{node_name}: ROS parameters do not make a valid {config_cls.__name__}: "
                                    f"{text}{hint}") from exc
+
+
+def override_names(argv: Iterable[str], node_name: str | None = None) -> list[str]:
+    """The parameter names a command line sets with ``--ros-args -p NAME:=VALUE`` (``--param`` too), in order.
+
+    Parameters
+    ----------
+    argv : iterable of str
+        The process's arguments (``sys.argv``); only those after a ``--ros-args`` (up to a ``--``) count.
+    node_name : str, optional
+        A node-qualified ``-p NODE:NAME:=VALUE`` counts (as ``NAME``) only for this node; without a name it
+        is left out.
+
+    Returns
+    -------
+    list of str
+    """
+    names, in_ros, take = [], False, False
+    for a in argv:
+        if a == "--ros-args":
+            in_ros, take = True, False
+        elif a == "--" and in_ros:
+            in_ros = False
+        elif in_ros and a in ("-p", "--param"):
+            take = True
+        elif take:
+            take = False
+            if ":=" in a:
+                name = a.split(":=", 1)[0]
+                node, colon, rest = name.rpartition(":")
+                if not colon:
+                    names.append(name)
+                elif node_name is not None and node.lstrip("/") == node_name:
+                    names.append(rest)
+    return names
+
+
+def check_declared(node, names: Iterable[str], *, how: str = "-p") -> None:
+    """Refuse parameters given to ``node`` that it never declared (ROS drops them without a word, so a typo
+    such as ``-p fine_restart:=0`` would run with the default).
+
+    Call once the node is built (and has said ``ready``: :func:`fluo_common.ros.ready.announce_ready`
+    declares its own parameters).
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+    names : iterable of str
+        The parameter names given (:func:`override_names`, or ``fluo run --param``).
+    how : str
+        How they were given, for the message (``"-p"``, ``"--param registration.NAME=..."``).
+
+    Raises
+    ------
+    ConfigParameterError
+        Names it has not declared; the message lists them and the node's parameters.
+    """
+    unknown = [n for n in dict.fromkeys(names) if not node.has_parameter(n)]
+    if unknown:
+        known = sorted(node.list_parameters([], 0).names)
+        raise ConfigParameterError(
+            f"{node.get_name()}: no parameter {', '.join(map(repr, unknown))} (given with {how}; ROS would ignore "
+            f"it); its parameters: {', '.join(known)}")

@@ -6,6 +6,7 @@ Examples::
     fluo run bags/sessions/walk --fast --record out.mcap     # as fast as the graph keeps up, recorded
     fluo run bags/sessions/walk --nodes mocap_replay,fluoro_replay,sync --summary-json run.json
     fluo run bags/sessions/walk --processes                  # one process per node, over DDS
+    fluo run bags/sessions/walk --fast --param registration.metric=wems   # a node's parameter
 
 The roles are plug-ins: every package declares its nodes in the ``fluo.roles`` entry-point group of its
 own ``setup.py`` (:mod:`fluo_common.plugins`), each with its start order; by default every role this
@@ -102,6 +103,7 @@ def run_graph(config: RunConfig | argparse.Namespace) -> dict:
     from fluo_common.ros.executors import EXECUTOR_ENV, executor_kind
     from fluo_common.session import load_session
     from fluo_mocap_bringup.ros.runner.inprocess import run_in_process
+    from fluo_mocap_bringup.ros.runner.params import check_params
     from fluo_mocap_bringup.ros.runner.processes import run_processes
     from fluo_mocap_bringup.ros.runner.roles import select_roles
 
@@ -109,6 +111,7 @@ def run_graph(config: RunConfig | argparse.Namespace) -> dict:
         config = RunConfig.from_args(config)
     load_session(config.session)  # fail early, naming the file and the field
     roles, skipped = select_roles(config)
+    check_params(roles, config)
     if config.record:
         config.record.resolve().parent.mkdir(parents=True, exist_ok=True)
     os.environ["ROS_DOMAIN_ID"] = str(config.domain_id)

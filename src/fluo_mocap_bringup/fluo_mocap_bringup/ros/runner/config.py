@@ -14,7 +14,8 @@ from pathlib import Path
 
 from fluo_common.plugins import roles as discovered_roles
 
-__all__ = ["DEFAULT_DRAIN_S", "EXECUTORS", "FAST_NOT_MONITORED", "RESPAWN_BACKOFF_S", "RunConfig", "build_parser"]
+__all__ = ["DEFAULT_DRAIN_S", "EXECUTORS", "FAST_NOT_MONITORED", "RESPAWN_BACKOFF_S", "RunConfig", "build_parser",
+           "parse_param"]
 
 #: Quiet time (s) that ends a run once the replays and the sync are done.
 DEFAULT_DRAIN_S = 0.5
@@ -24,6 +25,52 @@ FAST_NOT_MONITORED = frozenset({"/fluoro/image", "/sync/image"})
 RESPAWN_BACKOFF_S = 0.5
 #: ``--executor`` choices (:func:`fluo_common.ros.executors.make_executor`).
 EXECUTORS = ("events", "single")
+
+
+def parse_param(text: str) -> tuple[str, str, bool | int | float | str | tuple]:
+    """One ``--param ROLE.NAME=VALUE``: the role, the ROS parameter name and its value.
+
+    The value is read as ``-p NAME:=VALUE`` reads it (YAML): ``true``/``false``, an integer, a float, a
+    list of one of these (``[1.0, 2.5]``), anything else a string.
+
+    Parameters
+    ----------
+    text : str
+        ``registration.metric=wems``, ``registration.fine_restarts=0``, ``segmentation.device=cpu``.
+
+    Returns
+    -------
+    (str, str, value)
+
+    Raises
+    ------
+    ValueError
+        Not of the form ROLE.NAME=VALUE, an empty value, or a value no ROS parameter holds (a mapping, a
+        mixed list); the message quotes the argument.
+    """
+    import yaml
+
+    head, eq, raw = str(text).partition("=")
+    role, dot, name = head.strip().partition(".")
+    role, name, raw = role.strip(), name.strip(), raw.strip()
+    if not (eq and dot and role and name and raw):
+        raise ValueError(f"--param {text!r}: give ROLE.NAME=VALUE, e.g. --param registration.metric=wems")
+    try:
+        value = yaml.safe_load(raw)
+    except yaml.YAMLError:
+        value = raw
+    if isinstance(value, list):
+        kinds = {type(v) for v in value}
+        if not value or len(kinds) != 1 or not kinds <= {bool, int, float, str}:
+            if kinds == {int, float}:
+                value = [float(v) for v in value]
+            else:
+                raise ValueError(f"--param {text!r}: a list value needs items of one type (a ROS array), got {raw}")
+        value = tuple(value)
+    elif value is None or not isinstance(value, (bool, int, float, str)):
+        raise ValueError(f"--param {text!r}: the value {raw!r} is no ROS parameter value (bool, int, float, string "
+                         "or a list of one of them)")
+    return role, name, value
 
 
 @dataclass(frozen=True)
@@ -56,6 +103,9 @@ class RunConfig:
         Fluoroscopy read-out delay.
     executor : str or None
         rclpy executor of every node (``events``, ``single``), None: the environment's (``FLUO_EXECUTOR``).
+    params : tuple of (str, str, value)
+        ``--param ROLE.NAME=VALUE`` (:func:`parse_param`): ROS parameters of single roles, over the defaults
+        (a role's own spec included); the parameters the runner sets itself cannot be given.
     quiet : bool
         Do not print the summary.
     respawn : bool
@@ -76,6 +126,7 @@ class RunConfig:
     drain_s: float = DEFAULT_DRAIN_S
     image_latency_ms: float = 0.0
     executor: str | None = None
+    params: tuple[tuple[str, str, object], ...] = ()
     quiet: bool = False
     respawn: bool = True
     max_restarts: int = 3
@@ -133,6 +184,7 @@ class RunConfig:
             drain_s=float(args.drain_s),
             image_latency_ms=float(args.image_latency_ms),
             executor=args.executor,
+            params=tuple(parse_param(t) for t in (getattr(args, "param", None) or ())),
             quiet=bool(args.quiet),
             respawn=not bool(getattr(args, "no_respawn", False)),
             max_restarts=int(getattr(args, "max_restarts", 3)),
@@ -184,6 +236,10 @@ def build_parser(doc: str | None = None) -> argparse.ArgumentParser:
     ap.add_argument("--executor", choices=EXECUTORS, default=None,
                     help="rclpy executor of every node: events (rclpy's events executor, the default) or "
                          "single (SingleThreadedExecutor); also FLUO_EXECUTOR")
+    ap.add_argument("--param", action="append", default=[], metavar="ROLE.NAME=VALUE",
+                    help="a ROS parameter of one role, as its node takes it alone with -p NAME:=VALUE (repeat "
+                         "for more); e.g. --param registration.metric=wems, --param registration.fine_restarts=0; "
+                         "a name the node does not declare is an error (python -m <node module> --help lists them)")
     ap.add_argument("--quiet", action="store_true", help="do not print the summary")
     ap.add_argument("--no-respawn", action="store_true",
                     help="--processes: end the run when a node process dies (default: restart it, with back-off)")

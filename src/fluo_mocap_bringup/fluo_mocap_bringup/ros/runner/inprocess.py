@@ -12,7 +12,7 @@ from fluo_common.plugins import RoleSpec
 from fluo_mocap_bringup.plugin import RECORDER
 from fluo_mocap_bringup.ros.runner.config import RunConfig
 from fluo_mocap_bringup.ros.runner.monitor import await_recorder, close_recorder, make_monitor, wait_for_end
-from fluo_mocap_bringup.ros.runner.params import node_params
+from fluo_mocap_bringup.ros.runner.params import node_params, user_param_names
 from fluo_mocap_bringup.ros.runner.spin import Spinners
 from fluo_mocap_bringup.ros.runner.summary import (
     add_callback_errors,
@@ -75,6 +75,7 @@ def _run(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: list[str]) -
     from rclpy.signals import SignalHandlerOptions
 
     from fluo_common.ros.node_main import freeze_heap
+    from fluo_common.ros.params import check_declared
     from fluo_common.ros.ready import announce_ready
 
     not_monitored = config.not_monitored
@@ -99,6 +100,7 @@ def _run(config: RunConfig, roles: Mapping[str, RoleSpec], skipped: list[str]) -
             node = spec.load_class()(context=context, parameter_overrides=overrides)
             nodes[role] = node
             announce_ready(node)  # the MoCap replay waits for every role's "ready" (fluo_common.ros.ready)
+            check_declared(node, user_param_names(role, config), how=f"--param {role}.NAME=...")
             spinners.add(node)
         freeze_heap()
         # a node with work in hand (``idle()`` false: segmentation, registration) keeps the run going

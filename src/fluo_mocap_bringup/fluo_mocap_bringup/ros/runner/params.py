@@ -16,7 +16,7 @@ from fluo_common.ros.ready import READY_INPUTS_PARAM, READY_PEERS_PARAM
 from fluo_mocap_bringup.plugin import FLUORO_REPLAY, MOCAP_REPLAY, RECORDER, REPLAY_ROLES, RUNNER, SYNC
 from fluo_mocap_bringup.ros.runner.config import RunConfig
 
-__all__ = ["FAST_CLOCK_EVERY", "FAST_WINDOW_FRAMES", "node_params", "ros_value"]
+__all__ = ["FAST_CLOCK_EVERY", "FAST_WINDOW_FRAMES", "check_params", "node_params", "ros_value", "user_param_names"]
 
 #: ``--fast``: frames the MoCap replay may run ahead of the slowest paced consumer (1.5 s of 100 Hz).
 FAST_WINDOW_FRAMES = 150
@@ -97,11 +97,42 @@ def node_params(role: str, roles: Mapping[str, RoleSpec], config: RunConfig, *, 
         # every node process starts at once: each is matched to all the others before "ready" (and the MoCap
         # replay before its first frame), the runner's monitor and recorder included (fluo_common.ros.ready)
         p[READY_PEERS_PARAM] = ",".join([RUNNER, *(r for r in roles if r != role)])
+    if processes and role != RECORDER:
+        p["summary_json"] = str((tmp or Path(".")) / f"{role}.json")
+    runner_set = set(p)
     if role in roles:
         p.update(roles[role].params)  # what the role's package asks of the graph (e.g. a deeper queue)
-    if processes and role != RECORDER and tmp is not None:
-        p["summary_json"] = str(tmp / f"{role}.json")
+    for r, name, value in config.params:  # --param ROLE.NAME=VALUE, last word
+        if r != role:
+            continue
+        if name in runner_set:
+            raise ValueError(f"--param {r}.{name}: fluo run sets {name!r} of the {r} node itself "
+                             f"(it sets {', '.join(sorted(runner_set))})")
+        p[name] = value
     return p
+
+
+def check_params(roles: Mapping[str, RoleSpec], config: RunConfig) -> None:
+    """Refuse ``--param`` of a role that is not in this run, or of a parameter the runner sets itself.
+
+    (A name the node does not declare is refused once the node is built:
+    :func:`fluo_common.ros.params.check_declared`.)
+
+    Raises
+    ------
+    ValueError
+        The message names the ``--param`` and the run's roles.
+    """
+    for r, name, _ in config.params:
+        if r not in roles:
+            raise ValueError(f"--param {r}.{name}: role {r!r} is not in this run; its roles: {', '.join(roles)}")
+    for role in roles:
+        node_params(role, roles, config, processes=config.processes, tmp=None)
+
+
+def user_param_names(role: str, config: RunConfig) -> list[str]:
+    """The parameter names ``--param`` gives ``role``."""
+    return [name for r, name, _ in config.params if r == role]
 
 
 def ros_value(v) -> str:
@@ -112,4 +143,6 @@ def ros_value(v) -> str:
         return repr(v)
     if isinstance(v, str):
         return v if v else "''"
+    if isinstance(v, (tuple, list)):
+        return "[" + ", ".join(ros_value(x) for x in v) + "]"
     return str(v)
