@@ -24,7 +24,8 @@ failure with that sentence. Measured on the 2-core machine, bracketed: 0.964 and
 ``--processes``, 0.725 in one process; then, with the one-process run's 1 ms switch interval
 (``runner.inprocess.SWITCH_INTERVAL_S``), 0.968 and 0.889 (median 0.929), 0.967 in one process; with the
 graph's registration uncapped (its search's defaults, 2026-12-24), 0.953 and 0.944 (median 0.949), 0.943 in
-one process. Every
+one process; with the search's depth prior and six-DoF restarts, 0.885 and 0.925 (median 0.905), 0.911 in one
+process. Every
 run checks that each paired frame got its outputs or a stated reason (the runner's ``unanswered_frames`` is
 empty): an earlier ``--processes`` run lost its first 5 frames to the initializer unannounced, before
 ``ready`` covered both ends of every link.
