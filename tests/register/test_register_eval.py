@@ -41,6 +41,12 @@ def test_the_table_has_every_cell_with_its_counts(evaluated):
         mine = [r for r in rows if r["strategy"] == strategy]
         misses = [r for r in mine if not r["success"]]
         assert cell["success_rate"] == pytest.approx(1 - len(misses) / len(mine), abs=1e-4)
+        # the acceptance band, from the errors themselves: in-plane 0.5 mm, out-of-plane 3 mm, rotations 1 deg
+        strict = [max(abs(e[0]), abs(e[2])) <= 0.5 and abs(e[1]) <= 3.0 and max(map(abs, e[3:])) <= 1.0
+                  for e in (r["error_knee"] for r in mine)]
+        assert [r["strict"] for r in mine] == strict
+        assert all(r["success"] for r, st in zip(mine, strict, strict=True) if st)  # strict is inside success
+        assert cell["strict_rate"] == pytest.approx(sum(strict) / len(mine), abs=1e-4)
         assert sum(cell["failure_cause"].values()) == len(misses)
     assert (out / "register_errors.png").stat().st_size > 0 and (out / "register_summary.png").stat().st_size > 0
 

@@ -30,7 +30,8 @@ Errors, per frame and DoF (signed; JSON reports mean absolute, SD, success rates
   translation of the model's rotation centre (near the knee) along the camera axes x (in-plane
   horizontal), y (out-of-plane), z (in-plane vertical) in mm, and the rotation vector about the bone
   axes in degrees. Success (issue 14): in-plane (x, z) <= 1 mm, out-of-plane <= 5 mm, each rotation
-  <= 2 deg.
+  <= 2 deg; strict (``strict_rate``, the band of issue 14's acceptance for Reference starts): in-plane
+  <= 0.5 mm, out-of-plane <= 3 mm, each rotation <= 1 deg.
 * ``pose6``: the thesis's own parameters, DiffDRR ``t_used`` (the bone-volume origin in the camera
   frame) and the ZXY Euler angles (alpha, beta, gamma = the thesis's x_rt, y_rt, z_rt), for
   comparison with its figures.
@@ -63,12 +64,15 @@ from fluo_register.optimise import RegisterConfig, Registrar, perturb, perturbat
 from fluo_register.render import RenderModel
 from fluo_register.stream import StreamConfig
 
-__all__ = ["STRATEGIES", "SUCCESS", "THESIS", "evaluate_session", "main", "write_plots"]
+__all__ = ["ACCEPTANCE", "STRATEGIES", "SUCCESS", "THESIS", "evaluate_session", "main", "write_plots"]
 
 #: Start strategies.
 STRATEGIES = ("reference", "mocap_normal", "mocap_large", "tracking")
 #: Success thresholds (issue 14): in-plane mm, out-of-plane mm, rotation deg.
 SUCCESS = {"in_plane_mm": 1.0, "out_of_plane_mm": 5.0, "rotation_deg": 2.0}
+#: The stricter band of issue 14's acceptance for Reference starts (the "strict" rate): in-plane mm,
+#: out-of-plane mm, rotation deg.
+ACCEPTANCE = {"in_plane_mm": 0.5, "out_of_plane_mm": 3.0, "rotation_deg": 1.0}
 #: Reference start range (thesis 2.2.5): uniform per DoF.
 REFERENCE_RANGE = {"translation_mm": 6.2, "rotation_deg": 4.2}
 #: What the thesis and the paper it cites report (Figure 3.7's bars are given only as a figure).
@@ -224,10 +228,11 @@ def _errors(T: RigidTransform, T_true: RigidTransform, centre_mm: np.ndarray) ->
     return {"knee": knee, "pose6": np.concatenate([a[3:] - b[3:], rot])}
 
 
-def _success(knee: np.ndarray) -> bool:
-    return bool(max(abs(knee[0]), abs(knee[2])) <= SUCCESS["in_plane_mm"]
-                and abs(knee[1]) <= SUCCESS["out_of_plane_mm"]
-                and np.max(np.abs(knee[3:])) <= SUCCESS["rotation_deg"])
+def _success(knee: np.ndarray, band: dict = SUCCESS) -> bool:
+    """Within ``band`` (:data:`SUCCESS`, :data:`ACCEPTANCE`): knee errors (x, y, z mm; rx, ry, rz deg)."""
+    return bool(max(abs(knee[0]), abs(knee[2])) <= band["in_plane_mm"]
+                and abs(knee[1]) <= band["out_of_plane_mm"]
+                and np.max(np.abs(knee[3:])) <= band["rotation_deg"])
 
 
 def _failure_cause(reg: Registrar, fixed: dict, T_result: RigidTransform, T_true: RigidTransform) -> dict:
@@ -259,6 +264,7 @@ def _cell_summary(rows: list[dict]) -> dict:
         "mean_abs_error_pose6": dict(zip(("tx", "ty", "tz", "alpha", "beta", "gamma"),
                                          np.round(np.mean(np.abs(p6), 0), 3).tolist(), strict=True)),
         "success_rate": round(float(ok.mean()), 4),
+        "strict_rate": round(float(np.mean([r["strict"] for r in rows])), 4),
         "frames_all_starts_succeeded": round(float(np.mean([v == 1.0 for v in per_frame_ok])), 4),
         "s_per_registration": round(float(np.mean([r["time_s"] for r in rows])), 3),
         "evals_per_registration": round(float(np.mean([r["n_evals"] for r in rows])), 1),
@@ -385,7 +391,7 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
                     if res.ok:
                         e = _errors(res.T_cam_from_bone, answer_key[k], centre)
                         row |= {"error_knee": e["knee"].round(4).tolist(), "error_pose6": e["pose6"].round(4).tolist(),
-                                "success": _success(e["knee"])}
+                                "success": _success(e["knee"]), "strict": _success(e["knee"], ACCEPTANCE)}
                         if not row["success"]:
                             row |= _failure_cause(reg, fixed, smodel.to_model(res.T_cam_from_bone),
                                                   smodel.to_model(answer_key[k]))
@@ -404,7 +410,8 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
     report = {
         "session": str(session.root), "frames": len(usable), "frame_indices": [k for k, _ in usable],
         "unused_frames": unused, "camera": lab.camera, "strategies": list(strategies), "metrics": list(metrics),
-        "success_thresholds": SUCCESS, "reference_range": REFERENCE_RANGE, "table": cells,
+        "success_thresholds": SUCCESS, "strict_thresholds": ACCEPTANCE, "reference_range": REFERENCE_RANGE,
+        "table": cells,
         "failed_registrations": len(failed), "notes": notes, "thesis": THESIS, "camera_frame": camera_frame,
         "wall_s": round(time.perf_counter() - t_start, 1), "euler_order": "ZXY",
         "models": {m: sm.source for m, sm in models.items()},
@@ -468,7 +475,8 @@ def write_plots(report: dict, rows: list[dict], out_dir: str | Path) -> list[Pat
 def _table(report: dict) -> str:
     lines = [f"session {report['session']}: {report['frames']} frames, camera from {report['camera']['file']}",
              f"{'strategy':<14}{'metric':<7}{'n':>4}{'x':>7}{'y':>7}{'z':>7}{'rx':>7}{'ry':>7}{'rz':>7}"
-             f"{'succ':>7}{'s/reg':>7}{'evals':>7}{'miss:metric/search':>20}   (mean |error| at the knee: mm, deg)"]
+             f"{'succ':>7}{'strict':>7}{'s/reg':>7}{'evals':>7}{'miss:metric/search':>20}   "
+             "(mean |error| at the knee: mm, deg)"]
     for s, by in report["table"].items():
         for m, c in by.items():
             if not c.get("registrations"):
@@ -476,7 +484,8 @@ def _table(report: dict) -> str:
                 continue
             e = c["mean_abs_error_knee"]
             lines.append(f"{s:<14}{m:<7}{c['registrations']:>4}" + "".join(f"{e[k]:7.2f}" for k in _DOF)
-                         + f"{c['success_rate']:7.2f}{c['s_per_registration']:7.2f}{c['evals_per_registration']:7.0f}"
+                         + f"{c['success_rate']:7.2f}{c['strict_rate']:7.2f}{c['s_per_registration']:7.2f}"
+                         + f"{c['evals_per_registration']:7.0f}"
                          + f"{c['failure_cause']['metric']:>14}/{c['failure_cause']['search']}")
     t = THESIS["tsai_2010_wems"]
     lines.append(f"Tsai 2010 (WEMS): in-plane {t['in_plane_mm']} mm, out-of-plane {t['out_of_plane_mm']} mm, "

@@ -566,10 +566,10 @@ def _register_section(j: Mapping) -> tuple[list[str], list[dict]]:
     for s, by_metric in (j.get("table") or {}).items():
         for m, c in (by_metric or {}).items():
             c = c or {}
-            rows.append([s, m, c.get("registrations"), c.get("success_rate"),
+            rows.append([s, m, c.get("registrations"), c.get("success_rate"), c.get("strict_rate"),
                          *[_get(c, "mean_abs_error_knee", k) for k in dof], c.get("s_per_registration")])
     t = _table("Mean |error| at the knee by strategy and metric (mm, deg)",
-               ["strategy", "metric", "registrations", "success rate", *dof, "s / registration"], rows)
+               ["strategy", "metric", "registrations", "success rate", "strict rate", *dof, "s / registration"], rows)
     thesis = j.get("thesis") or {}
     tsai = thesis.get("tsai_2010_wems") or {}
     text = [f"Frames {j.get('frame_indices')}, {j.get('failed_registrations', 0)} failed registrations. "
