@@ -205,6 +205,17 @@ def test_a_ct_without_its_kind_is_refused(phantom, tmp_path, capsys):
 
 def test_sm_needs_a_mask(phantom, capsys):
     assert "--metric sm" in _error(capsys, _args(phantom, "--metric", "sm"))
+    assert "--metric sm" in _error(capsys, _args(phantom, "--metric", "ncc+sm"))  # in a sum too
+
+
+def test_a_metric_sum_is_taken_and_an_unknown_metric_is_named(phantom, capsys):
+    from fluo_register.cli import build_parser
+
+    assert build_parser().parse_args(_args(phantom, "--metric", "ncc+ned")).metric == "ncc+ned"
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(_args(phantom, "--metric", "ncc+nce"))
+    err = capsys.readouterr().err
+    assert "unknown metric 'ncc+nce'" in err and "wems, ned, sm, ncc" in err
 
 
 def test_registration_from_a_perturbed_start(phantom, tmp_path, capsys):

@@ -90,6 +90,17 @@ examples:
 See docs/registration.md."""
 
 
+def _metric_arg(text: str) -> str:
+    """``--metric``: one of the metrics or a sum (:func:`fluo_register.metrics.parse_metric`)."""
+    from fluo_register.metrics import parse_metric
+
+    try:
+        parse_metric(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
 def build_parser(prog: str = "fluo register") -> argparse.ArgumentParser:
     from fluo_register.optimise import RegisterConfig  # its defaults are the CLI's
 
@@ -103,8 +114,9 @@ def build_parser(prog: str = "fluo register") -> argparse.ArgumentParser:
     p.add_argument("--bone", required=True, help="bone model: NIfTI, DICOM folder, TIFF stack or mesh")
     p.add_argument("--camera", required=True, help="fluo calibration .yaml or MayaCam .txt")
     p.add_argument("--start", required=True, help="start pose JSON (T_cam_from_bone or T_world_from_bone)")
-    p.add_argument("--metric", choices=("ned", "wems", "sm", "ncc"), default=RegisterConfig.metric,
-                   help=f"similarity metric (default {RegisterConfig.metric}; sm needs --mask)")
+    p.add_argument("--metric", type=_metric_arg, default=RegisterConfig.metric, metavar="METRIC",
+                   help=f"similarity metric: ned, wems, sm, ncc or a sum of different ones such as ncc+ned "
+                        f"(default {RegisterConfig.metric}; sm needs --mask)")
     p.add_argument("--bounds", choices=("normal", "large"), default="normal",
                    help="search range about the start (thesis Table 2.2; default normal)")
     p.add_argument("--pixel-mm", type=float, default=None,
@@ -239,7 +251,7 @@ def _run(args: argparse.Namespace) -> int:
                          f"{camera.path} is {intr.width_px}x{intr.height_px}; give the image the camera was "
                          f"calibrated for (images are never rescaled)")
     mask = read_mask(args.mask, image.shape) if args.mask else None
-    if args.metric == "sm" and mask is None and not args.no_optimise:
+    if "sm" in args.metric.split("+") and mask is None and not args.no_optimise:
         raise InputError(args.image, None, "--metric sm compares with a bone segmentation: give --mask")
     start = read_start_pose(args.start, camera)
     model, volume = read_bone_model(args.bone, kind=args.bone_kind, threshold=args.threshold,
