@@ -215,3 +215,30 @@ def test_explainable_mask_restricts_the_metrics(phantom):
     r = render(model, T, K)
     none = np.zeros(r.path_mm.shape, bool)
     assert cost_all(r, fixed, explainable=none) == WORST
+
+
+def test_motion_smear_spreads_the_rendering_along_the_motion_and_keeps_its_sum():
+
+    from fluo_register.metrics import _smear
+
+    P = np.zeros((9, 21))
+    P[4, 10] = 1.0
+    S = _smear(P, (6.0, 0.0))  # six columns: a line over columns 7..13, one row
+    assert S.sum() == pytest.approx(1.0) and np.count_nonzero(S.sum(axis=1)) == 1
+    cols = np.nonzero(S[4])[0]
+    assert cols.min() == 7 and cols.max() == 13
+
+
+def test_a_smear_below_its_minimum_is_not_applied_and_one_above_changes_the_cost(phantom):
+    image, T = phantom["image"], phantom["T"]
+    short = FixedImage.from_image(image, scale=SCALE, smear_px=(1.5, 1.5))  # 2.1 px < smear_min_px 2.5
+    assert short.smear_px == (0.0, 0.0)
+    half = FixedImage.from_image(image, scale=0.5, smear_px=(4.0, 0.0))
+    assert half.smear_px == (2.0, 0.0)  # stored at its scale
+    plain = FixedImage.from_image(image, scale=SCALE)
+    assert _costs(phantom, T, short) == _costs(phantom, T, plain)
+    sharp = _costs(phantom, T, plain)
+    smeared = _costs(phantom, T, FixedImage.from_image(image, scale=SCALE, smear_px=(5.0, 0.0)))
+    assert all(smeared[m] != pytest.approx(sharp[m], abs=1e-4) for m in sharp), (smeared, sharp)
+    with pytest.raises(ValueError, match="smear_px"):
+        FixedImage.from_image(image, scale=SCALE, smear_px=(np.nan, 0.0))

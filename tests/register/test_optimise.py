@@ -229,3 +229,20 @@ def test_the_probe_grid_finds_a_start_inside_the_basin(scene):
     x = best * reg.bounds
     # the probe undoes the offset about the start's own frame: -3 mm in x and -4 deg in rx
     np.testing.assert_allclose(x, [-3.0, 0.0, 0.0, -4.0, 0.0, 0.0], atol=1e-9)
+
+
+def test_exposure_smear_is_the_neighbours_velocity_times_the_exposure():
+    from fluo_register.optimise import exposure_smear_px
+
+    t = np.array([0.0, 0.1, 0.2, 0.3])
+    p = np.array([[0.0, 0.0], [10.0, 2.0], [30.0, 4.0], [np.nan, np.nan]])
+    # central difference at 1: (30 - 0) / 0.2 s = 150 px/s, times 6 ms
+    np.testing.assert_allclose(exposure_smear_px(t, p, 1, 0.006), [0.9, 0.12])
+    np.testing.assert_allclose(exposure_smear_px(t, p, 2, 0.006), [1.2, 0.12])  # one-sided: frame 3 has none
+    np.testing.assert_allclose(exposure_smear_px(t, p, 0, 0.006), [0.6, 0.12])  # the first frame: one-sided
+    assert not exposure_smear_px(t, p, 3, 0.006).any()  # no position: no smear
+    assert not exposure_smear_px(t, p, 1, 0.0).any()
+    alone = np.array([[np.nan, np.nan], [5.0, 5.0], [np.nan, np.nan]])
+    assert not exposure_smear_px(t[:3], alone, 1, 0.006).any()  # no neighbour: no velocity
+    with pytest.raises(ValueError, match="exposure_s"):
+        exposure_smear_px(t, p, 1, -1.0)

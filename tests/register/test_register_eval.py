@@ -144,3 +144,19 @@ def test_reference_accuracy_on_a_realistic_phantom_holds(realistic_walk_two_legs
     assert cell["registrations"] == 12
     assert cell["success_rate"] >= 2 / 12, cell
     assert e["x"] <= 1.5 and e["z"] <= 0.6 and e["y"] <= 5.5 and e["rx"] <= 1.5, e
+
+
+@pytest.mark.timeout(400)
+def test_exposure_smears_each_frame_by_its_mocap_motion(walk, tmp_path):
+    """``--exposure-ms``: each frame's smear is its rotation centre's image velocity at the MoCap initial poses
+    of its neighbours times the exposure (none below MetricConfig.smear_min_px, 2.5 px)."""
+    from fluo_register.evaluate import main
+
+    out = tmp_path / "smear.json"
+    assert main([str(walk), "--frames", "3", "--strategies", "mocap_normal", "--metrics", "ncc", "--json",
+                 "--exposure-ms", "60", "--out", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["exposure_ms"] == 60
+    smears = [np.hypot(*r["smear_px"]) for r in report["registrations"]]
+    assert len(smears) == 3 and all(s == 0 or s >= 2.5 for s in smears) and max(smears) > 0, smears
+    assert main([str(walk), "--frames", "1", "--exposure-ms", "-1"]) == 2

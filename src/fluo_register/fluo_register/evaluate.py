@@ -60,7 +60,14 @@ from fluo_common.session import Session, load_session
 from fluo_common.transforms import Pose6, RigidTransform
 from fluo_register.metrics import METRICS, parse_metric
 from fluo_register.model import SessionModel, session_model
-from fluo_register.optimise import RegisterConfig, Registrar, perturb, perturbation_of, tracking_start
+from fluo_register.optimise import (
+    RegisterConfig,
+    Registrar,
+    exposure_smear_px,
+    perturb,
+    perturbation_of,
+    tracking_start,
+)
 from fluo_register.render import RenderModel
 from fluo_register.stream import StreamConfig
 
@@ -278,7 +285,8 @@ def _cell_summary(rows: list[dict]) -> dict:
 def evaluate_session(session_path: str | Path, *, calibration: str | Path | None = None,
                      strategies: tuple[str, ...] = STRATEGIES, metrics: tuple[str, ...] = ("wems", "ned", "ncc"),
                      frames: int | None = 10, masks: str | Path | None = None, reference_starts: int = 10,
-                     seed: int = 0, progress: bool = True) -> tuple[dict, list[dict]]:
+                     seed: int = 0, progress: bool = True,
+                     exposure_ms: float | None = None) -> tuple[dict, list[dict]]:
     """Run the evaluation; returns ``(report, rows)`` (rows: one per registration, for the plots).
 
     Parameters
@@ -297,7 +305,12 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
         Starts per frame of the Reference strategy.
     seed : int
         Random seed of the Reference starts.
+    exposure_ms : float, optional
+        The fluoroscope's exposure time: each frame's renderings are smeared by the bone's image motion
+        during it (the rotation centre at the neighbouring frames' MoCap initial poses,
+        :func:`fluo_register.optimise.exposure_smear_px`); None: no smear.
     """
+    from fluo_common.camera import project_points
     from fluo_common.io.dicom import read_fluoro
     from fluo_common.io.volume import read_volume
     from fluo_init.evaluate import lab_initial_poses
@@ -340,6 +353,19 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
     points = bone_volume.voxel_to_bone(ijk[:: max(1, len(ijk) // 4000)].astype(float))
     answer_key, camera_frame = _truth_for_comparison(session, [k for k, _ in usable], lab.T_cam_from_mocap,
                                                      K, points, centre)
+    smear = {}
+    if exposure_ms is not None:
+        if not exposure_ms >= 0:
+            raise ValueError(f"--exposure-ms must be >= 0, got {exposure_ms}")
+        order = np.argsort(lab.acquisition_indices)
+        acq = np.asarray(lab.acquisition_indices)[order]
+        t_s = np.asarray(lab.pulse_times_ns, float)[order] * 1e-9
+        uv = np.full((len(acq), 2), np.nan)
+        for i, j in enumerate(order):
+            e = lab.estimates[j]
+            if e.ok:
+                uv[i] = project_points(centre[None], K, e.T_cam_from_bone)[0]
+        smear = {int(k): exposure_smear_px(t_s, uv, i, exposure_ms * 1e-3) for i, k in enumerate(acq)}
     rng = np.random.default_rng(seed)
     registrars = {}
     rows: list[dict] = []
@@ -362,7 +388,7 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
                 if key not in registrars:
                     registrars[key] = Registrar(smodel.model, K, RegisterConfig(metric=metric, bounds=bounds))
                 reg = registrars[key]
-                fixed = reg.prepare(image, mask=mask)
+                fixed = reg.prepare(image, mask=mask, smear_px=smear.get(k))
                 if strategy == "reference":
                     starts = []
                     for _ in range(reference_starts):
@@ -385,7 +411,8 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
                     row = {"index": k, "strategy": strategy, "metric": metric, "ok": res.ok,
                            "quality": res.quality, "time_s": res.time_s, "n_evals": res.n_evals,
                            "on_bound": list(res.on_bound), "score": res.score,
-                           "depth_halfwidth_mm": res.quality_basis.get("depth_halfwidth_mm")}
+                           "depth_halfwidth_mm": res.quality_basis.get("depth_halfwidth_mm"),
+                           "smear_px": fixed["fine"].smear_px}
                     start_err = _errors(T0, answer_key[k], centre)["knee"]
                     row["start_error_knee"] = start_err.round(3).tolist()
                     if res.ok:
@@ -414,7 +441,7 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
         "table": cells,
         "failed_registrations": len(failed), "notes": notes, "thesis": THESIS, "camera_frame": camera_frame,
         "wall_s": round(time.perf_counter() - t_start, 1), "euler_order": "ZXY",
-        "models": {m: sm.source for m, sm in models.items()},
+        "models": {m: sm.source for m, sm in models.items()}, "exposure_ms": exposure_ms,
     }
     return report, rows
 
@@ -518,6 +545,10 @@ def main(argv: list[str] | None = None) -> int:
                                    "or a folder of <DICOM stem>_mask.png files")
     p.add_argument("--reference-starts", type=int, default=10, help="starts per frame of Reference (default 10)")
     p.add_argument("--seed", type=int, default=0, help="seed of the Reference starts (default 0)")
+    p.add_argument("--exposure-ms", type=float, default=None, metavar="MS",
+                   help="the fluoroscope's exposure time: smear each rendering by the bone's motion during it, "
+                        "from the MoCap initial poses of the neighbouring frames (default: no smear; the "
+                        "realistic phantom exposes 6 ms)")
     p.add_argument("--json", action="store_true", help="print the JSON report instead of the table")
     p.add_argument("--out", help="also write the JSON report (with every registration) to this file")
     p.add_argument("--plots", help="write register_errors.png and register_summary.png to this folder")
@@ -526,7 +557,8 @@ def main(argv: list[str] | None = None) -> int:
         report, rows = evaluate_session(
             a.session, calibration=a.calibration, strategies=tuple(s for s in a.strategies.split(",") if s),
             metrics=tuple(m for m in a.metrics.split(",") if m), frames=a.frames or None, masks=a.masks,
-            reference_starts=a.reference_starts, seed=a.seed, progress=not a.json)
+            reference_starts=a.reference_starts, seed=a.seed, progress=not a.json,
+            exposure_ms=a.exposure_ms)
     except ValueError as exc:
         print(f"fluo eval register: error: {exc}", file=sys.stderr)
         return 2

@@ -89,6 +89,14 @@ than 0.01 at 3 mm; high-passed, its minimum is within 0.5 mm). It is the differe
 Penney et al. (1998, IEEE TMI 17:586) reduced to a Gaussian high-pass. The phantom's frames are already
 logarithmic (``3700 + 560 ln(I / N0)``); a linear detector's frame would be log-transformed first.
 
+Motion smear
+------------
+A pulsed fluoroscope's frame integrates the bone over its exposure (a few ms): on the fast frames of a
+gait cycle the femur is smeared by several pixels along its motion, and a sharp rendering matched to it
+moves to the wrong pose (most of NCC's misses on seed 5's walk). With ``smear_px`` (the bone's image motion
+during the exposure, :func:`fluo_register.optimise.exposure_smear_px`) every rendering's padded box is
+averaged over that segment, centred on its pose, before any metric (docs/registration.md, "motion blur").
+
 Behaviour (realistic phantom, seed 7, scale 1 of 324 x 332 px, bone-fraction model with 0.5 mm
 RMS error; tests/register/test_metrics.py)
 --------------------------------------------------------------------------------------------------------
@@ -194,6 +202,10 @@ class MetricConfig:
     min_edge_weight : float
         A rendering whose explainable edge weight is below this (sum of weights, px) gets the worst WEMS
         and NED.
+    smear_min_px : float
+        A motion smear (:meth:`FixedImage.from_image`, ``smear_px``) shorter than this (px at scale 1) is not
+        applied. Measured on seed 5's walk (docs/registration.md, "motion blur"): smearing every frame gave
+        MoCap-Normal 13 of 20, smearing from 2.5 px 15 of 20 (tracking 19 of 20 both).
     """
 
     blur_sigma_px: float = 1.5
@@ -215,6 +227,7 @@ class MetricConfig:
     silhouette_mm: float = SILHOUETTE_MM
     silhouette_scale_exponent: float = 0.32
     min_edge_weight: float = 5.0
+    smear_min_px: float = 2.5
 
     def __post_init__(self) -> None:
         positive = ("blur_sigma_px", "min_sigma_px", "chain_full_px", "wems_tolerance_px", "ncc_highpass_px",
@@ -223,7 +236,7 @@ class MetricConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"MetricConfig.{name} must be a positive number, got {v!r}")
-        for name in ("min_chain_px", "pad_px", "fov_margin_px"):
+        for name in ("min_chain_px", "pad_px", "fov_margin_px", "smear_min_px"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"MetricConfig.{name} must be >= 0, got {v!r}")
@@ -414,6 +427,10 @@ class FixedImage:
         Padding of a rendering's box at this scale, px.
     mask : ndarray, float32, or None
         Segmentation mask resampled to this scale, in [0, 1] (soft at its outline); None without mask.
+    smear_px : (float, float)
+        The bone's motion in the image during the exposure (columns, rows; px at this scale): every rendering
+        is averaged over that segment, centred on its pose, before any metric sees it (motion blur of a
+        pulsed exposure); ``(0, 0)``: none.
     """
 
     shape: tuple[int, int]
@@ -431,10 +448,12 @@ class FixedImage:
     truncation_px: float
     pad_px: int
     mask: np.ndarray | None = None
+    smear_px: tuple[float, float] = (0.0, 0.0)
 
     @classmethod
     def from_image(cls, image: np.ndarray, *, scale: float = 1.0, mask: np.ndarray | None = None,
-                   config: MetricConfig = MetricConfig()) -> FixedImage:
+                   config: MetricConfig = MetricConfig(),
+                   smear_px: tuple[float, float] | None = None) -> FixedImage:
         """Prepare a frame: resample, blur, edges, chains, WEMS weights, distance map, field of view.
 
         Parameters
@@ -448,6 +467,10 @@ class FixedImage:
         mask : ndarray, shape (H, W), optional
             Femur segmentation (``/segment/mask``: bool, or uint8 with the femur > 0); needed by SM.
         config : MetricConfig
+        smear_px : (float, float), optional
+            The bone's image motion during the exposure (columns, rows; px at scale 1), e.g.
+            :func:`fluo_register.optimise.exposure_smear_px`; not applied when shorter than
+            ``config.smear_min_px``.
 
         Returns
         -------
@@ -456,8 +479,8 @@ class FixedImage:
         Raises
         ------
         ValueError
-            An image that is not 2-D or has no field of view, a mask of another shape, or a scale that is
-            not positive.
+            An image that is not 2-D or has no field of view, a mask of another shape, a scale that is
+            not positive, or a smear that is not two finite numbers.
 
         Notes
         -----
@@ -477,6 +500,13 @@ class FixedImage:
         H, W = img.shape
         shape = (max(round(H * scale), 1), max(round(W * scale), 1))
         cfg = config
+        smear = (0.0, 0.0)
+        if smear_px is not None:
+            sm = np.asarray(smear_px, float)
+            if sm.shape != (2,) or not np.all(np.isfinite(sm)):
+                raise ValueError(f"smear_px must be two finite numbers (columns, rows; px), got {smear_px!r}")
+            if math.hypot(*sm) >= cfg.smear_min_px and math.hypot(*sm) > 0:
+                smear = (float(sm[0] * scale), float(sm[1] * scale))
         img = np.nan_to_num(img.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)
         small, sig_aa = _resample(img, shape)
 
@@ -549,7 +579,7 @@ class FixedImage:
         return cls(shape=shape, scale=float(scale), config=cfg, sigma_px=sigma, render_sigma_px=render_sigma,
                    ncc_image=ncc_img.astype(np.float32), highpass_px=hp, fov=fov, fov_edges=fov_edges, edges=edges,
                    wems_map=wems_tol.astype(np.float32), distance_px=dist.astype(np.float32),
-                   truncation_px=float(trunc), pad_px=pad, mask=m)
+                   truncation_px=float(trunc), pad_px=pad, mask=m, smear_px=smear)
 
     @property
     def has_mask(self) -> bool:
@@ -571,6 +601,19 @@ class _Prepared:
     edge_c: np.ndarray        # (n,)
     edge_w: np.ndarray        # (n,) soft weights in [0, 1]
     edge_in_fov: np.ndarray   # (n,) bool
+
+
+def _smear(path: np.ndarray, smear_px: tuple[float, float]) -> np.ndarray:
+    """``path`` (h, w) averaged over shifts along ``smear_px = (d_col, d_row)``, centred: the mean of ``n``
+    copies shifted by ``s d`` for ``s`` evenly in [-1/2, 1/2], ``n = max(3, ceil(|d|) + 1)`` (bilinear
+    shifts, zero outside), so a point becomes a line of the smear's length and its sum is kept away from
+    the border."""
+    du, dv = smear_px
+    n = max(3, math.ceil(math.hypot(du, dv)) + 1)
+    out = np.zeros_like(path)
+    for s in np.linspace(-0.5, 0.5, n):
+        out += ndimage.shift(path, (s * dv, s * du), order=1, mode="constant", cval=0.0)
+    return out / n
 
 
 def _check(rendering: Rendering | None, fixed: FixedImage, explainable: np.ndarray | None) -> None:
@@ -612,6 +655,8 @@ def _prepare(rendering: Rendering | None, fixed: FixedImage, explainable: np.nda
     P[br0 - R0:br1 - R0, bc0 - C0:bc1 - C0] = path[br0 - r0:br1 - r0, bc0 - c0:bc1 - c0]
     E = np.pad(expl[br0 - r0:br1 - r0, bc0 - c0:bc1 - c0],
                ((br0 - R0, R1 - br1), (bc0 - C0, C1 - bc1)), mode="edge")
+    if fixed.smear_px != (0.0, 0.0):
+        P = _smear(P, fixed.smear_px)
     rows, cols = slice(R0, R1), slice(C0, C1)
     empty = np.zeros(0)
     if not edges:

@@ -130,6 +130,7 @@ __all__ = [
     "RegisterConfig",
     "Registrar",
     "RegistrationResult",
+    "exposure_smear_px",
     "perturb",
     "perturbation_of",
     "tracking_start",
@@ -457,6 +458,44 @@ def perturbation_of(T: RigidTransform, T0: RigidTransform, centre_mm: np.ndarray
     return np.concatenate([dt, r])
 
 
+
+def exposure_smear_px(times_s: np.ndarray, points_px: np.ndarray, index: int, exposure_s: float) -> np.ndarray:
+    """The image motion of a point during one exposure, from its positions at the neighbouring exposures.
+
+    The velocity is the central difference of the neighbours (one-sided where one is missing, NaN
+    positions are missing), times the exposure: the smear of a pulsed fluoroscope's frame, whose image
+    integrates the bone over the exposure (docs/registration.md, "motion blur").
+
+    Parameters
+    ----------
+    times_s : ndarray, shape (N,)
+        Exposure (pulse) times of consecutive frames, s.
+    points_px : ndarray, shape (N, 2)
+        The point's image position (column, row; px) at each, e.g. the rotation centre projected at the
+        MoCap initial poses; NaN where a frame has none.
+    index : int
+        The frame.
+    exposure_s : float
+        Exposure time, s (>= 0).
+
+    Returns
+    -------
+    ndarray, shape (2,)
+        ``(d_col, d_row)`` px; zero when the frame or both neighbours have no position.
+    """
+    t = np.asarray(times_s, float)
+    p = np.asarray(points_px, float).reshape(-1, 2)
+    if not exposure_s >= 0:
+        raise ValueError(f"exposure_s must be >= 0, got {exposure_s!r}")
+    have = np.all(np.isfinite(p), axis=1) & np.isfinite(t)
+    if not (0 <= index < len(p)) or not have[index]:
+        return np.zeros(2)
+    a = index - 1 if index > 0 and have[index - 1] else index
+    b = index + 1 if index + 1 < len(p) and have[index + 1] else index
+    if a == b or not t[b] > t[a]:
+        return np.zeros(2)
+    return (p[b] - p[a]) / (t[b] - t[a]) * float(exposure_s)
+
 def tracking_start(T_registered_prev: RigidTransform, T_init_prev: RigidTransform,
                    T_init_cur: RigidTransform, *, depth_from_init_at_mm: np.ndarray | None = None
                    ) -> RigidTransform:
@@ -744,7 +783,8 @@ class Registrar:
         return self._cost_at(T, fixed["fine"], K, cfg.metric, self._level(K, T))
 
     def prepare(self, image: np.ndarray, *, mask: np.ndarray | None = None,
-                metric_config: MetricConfig | None = None) -> dict[float, FixedImage]:
+                metric_config: MetricConfig | None = None,
+                smear_px: tuple[float, float] | None = None) -> dict[float, FixedImage]:
         """The fixed image of both stages, ``{"coarse": ..., "fine": ...}`` (shared by several registrations
         of one frame).
 
@@ -756,12 +796,16 @@ class Registrar:
             The fine scale's metric settings (default :class:`MetricConfig`; a real image's pixel size:
             :meth:`MetricConfig.for_pixel_mm`). The coarse scale takes the same with NCC's high-pass
             widened by :attr:`RegisterConfig.coarse_highpass_factor` (:meth:`coarse_metric_config`).
+        smear_px : (float, float), optional
+            The bone's image motion during the exposure (px at scale 1, :func:`exposure_smear_px`): the
+            renderings are smeared the same way (:meth:`FixedImage.from_image`).
         """
         cfg = self.config
         fine = metric_config or MetricConfig()
         return {"coarse": FixedImage.from_image(image, scale=cfg.coarse_scale, mask=mask,
-                                                config=self.coarse_metric_config(fine)),
-                "fine": FixedImage.from_image(image, scale=cfg.fine_scale, mask=mask, config=fine)}
+                                                config=self.coarse_metric_config(fine), smear_px=smear_px),
+                "fine": FixedImage.from_image(image, scale=cfg.fine_scale, mask=mask, config=fine,
+                                              smear_px=smear_px)}
 
     def coarse_metric_config(self, fine: MetricConfig) -> MetricConfig:
         """The coarse stage's metric settings: ``fine`` with NCC's high-pass sigma times
