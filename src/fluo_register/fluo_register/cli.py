@@ -251,7 +251,9 @@ def _run(args: argparse.Namespace) -> int:
                          f"{camera.path} is {intr.width_px}x{intr.height_px}; give the image the camera was "
                          f"calibrated for (images are never rescaled)")
     mask = read_mask(args.mask, image.shape) if args.mask else None
-    if "sm" in args.metric.split("+") and mask is None and not args.no_optimise:
+    from fluo_register.metrics import parse_metric
+
+    if "sm" in parse_metric(args.metric) and mask is None and not args.no_optimise:
         raise InputError(args.image, None, "--metric sm compares with a bone segmentation: give --mask")
     start = read_start_pose(args.start, camera)
     model, volume = read_bone_model(args.bone, kind=args.bone_kind, threshold=args.threshold,

@@ -505,7 +505,8 @@ class FixedImage:
             sm = np.asarray(smear_px, float)
             if sm.shape != (2,) or not np.all(np.isfinite(sm)):
                 raise ValueError(f"smear_px must be two finite numbers (columns, rows; px), got {smear_px!r}")
-            if math.hypot(*sm) >= cfg.smear_min_px and math.hypot(*sm) > 0:
+            length = math.hypot(*sm)
+            if length > 0 and length >= cfg.smear_min_px:
                 smear = (float(sm[0] * scale), float(sm[1] * scale))
         img = np.nan_to_num(img.astype(np.float64), nan=0.0, posinf=0.0, neginf=0.0)
         small, sig_aa = _resample(img, shape)
