@@ -100,14 +100,14 @@ class _Killer:
         self._thread.join(10)
 
 
-def _run(walk, tmp_path, killer_args, *extra):
+def _run(walk, tmp_path, killer_args, *extra, registration=LIGHT_REGISTRATION):
     from fluo_mocap_bringup.ros.runner import main
 
     dom = domain_id()
     killer = _Killer(dom, *killer_args)
     out = tmp_path / "summary.json"
     rc = main([str(walk), "--quiet", "--processes", "--fast", "--domain-id", str(dom), "--summary-json", str(out),
-               "--timeout", "240", *LIGHT_REGISTRATION, *extra])
+               "--timeout", "240", *registration, *extra])
     killer.join()
     assert killer.killed, "the fault was not injected (the node never published)"
     summary = json.loads(out.read_text())
@@ -201,7 +201,10 @@ def test_a_killed_sync_is_restarted_locks_anew_and_the_frames_it_lost_are_named(
     n_frames = read_fluoro(load_session(walk).fluoro_path).n_frames
     # killed on a mask, i.e. anywhere in the sync's loop (a kill on its own /sync/markers would always land
     # between two of its publish calls)
-    rc, out = _run(walk, tmp_path, ("fluo_mocap_bringup.nodes.sync_node", "/segment/mask", Image, 3))
+    # the full registration paces the replays: with the light one they had sent all 60 images before the 3rd
+    # mask (one CI run), the predecessor had paired everything and the successor nothing to do
+    rc, out = _run(walk, tmp_path, ("fluo_mocap_bringup.nodes.sync_node", "/segment/mask", Image, 3),
+                   registration=())
     sup = out["supervision"]
     assert out["ended_early"] is None, out["ended_early"]
     assert [e["role"] for e in sup["exits"]] == ["sync"] and sup["exits"][0]["how"] == "killed by SIGKILL"
