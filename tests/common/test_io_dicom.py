@@ -11,7 +11,7 @@ import pydicom
 import pytest
 from conftest import REPO_ROOT, shared_file
 
-from fluo_common.io.dicom import FluoroSeries, read_fluoro
+from fluo_common.io.dicom import FluoroSeries, exposure_time_ms, read_fluoro
 
 FIXTURES = REPO_ROOT / "bags" / "fixtures"
 MULTI = FIXTURES / "tiny_fluoro.dcm"
@@ -199,6 +199,23 @@ def test_missing_geometry_tags_reported_as_none(tmp_path):
                  DistanceSourceToPatient=None)
     s = read_fluoro(bare)
     assert s.sid_mm is None and s.pixel_spacing_mm is None and s.source_to_patient_mm is None
+
+
+def test_exposure_time_from_the_header(tmp_path):
+    # ExposureTimeInuS wins over the whole-millisecond ExposureTime; none, or zero: None (never guessed)
+    both = _edit(MULTI, tmp_path / "both.dcm", ExposureTime=6, ExposureTimeInuS=6400.0)
+    ms = _edit(MULTI, tmp_path / "ms.dcm", ExposureTime=8)
+    zero = _edit(MULTI, tmp_path / "zero.dcm", ExposureTime=0, ExposureTimeInuS=0.0)
+    assert read_fluoro(both).exposure_ms == pytest.approx(6.4) and read_fluoro(ms).exposure_ms == 8.0
+    assert read_fluoro(MULTI).exposure_ms is None and read_fluoro(zero).exposure_ms is None
+    assert exposure_time_ms(both) == (pytest.approx(6.4), both)
+    assert exposure_time_ms(FOLDER) == (None, sorted(FOLDER.iterdir())[0])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="no DICOM files"):
+        exposure_time_ms(tmp_path / "empty")
+    (tmp_path / "junk.dcm").write_bytes(b"not dicom")
+    with pytest.raises(ValueError, match=r"junk\.dcm: unreadable DICOM header"):
+        exposure_time_ms(tmp_path / "junk.dcm")
 
 
 def test_pixel_spacing_fallback(tmp_path):

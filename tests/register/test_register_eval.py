@@ -160,3 +160,64 @@ def test_exposure_smears_each_frame_by_its_mocap_motion(walk, tmp_path):
     smears = [np.hypot(*r["smear_px"]) for r in report["registrations"]]
     assert len(smears) == 3 and all(s == 0 or s >= 2.5 for s in smears) and max(smears) > 0, smears
     assert main([str(walk), "--frames", "1", "--exposure-ms", "-1"]) == 2
+
+
+def test_a_recording_is_scored_against_the_same_answer_key(walk, tmp_path):
+    """``--bag``: the graph's /register/pose scored with the evaluation's answer key and bands, the /init/pose
+    it started from beside it; a frame with an initial pose and no registered pose is named. Here the bag
+    holds the answer key itself as frame 0's registered pose (error 0), it moved 2 mm along x as frame 1's
+    (a miss) and nothing for frame 2; the initial poses are the lab's MoCap poses."""
+    from rclpy.serialization import serialize_message
+
+    import fluo_common.ros  # noqa: F401  (AMENT_PREFIX_PATH for the message definitions)
+    from fluo_common.io.volume import read_volume
+    from fluo_common.ros.messages import transform_to_pose_msg
+    from fluo_common.session import load_session
+    from fluo_init.evaluate import lab_initial_poses
+    from fluo_mocap_bringup.bag.schema import msg_definition, share_dirs_from_env
+    from fluo_mocap_bringup.bag.writer import BagWriter, WriterConfig
+    from fluo_register.evaluate import _errors, _truth_for_comparison, main
+    from fluo_register.optimise import perturb
+    from fluo_register.render import RenderModel
+
+    session = load_session(walk)
+    lab = lab_initial_poses(session)
+    acq = [int(k) for k, e in zip(lab.acquisition_indices, lab.estimates, strict=True) if e.ok][:3]
+    init = {int(k): e.T_cam_from_bone for k, e in zip(lab.acquisition_indices, lab.estimates, strict=True)}
+    vol = read_volume(session.bone_path)
+    centre = RenderModel.from_volume(vol).centre_mm
+    pts = vol.voxel_to_bone(np.argwhere(vol.data > 0.5)[::50].astype(float))
+    from fluo_common.io.dicom import read_fluoro
+
+    series = read_fluoro(session.fluoro_path)
+    K = lab.intrinsics.scaled(series.columns / lab.intrinsics.width_px)
+    key, _ = _truth_for_comparison(session, acq, lab.T_cam_from_mocap, K, pts, centre)
+    bag = tmp_path / "run.mcap"
+    w = BagWriter(bag, WriterConfig())
+    t = "geometry_msgs/msg/PoseStamped"
+    for topic in ("/init/pose", "/register/pose"):
+        w.add_topic(topic, t, msg_definition(t, share_dirs_from_env()))
+    registered = {acq[0]: key[acq[0]], acq[1]: perturb(key[acq[1]], [2.0, 0, 0, 0, 0, 0], centre)}
+    for k in acq:
+        stamp = 1_000_000_000 + k * 66_666_667
+        w.write("/init/pose", serialize_message(transform_to_pose_msg(init[k], stamp, index=k)), stamp)
+        if k in registered:
+            w.write("/register/pose", serialize_message(transform_to_pose_msg(registered[k], stamp, index=k)), stamp)
+    w.close()
+    out = tmp_path / "graph.json"
+    assert main([str(walk), "--bag", str(bag), "--json", "--out", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["registered"] == 2 and report["initial_poses"] == 3
+    assert report["not_registered"] == [acq[2]] and report["misses"] == [acq[1]]
+    f0, f1 = report["frames"]
+    assert max(map(abs, f0["error_knee"])) < 1e-3 and f0["success"] and f0["strict"]
+    assert f1["error_knee"][0] == pytest.approx(2.0, abs=1e-3) and not f1["success"]
+    assert report["register"]["success_rate"] == 0.5 and report["register"]["strict_rate"] == 0.5
+    for f in (f0, f1):  # the initial poses' errors as the evaluation computes them
+        expected = _errors(init[f["index"]], key[f["index"]], centre)["knee"]
+        np.testing.assert_allclose(f["init_error_knee"], expected, atol=1e-3)
+    empty = tmp_path / "empty.mcap"
+    w = BagWriter(empty, WriterConfig())
+    w.add_topic("/init/pose", t, msg_definition(t, share_dirs_from_env()))
+    w.close()
+    assert main([str(walk), "--bag", str(empty)]) == 2

@@ -132,3 +132,70 @@ def test_tracking_needs_one_worker(ctx, session):
         RegistrationNode(context=ctx, parameter_overrides=[
             Parameter("session", value=str(root)), Parameter("start", value="tracking"),
             Parameter("worker_count", value=2)])
+
+
+def test_with_an_exposure_time_each_frame_waits_for_its_neighbour_and_is_smeared(ctx, session, tmp_path):
+    from fluo_register.nodes.registration_node import RegistrationNode
+    from fluo_register.stream import RegisterStream, StreamConfig
+
+    root, model = session
+    summary = tmp_path / "reg.json"
+    node = RegistrationNode(context=ctx, parameter_overrides=[
+        Parameter("session", value=str(root)), Parameter("metric", value="ned"),
+        Parameter("max_evals_stage", value=30), Parameter("exposure_ms", value=6.0),
+        Parameter("smear_wait_s", value=0.5), Parameter("summary_json", value=str(summary)),
+        # as in the graph: ROS time is the replay's /clock, which stops with the replay (here: never
+        # starts), and the last frame's wait must still end
+        Parameter("use_sim_time", value=True)])
+    src = rclpy.create_node("feeder", context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    ex.add_node(src)
+    poses: list[PoseStamped] = []
+    try:
+        src.create_subscription(PoseStamped, "/register/pose", poses.append, qos_for("/register/pose"))
+        p_info = src.create_publisher(CameraInfo, "/calib/camera_info", qos_for("/calib/camera_info"))
+        p_init = src.create_publisher(PoseStamped, "/init/pose", qos_for("/init/pose"))
+        p_img = src.create_publisher(Image, "/sync/image", qos_for("/sync/image"))
+        assert spin_until(ex, lambda: p_img.get_subscription_count() > 0 and p_init.get_subscription_count() > 0)
+        p_info.publish(intrinsics_to_camera_info(K, 1_000_000_000, frame="xray_detector"))
+        spin_until(ex, lambda: node.stream.intrinsics is not None)
+        images, inits = {}, {}
+        for k in (3, 4, 5):  # a fast swing: 30 mm per frame along the image's x
+            T = RigidTransform(R, np.array([30.0 * (k - 4), 1100.0, 10.0]), CAM, "bone")
+            images[k] = np.clip(3700 - 40 * render(model, T, K).full(), 0, 4095).astype(np.uint16)
+            inits[k] = perturb(T, [1.0, 3.0, -1.0, 0.5, 0, 0], model.centre_mm)
+            p_img.publish(image_to_msg(images[k], 1_000_000_000 + k * 66_666_667, frame="xray_detector", index=k))
+            p_init.publish(transform_to_pose_msg(inits[k], 1_000_000_000 + k * 66_666_667, index=k))
+        # the last frame waits for a frame 6 that never comes, then goes one-sided: busy until then
+        assert spin_until(ex, lambda: node.stream.held == 1, timeout_s=30)
+        assert not node.idle()
+        assert spin_until(ex, lambda: len(poses) == 3 and node.idle(), timeout_s=120)
+        got = {pose_msg_to_transform(m, child_frame="bone")[2]: m for m in poses}
+    finally:
+        node.close()
+        ex.shutdown()
+        node.destroy_node()
+        src.destroy_node()
+    s = json.loads(summary.read_text())
+    assert s["exposure_ms"] == 6.0 and s["exposure_source"] == "parameter exposure_ms"
+    assert [(f["index"], f["smear"]) for f in s["frames"]] == [(3, "forward"), (4, "central"), (5, "backward")]
+    # 30 mm per 66.7 ms for 6 ms is 2.7 mm, magnified 1400/1100 over 1.28 mm pixels: 2.68 px along x,
+    # above the 2.5 px from which the metric smears
+    assert all(2.6 < abs(f["smear_px"][0]) < 2.75 and abs(f["smear_px"][1]) < 0.05 for f in s["frames"])
+    # the poses are the core's for the same inputs in the same order
+    from fluo_common.io.volume import read_volume
+
+    same = RenderModel.from_volume(read_volume(root / "bone" / "femur.nii.gz"))
+    core = RegisterStream(same, RegisterConfig(metric="ned", max_evals_stage=30), StreamConfig(exposure_ms=6.0))
+    core.set_intrinsics(K)
+    jobs = []
+    for k in (3, 4, 5):
+        core.add_image(k, 1_000_000_000 + k * 66_666_667, images[k])
+        T0, _, _ = pose_msg_to_transform(transform_to_pose_msg(inits[k], 0, index=k), child_frame="bone")
+        jobs += core.add_init(k, T0, 1_000_000_000 + k * 66_666_667)
+    jobs += core.flush()
+    for j in jobs:
+        T, _, _ = pose_msg_to_transform(got[j.index], child_frame="bone")
+        dt, dr = T.distance_to(core.run(j)[0].T_cam_from_bone.relabel(to_frame=CAM))
+        assert dt < 1e-3 and dr < 1e-4, (j.index, dt, dr)

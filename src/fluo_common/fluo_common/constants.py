@@ -6,7 +6,7 @@ thing once"); these are the ones the stages, the phantom and the readers share.
 
 from __future__ import annotations
 
-__all__ = ["BEAD_DIAMETER_MM", "MAD_TO_SIGMA", "NS_PER_MS", "NS_PER_S", "NS_PER_US"]
+__all__ = ["BEAD_DIAMETER_MM", "MAD_TO_SIGMA", "MM_PER_M", "NS_PER_MS", "NS_PER_S", "NS_PER_US"]
 
 #: Nanoseconds per second: the cores keep time as integer nanoseconds (MoCap clock, DESIGN.md, Time).
 NS_PER_S = 1_000_000_000
@@ -14,6 +14,8 @@ NS_PER_S = 1_000_000_000
 NS_PER_MS = 1_000_000
 #: Nanoseconds per microsecond.
 NS_PER_US = 1_000
+#: Millimetres per metre: the cores work in mm, ROS messages carry metres (REP 103).
+MM_PER_M = 1000.0
 
 #: Scale from the median absolute deviation to the standard deviation of normally distributed noise,
 #: ``sigma = MAD_TO_SIGMA * median(|x - median(x)|)`` (1 / Phi^-1(3/4) = 1.4826): the robust noise

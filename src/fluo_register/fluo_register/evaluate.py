@@ -42,6 +42,7 @@ Examples::
     fluo eval register runs/walk --strategies mocap_normal,tracking --metrics sm --masks runs/pred
     fluo eval register runs/walk --metrics sm,sm+ned,ncc --masks runs/latest/walk.mcap
     fluo eval register runs/walk --frames 20 --plots runs/walk/plots
+    fluo eval register runs/walk --bag runs/walk.mcap         # score what `fluo run --record` published
 """
 
 from __future__ import annotations
@@ -71,7 +72,8 @@ from fluo_register.optimise import (
 from fluo_register.render import RenderModel
 from fluo_register.stream import StreamConfig
 
-__all__ = ["ACCEPTANCE", "STRATEGIES", "SUCCESS", "THESIS", "evaluate_session", "main", "write_plots"]
+__all__ = ["ACCEPTANCE", "STRATEGIES", "SUCCESS", "THESIS", "evaluate_recording", "evaluate_session", "main",
+           "write_plots"]
 
 #: Start strategies.
 STRATEGIES = ("reference", "mocap_normal", "mocap_large", "tracking")
@@ -446,6 +448,102 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
     return report, rows
 
 
+def evaluate_recording(session_path: str | Path, bag: str | Path, *, calibration: str | Path | None = None
+                       ) -> tuple[dict, list[dict]]:
+    """Score what the graph published: the ``/register/pose`` (and ``/init/pose``) of a ``fluo run --record``
+    bag against the same answer key and bands as :func:`evaluate_session`; nothing is registered here.
+
+    Parameters
+    ----------
+    session_path : path
+        The phantom walk session the graph ran on.
+    bag : path
+        Its MCAP recording.
+    calibration : path, optional
+        Instead of the session's ``calibration.file`` (the camera the graph used).
+
+    Returns
+    -------
+    report : dict
+        ``registered`` (frames with a ``/register/pose``), ``success_rate`` / ``strict_rate`` and
+        ``mean_abs_error_knee`` of the registered poses, the same of the initial poses they started from
+        (``init``), ``not_registered`` (frames with an ``/init/pose`` and no ``/register/pose``) and
+        ``misses`` (registered frames outside the success band).
+    rows : list of dict
+        One per registered frame: ``index``, ``error_knee``, ``success``, ``strict`` and the initial
+        pose's ``init_error_knee`` / ``init_success``.
+    """
+    from fluo_common.io.dicom import read_fluoro
+    from fluo_common.io.recorded import poses_from_bag
+    from fluo_common.io.volume import read_volume
+    from fluo_init.evaluate import lab_initial_poses
+
+    session = load_session(session_path)
+    registered = poses_from_bag(bag, "/register/pose")
+    inits = poses_from_bag(bag, "/init/pose")
+    if not registered:
+        raise ValueError(f"--bag {bag}: the bag has no /register/pose message (was the registration node in "
+                         "the run, and the bag recorded with --record?)")
+    lab = lab_initial_poses(session, calibration=calibration)
+    series = read_fluoro(session.fluoro_path)
+    K = lab.intrinsics
+    if (K.height_px, K.width_px) != (series.rows, series.columns):
+        K = K.scaled(series.columns / K.width_px)
+    bone_volume = read_volume(session.bone_path)
+    centre = RenderModel.from_volume(bone_volume).centre_mm
+    ijk = np.argwhere(np.asarray(bone_volume.data) > 0.5)
+    points = bone_volume.voxel_to_bone(ijk[:: max(1, len(ijk) // 4000)].astype(float))
+    acq = sorted(set(registered) | set(inits))
+    answer_key, camera_frame = _truth_for_comparison(session, acq, lab.T_cam_from_mocap, K, points, centre)
+    rows = []
+    for k in sorted(registered):
+        e = _errors(registered[k][1].relabel(to_frame="cam"), answer_key[k], centre)["knee"]
+        row = {"index": k, "error_knee": e.round(4).tolist(), "success": _success(e),
+               "strict": _success(e, ACCEPTANCE)}
+        if k in inits:
+            ei = _errors(inits[k][1].relabel(to_frame="cam"), answer_key[k], centre)["knee"]
+            row |= {"init_error_knee": ei.round(4).tolist(), "init_success": _success(ei)}
+        rows.append(row)
+
+    def cell(errors: list, ok: list, strict: list | None = None) -> dict:
+        a = np.abs(np.array(errors))
+        out = {"n": len(errors), "success_rate": round(float(np.mean(ok)), 4),
+               "mean_abs_error_knee": dict(zip(_DOF, np.round(a.mean(0), 3).tolist(), strict=True))}
+        return out | ({"strict_rate": round(float(np.mean(strict)), 4)} if strict is not None else {})
+
+    with_init = [r for r in rows if "init_error_knee" in r]
+    report = {
+        "session": str(session.root), "bag": str(bag), "camera": lab.camera,
+        "success_thresholds": SUCCESS, "strict_thresholds": ACCEPTANCE,
+        "registered": len(rows), "initial_poses": len(inits),
+        "register": cell([r["error_knee"] for r in rows], [r["success"] for r in rows], [r["strict"] for r in rows]),
+        "init": cell([r["init_error_knee"] for r in with_init], [r["init_success"] for r in with_init])
+        if with_init else {"n": 0},
+        "not_registered": sorted(set(inits) - set(registered)),
+        "misses": [r["index"] for r in rows if not r["success"]],
+        "camera_frame": camera_frame, "euler_order": "ZXY",
+    }
+    return report, rows
+
+
+def _recording_table(report: dict) -> str:
+    lines = [f"session {report['session']}, bag {report['bag']}: {report['registered']} /register/pose, "
+             f"{report['initial_poses']} /init/pose",
+             f"{'poses':<10}{'n':>4}{'x':>7}{'y':>7}{'z':>7}{'rx':>7}{'ry':>7}{'rz':>7}{'succ':>7}{'strict':>7}"
+             "   (mean |error| at the knee: mm, deg)"]
+    for name in ("register", "init"):
+        c = report[name]
+        if not c.get("n"):
+            continue
+        e = c["mean_abs_error_knee"]
+        strict = f"{c['strict_rate']:7.2f}" if "strict_rate" in c else f"{'-':>7}"
+        lines.append(f"{name:<10}{c['n']:>4}" + "".join(f"{e[k]:7.2f}" for k in _DOF)
+                     + f"{c['success_rate']:7.2f}{strict}")
+    lines.append(f"outside the success band: {report['misses'] or 'none'}; initial pose but no registered "
+                 f"pose: {report['not_registered'] or 'none'}")
+    return "\n".join(lines)
+
+
 def write_plots(report: dict, rows: list[dict], out_dir: str | Path) -> list[Path]:
     """Figure 3.6 analogue (per-frame signed errors per DoF, one panel per DoF, each strategy x metric)
     and Figure 3.7 analogue (mean +- SD of the absolute errors per DoF per condition)."""
@@ -549,10 +647,24 @@ def main(argv: list[str] | None = None) -> int:
                    help="the fluoroscope's exposure time: smear each rendering by the bone's motion during it, "
                         "from the MoCap initial poses of the neighbouring frames (default: no smear; the "
                         "realistic phantom exposes 6 ms)")
+    p.add_argument("--bag", metavar="RUN.mcap",
+                   help="score the graph instead: the /register/pose (and /init/pose) a `fluo run --record` "
+                        "recorded, against the same truth and bands; registers nothing (--strategies, "
+                        "--metrics, --frames, --exposure-ms, --plots do not apply)")
     p.add_argument("--json", action="store_true", help="print the JSON report instead of the table")
     p.add_argument("--out", help="also write the JSON report (with every registration) to this file")
     p.add_argument("--plots", help="write register_errors.png and register_summary.png to this folder")
     a = p.parse_args(argv)
+    if a.bag:
+        try:
+            report, rows = evaluate_recording(a.session, a.bag, calibration=a.calibration)
+        except ValueError as exc:
+            print(f"fluo eval register: error: {exc}", file=sys.stderr)
+            return 2
+        if a.out:
+            Path(a.out).write_text(json.dumps(report | {"frames": rows}, indent=2, default=float))
+        print(json.dumps(report, indent=2, default=float) if a.json else _recording_table(report))
+        return 0
     try:
         report, rows = evaluate_session(
             a.session, calibration=a.calibration, strategies=tuple(s for s in a.strategies.split(",") if s),

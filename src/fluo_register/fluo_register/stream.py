@@ -8,20 +8,37 @@ frame's pose moved by the MoCap motion between the two exposures
 (:func:`fluo_register.optimise.tracking_start`) when that frame registered with quality "good" or
 "check" and is at most ``tracking_max_gap`` indices back; else the initial pose.
 
+Motion smear (docs/registration.md, "Motion smear"). With an exposure time (``exposure_ms`` > 0), a
+complete frame k is held until frame k+1's initial pose arrives, so that the bone's image velocity is
+the central difference of the neighbouring initial poses (:func:`fluo_register.optimise.exposure_smear_px`,
+the same estimate as ``fluo eval register --exposure-ms``). It is released one-sided (backward) as soon as
+an initial pose of a later frame arrives instead (the initializer publishes in index order, so k+1 will
+not come), or ``smear_wait_s`` after it became complete with the worker idle (the last frame of a
+stream; while the worker is busy the wait starts again, see :meth:`RegisterStream.tick`). Each frame's record
+says which difference it got (``smear``: central, backward, forward or none) and the smear in px.
+
 Nothing is dropped silently: every frame that never became ready is listed at the end with what it
 was waiting for (:meth:`RegisterStream.summary`).
 """
 
 from __future__ import annotations
 
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from fluo_common.camera import Intrinsics
+from fluo_common.camera import Intrinsics, project_points
 from fluo_common.transforms import Pose6, RigidTransform
 from fluo_register.metrics import parse_metric
-from fluo_register.optimise import RegisterConfig, Registrar, RegistrationResult, tracking_start
+from fluo_register.optimise import (
+    RegisterConfig,
+    Registrar,
+    RegistrationResult,
+    exposure_smear_px,
+    tracking_start,
+)
 from fluo_register.render import RenderModel
 
 __all__ = ["STARTS", "TRACKING_DEPTHS", "FrameJob", "RegisterStream", "StreamConfig"]
@@ -49,12 +66,23 @@ class StreamConfig:
         registered pose, as the rest of the start.
     keep : int
         Frames kept waiting for their missing parts before the oldest is reported as never ready.
+    exposure_ms : float
+        The fluoroscope's exposure (pulse) time, ms: each frame's renderings are smeared by the bone's
+        image motion during it (module docstring). 0: no smear. Negative (the default): from the
+        fluoroscopy's DICOM header (ExposureTimeInuS or ExposureTime), given to :class:`RegisterStream`
+        as ``exposure_ms`` by whoever reads it (the registration node); no smear when the header has none.
+    smear_wait_s : float
+        With a smear, how long (s, wall clock) a complete frame waits for the next frame's initial pose,
+        once the worker has nothing else in hand (:meth:`RegisterStream.tick`), before it is registered
+        with a one-sided difference.
     """
 
     start: str = "init"
     tracking_max_gap: int = 2
     tracking_depth: str = "init"
     keep: int = 256
+    exposure_ms: float = -1.0
+    smear_wait_s: float = 1.0
 
     def __post_init__(self) -> None:
         if self.start not in STARTS:
@@ -63,6 +91,8 @@ class StreamConfig:
             raise ValueError(f"tracking_depth must be one of {', '.join(TRACKING_DEPTHS)}; got {self.tracking_depth!r}")
         if self.tracking_max_gap < 1 or self.keep < 1:
             raise ValueError("tracking_max_gap and keep must be >= 1")
+        if not np.isfinite(self.exposure_ms) or not self.smear_wait_s >= 0:
+            raise ValueError("exposure_ms must be finite and smear_wait_s >= 0")
 
 
 @dataclass
@@ -75,6 +105,8 @@ class FrameJob:
     frame_id: str = "xray_detector"
     T_init: RigidTransform | None = None
     mask: np.ndarray | None = None
+    smear_px: tuple[float, float] | None = None
+    smear: str = "off"
 
     def missing(self, need_mask: bool, intrinsics: Intrinsics | None) -> list[str]:
         out = []
@@ -97,6 +129,10 @@ class _Done:
     start: str
 
 
+#: What a held frame waits for (:meth:`RegisterStream.waiting`).
+_HELD_FOR = "next frame's initial pose (for the motion smear)"
+
+
 class RegisterStream:
     """Joins inputs by index and registers ready frames (call :meth:`run` on a worker thread).
 
@@ -105,10 +141,18 @@ class RegisterStream:
     model : RenderModel
     config : RegisterConfig
     stream : StreamConfig
+    T_bone_from_model : RigidTransform, optional
+        The render model's frame in ``files.bone``'s frame (:func:`fluo_register.model.session_model`).
+    exposure_ms : float, optional
+        The exposure time read from the fluoroscopy (DICOM header), used when ``stream.exposure_ms`` is
+        negative ("from the fluoroscopy"); None there: no smear.
+    clock : callable, optional
+        Seconds, monotonic (``time.monotonic``); for :attr:`StreamConfig.smear_wait_s`.
     """
 
     def __init__(self, model: RenderModel, config: RegisterConfig, stream: StreamConfig = StreamConfig(), *,
-                 T_bone_from_model: RigidTransform | None = None):
+                 T_bone_from_model: RigidTransform | None = None, exposure_ms: float | None = None,
+                 clock: Callable[[], float] = time.monotonic):
         self.model = model
         self.T_bone_from_model = T_bone_from_model or RigidTransform.identity("bone", "bone")
         self.config = config
@@ -119,6 +163,20 @@ class RegisterStream:
         self._done: dict[int, _Done] = {}
         self.never_ready: list[dict] = []
         self.need_mask = "sm" in parse_metric(config.metric)
+        given = stream.exposure_ms if stream.exposure_ms >= 0 else exposure_ms
+        if given is not None and not (np.isfinite(given) and given >= 0):
+            raise ValueError(f"exposure_ms must be >= 0, got {given!r}")
+        #: The exposure time in use, ms (0: no smear).
+        self.exposure_ms = float(given or 0.0)
+        self._clock = clock
+        self._held: dict[int, tuple[FrameJob, float]] = {}  # complete, waiting for frame k+1's initial pose
+        self._inits: dict[int, tuple[int, RigidTransform]] = {}  # every frame's initial pose, for the smear
+        self._last_init = -1
+
+    @property
+    def held(self) -> int:
+        """Complete frames held for the next frame's initial pose (motion smear)."""
+        return len(self._held)
 
     # ------------------------------------------------------------ inputs (return ready jobs)
     def set_intrinsics(self, K: Intrinsics) -> list[FrameJob]:
@@ -143,7 +201,17 @@ class RegisterStream:
         j.stamp_ns, j.image, j.frame_id = stamp_ns, image, frame_id
         return self._ready(index)
 
-    def add_init(self, index: int, T_cam_from_bone: RigidTransform) -> list[FrameJob]:
+    def add_init(self, index: int, T_cam_from_bone: RigidTransform, stamp_ns: int | None = None, *,
+                 mine: bool = True) -> list[FrameJob]:
+        """An initial pose; ``stamp_ns`` (its exposure time) is needed for the smear. ``mine`` False: a
+        frame another worker registers, kept only for its neighbours' smear."""
+        if stamp_ns is not None:
+            self._inits[index] = (int(stamp_ns), T_cam_from_bone)
+            self._last_init = max(self._last_init, index)
+            while len(self._inits) > 16:
+                self._inits.pop(min(self._inits))
+        if not mine:
+            return self._release()
         self._job(index).T_init = T_cam_from_bone
         return self._ready(index)
 
@@ -157,11 +225,63 @@ class RegisterStream:
         for k in sorted(keys):
             j = self._jobs.get(k)
             if j is not None and not j.missing(self.need_mask, self.intrinsics):
-                out.append(self._jobs.pop(k))
+                self._jobs.pop(k)
+                if self.exposure_ms > 0:
+                    self._held[k] = (j, self._clock() + self.stream.smear_wait_s)
+                else:
+                    out.append(j)
+        return out + self._release()
+
+    def tick(self, busy: bool = False) -> list[FrameJob]:
+        """Held frames whose wait for the next initial pose is over (call it now and then).
+
+        ``busy``: the worker has frames in hand. The wait then starts again: a ``--fast`` replay holds
+        back while the worker is behind (the held frame counts as outstanding), so the next initial pose
+        cannot come before the worker catches up, and a one-sided difference would be taken for nothing.
+        """
+        if busy:
+            restart = self._clock() + self.stream.smear_wait_s
+            self._held = {k: (j, max(d, restart)) for k, (j, d) in self._held.items()}
+        return self._release()
+
+    def flush(self) -> list[FrameJob]:
+        """Every held frame, with whatever difference it can have now (the end of a stream)."""
+        return self._release(everything=True)
+
+    def _release(self, everything: bool = False) -> list[FrameJob]:
+        out = []
+        now = self._clock()
+        for k in sorted(self._held):
+            job, deadline = self._held[k]
+            if everything or (k + 1) in self._inits or self._last_init > k or now >= deadline:
+                del self._held[k]
+                self._set_smear(job)
+                out.append(job)
         return out
 
+    def _set_smear(self, job: FrameJob) -> None:
+        """The bone's image motion during ``job``'s exposure, from the initial poses of its neighbours."""
+        k = job.index
+        stamp = self._inits.get(k, (job.stamp_ns, job.T_init))[0]
+        near = [self._inits.get(k - 1), (stamp, job.T_init), self._inits.get(k + 1)]
+        if stamp is None or (near[0] is None and near[2] is None):
+            job.smear, job.smear_px = "none", None
+            return
+        try:
+            K = self._intrinsics_for(job.image.shape)
+        except ValueError:  # an image the camera does not fit: the registration itself says why
+            job.smear, job.smear_px = "none", None
+            return
+        centre = self.T_bone_from_model.apply(self.model.centre_mm)[None]
+        t = np.array([np.nan if n is None else n[0] * 1e-9 for n in near])
+        uv = np.array([[np.nan, np.nan] if n is None else project_points(centre, K, n[1])[0] for n in near])
+        d = exposure_smear_px(t, uv, 1, self.exposure_ms * 1e-3)
+        job.smear = {(True, True): "central", (True, False): "backward", (False, True): "forward"}[
+            (near[0] is not None, near[2] is not None)]
+        job.smear_px = (float(d[0]), float(d[1]))
+
     # ------------------------------------------------------------ work
-    def registrar_for(self, shape: tuple[int, int]) -> Registrar:
+    def _intrinsics_for(self, shape: tuple[int, int]) -> Intrinsics:
         K = self.intrinsics
         if K is None:
             raise ValueError("no calibrated intrinsics yet")
@@ -170,6 +290,10 @@ class RegisterStream:
             if (K.height_px, K.width_px) != tuple(shape):
                 raise ValueError(f"image is {shape[1]}x{shape[0]} px; the calibrated camera "
                                  f"{self.intrinsics.width_px}x{self.intrinsics.height_px} does not scale to it")
+        return K
+
+    def registrar_for(self, shape: tuple[int, int]) -> Registrar:
+        K = self._intrinsics_for(shape)
         if self._registrar is None or self._registrar.intrinsics != K:
             self._registrar = Registrar(self.model, K, self.config)
         return self._registrar
@@ -192,7 +316,8 @@ class RegisterStream:
         strategy used."""
         reg = self.registrar_for(job.image.shape)
         T0, how = self.start_for(job)
-        res = reg.register(job.image, T0 @ self.T_bone_from_model, mask=job.mask)
+        fixed = reg.prepare(job.image, mask=job.mask, smear_px=job.smear_px) if job.smear_px is not None else None
+        res = reg.register(job.image, T0 @ self.T_bone_from_model, mask=job.mask, fixed=fixed)
         if res.ok:
             T = res.T_cam_from_bone @ self.T_bone_from_model.inverse()
             res = replace(res, T_cam_from_bone=T, pose6=Pose6.from_T_cam_from_bone(T), T_start=T0)
@@ -203,8 +328,10 @@ class RegisterStream:
 
     def waiting(self) -> list[dict]:
         """Frames still waiting for a part, with what they wait for."""
-        return [{"index": k, "waiting_for": j.missing(self.need_mask, self.intrinsics)}
-                for k, j in sorted(self._jobs.items())]
+        out = [{"index": k, "waiting_for": j.missing(self.need_mask, self.intrinsics)}
+               for k, j in self._jobs.items()]
+        out += [{"index": k, "waiting_for": [_HELD_FOR]} for k in self._held]
+        return sorted(out, key=lambda r: r["index"])
 
 
 @dataclass
@@ -218,7 +345,7 @@ class StreamTally:
     evals: list = field(default_factory=list)
     frames: list = field(default_factory=list)
 
-    def add(self, index: int, res: RegistrationResult, how: str) -> None:
+    def add(self, index: int, res: RegistrationResult, how: str, job: FrameJob | None = None) -> None:
         self.quality[res.quality] = self.quality.get(res.quality, 0) + 1
         if res.ok:
             self.registered += 1
@@ -228,7 +355,10 @@ class StreamTally:
             self.failed += 1
         self.frames.append({"index": index, "ok": res.ok, "reason": res.reason, "start": how,
                             "quality": res.quality, "score": res.score, "n_evals": res.n_evals,
-                            "time_s": round(res.time_s, 3), "on_bound": list(res.on_bound)})
+                            "time_s": round(res.time_s, 3), "on_bound": list(res.on_bound),
+                            "smear": job.smear if job is not None else "off",
+                            "smear_px": None if job is None or job.smear_px is None
+                            else [round(v, 2) for v in job.smear_px]})
 
     def summary(self) -> dict:
         return {"registered": self.registered, "failed": self.failed, "quality": dict(self.quality),

@@ -20,6 +20,8 @@ What is read, and from where
 * Geometry: DistanceSourceToDetector -> ``sid_mm``; ImagerPixelSpacing, else PixelSpacing (also from a
   shared functional group) -> ``pixel_spacing_mm`` (row, column); DistanceSourceToPatient ->
   ``source_to_patient_mm``. Each is None when absent: never guessed.
+* Exposure: ExposureTimeInuS (us), else ExposureTime (ms) -> ``exposure_ms``, the length of one pulse
+  (the registration smears its renderings by the bone's motion during it); None when absent.
 * Privacy: only the numbers above leave this module. No dataset is kept, so patient tags (PatientName,
   PatientID, PatientBirthDate, ...) are never passed on.
 
@@ -48,7 +50,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["FluoroSeries", "read_fluoro"]
+__all__ = ["FluoroSeries", "exposure_time_ms", "read_fluoro"]
 
 _PIXEL_DATA = 0x7FE00010
 _NOT_DICOM_SUFFIXES = {".txt", ".md", ".json", ".yaml", ".yml", ".csv", ".xml", ".html", ".png", ".jpg"}
@@ -82,6 +84,7 @@ class _FileInfo:
     source_to_patient_mm: float | None
     modality: str
     series_uid: str
+    exposure_ms: float | None = None
     pixel_bytes: bytes | None = None  # the inflated native pixel data of a deflated file
 
     @property
@@ -115,6 +118,8 @@ class FluoroSeries:
         Original acquisition frame numbers (0-based), with gaps where frames are missing.
     sid_mm, source_to_patient_mm : float or None
     pixel_spacing_mm : tuple (row, col) or None
+    exposure_ms : float or None
+        Length of one exposure pulse, ms (ExposureTimeInuS, else ExposureTime), of the first file.
     bits_stored, bits_allocated : int
     photometric_interpretation : str
         MONOCHROME2 (or MONOCHROME1: then low values are bright; pixels are passed on unchanged).
@@ -144,6 +149,7 @@ class FluoroSeries:
         self.sid_mm = first.sid_mm
         self.pixel_spacing_mm = first.pixel_spacing_mm
         self.source_to_patient_mm = first.source_to_patient_mm
+        self.exposure_ms = first.exposure_ms
         self.bits_stored = first.bits_stored
         self.bits_allocated = first.bits_allocated
         self.photometric_interpretation = first.photometric
@@ -316,8 +322,50 @@ def _scan_file(path: Path) -> _FileInfo:
         pixel_spacing_mm=_spacing(ds),
         source_to_patient_mm=_opt_float(ds.get("DistanceSourceToPatient")),
         modality=str(ds.get("Modality", "")), series_uid=str(ds.get("SeriesInstanceUID", "")),
-        pixel_bytes=pixel_bytes,
+        pixel_bytes=pixel_bytes, exposure_ms=_exposure_ms(ds),
     )
+
+
+def _exposure_ms(ds) -> float | None:
+    """ExposureTimeInuS (0018,8150) / 1000, else ExposureTime (0018,1150), ms; None when absent or not
+    positive."""
+    us = _opt_float(ds.get("ExposureTimeInuS"))
+    return us / 1000.0 if us is not None else _opt_float(ds.get("ExposureTime"))
+
+
+def exposure_time_ms(path: str | os.PathLike) -> tuple[float | None, Path]:
+    """The exposure time of a fluoroscopy series from its first file's header only (no pixel data read).
+
+    Parameters
+    ----------
+    path : str or PathLike
+        A DICOM file or a folder of per-frame files (the first candidate file by name is read).
+
+    Returns
+    -------
+    (float or None, Path)
+        The exposure time in ms (ExposureTimeInuS / 1000, else ExposureTime; None when the header has
+        neither) and the file it was read from.
+
+    Raises
+    ------
+    ValueError
+        The path holds no DICOM file, or the file is not DICOM.
+    """
+    import pydicom
+    from pydicom.errors import InvalidDicomError
+
+    path = Path(path)
+    if path.is_dir():
+        files = sorted(p for p in path.iterdir() if _is_candidate(p))
+        if not files:
+            raise ValueError(f"{path}: no DICOM files in this folder")
+        path = files[0]
+    try:
+        ds = pydicom.dcmread(path, stop_before_pixels=True)
+    except (InvalidDicomError, OSError, EOFError, struct.error, ValueError) as exc:
+        raise ValueError(f"{path}: unreadable DICOM header ({exc.__class__.__name__}: {exc})") from None
+    return _exposure_ms(ds), path
 
 
 def _inflated_pixels(ds, path: Path, *, rows: int, cols: int, n_frames: int, bits: int) -> bytes:

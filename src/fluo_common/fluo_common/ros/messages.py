@@ -18,7 +18,7 @@ from sensor_msgs.msg import CameraInfo, Image, TimeReference
 from visualization_msgs.msg import Marker, MarkerArray
 
 from fluo_common.camera import Intrinsics
-from fluo_common.constants import NS_PER_S
+from fluo_common.constants import MM_PER_M, NS_PER_S
 from fluo_common.frames import CAM, MOCAP, join_frame_id, split_frame_id
 from fluo_common.transforms import RigidTransform
 
@@ -48,7 +48,6 @@ __all__ = [
     "transform_to_transform_msg",
 ]
 
-MM_PER_M = 1000.0
 MARKER_DIAMETER_M = 0.014
 _ENCODINGS = {"mono8": np.uint8, "mono16": np.uint16}
 

@@ -178,7 +178,8 @@ def write_dicom_frame(path: Path, pixels: np.ndarray, *, instance_number: int, a
     ds.RecommendedDisplayFrameRate = round(1000.0 / frame_time_ms)
     ds.KVP = "66"
     ds.XRayTubeCurrent = 40
-    ds.ExposureTime = max(1, round(exposure_ms))
+    ds.ExposureTime = round(exposure_ms)  # ms (IS); 0: the ideal phantom's instant exposure
+    ds.ExposureTimeInuS = float(exposure_ms) * 1000.0
     ds.RadiationSetting = "GR"
     ds.SamplesPerPixel = 1
     ds.PhotometricInterpretation = "MONOCHROME2"

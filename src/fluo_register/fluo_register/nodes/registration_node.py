@@ -14,10 +14,12 @@ from pathlib import Path
 
 import numpy as np
 from geometry_msgs.msg import PoseStamped
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image
 
 from fluo_common.frames import CAM
+from fluo_common.io.dicom import exposure_time_ms
 from fluo_common.ros.messages import (
     camera_info_to_intrinsics,
     image_to_msg,
@@ -63,9 +65,12 @@ class RegistrationNode(Node):
     ftol, max_evals_stage, curvature_rise, depth_halfwidth_ok_mm, ...
         The fields of :class:`fluo_register.optimise.RegisterConfig` (same names, types, defaults; every
         field is a parameter).
-    start, tracking_max_gap, keep
+    start, tracking_max_gap, keep, exposure_ms, smear_wait_s
         The fields of :class:`fluo_register.stream.StreamConfig`; ``start:=tracking`` needs
-        ``worker_count:=1``.
+        ``worker_count:=1``. ``exposure_ms`` (default -1: the fluoroscopy's DICOM header, ExposureTimeInuS
+        or ExposureTime; none there: no smear, said on ``/fluo/status``; 0: no smear) smears every
+        rendering by the bone's image motion during the exposure, which holds each frame until the next
+        frame's initial pose has come (:mod:`fluo_register.stream`).
     queue_size : int, 64
         Ready frames waiting for the worker before the oldest is dropped.
     overlay : bool, true
@@ -103,7 +108,16 @@ class RegistrationNode(Node):
         self.get_logger().info(f"bone model {sm.source}: {sm.model.n_voxels} voxels in "
                                f"{time.perf_counter() - t0:.1f} s")
         self.model_source = sm.source
-        self.stream = RegisterStream(sm.model, config, stream_config, T_bone_from_model=sm.T_bone_from_model)
+        header_ms, self.exposure_source = None, "parameter exposure_ms"
+        if stream_config.exposure_ms < 0:
+            try:
+                header_ms, where = exposure_time_ms(session.fluoro_path)
+                self.exposure_source = (f"DICOM header of {where.name}" if header_ms is not None else
+                                        f"none: {where.name} has no ExposureTime (set exposure_ms)")
+            except ValueError as exc:
+                self.exposure_source = f"none: {exc}"
+        self.stream = RegisterStream(sm.model, config, stream_config, T_bone_from_model=sm.T_bone_from_model,
+                                     exposure_ms=header_ms)
         self.config = config
         self.tally = StreamTally()
         self.publish_overlay = bool(p("overlay"))
@@ -116,6 +130,10 @@ class RegistrationNode(Node):
         self.status.set("metric", config.metric)
         self.status.set("bounds", config.bounds)
         self.status.set("start", stream_config.start)
+        self.status.set("exposure_ms", self.stream.exposure_ms)
+        self.status.set("exposure_source", self.exposure_source)
+        if self.exposure_source.startswith("none"):
+            self.status.warn(f"no motion smear: exposure time {self.exposure_source}")
         self._pose_pub = self.create_publisher(PoseStamped, "/register/pose", qos_for("/register/pose"))
         self._overlay_pub = self.create_publisher(Image, "/register/overlay", qos_for("/register/overlay"))
         # the sync releases bursts (see the segmentation node): deep reader queues
@@ -130,6 +148,9 @@ class RegistrationNode(Node):
         self._queue = WorkQueue(self._work, maxsize=max(1, int(p("queue_size"))), name="registration-worker",
                                 identify=lambda j: j.index, on_drop=on_drop, on_error=on_error,
                                 on_finished=self._report_frames)
+        if self.stream.exposure_ms > 0:  # frames held for the next initial pose are let go in time: on
+            # the steady clock, since the replay's /clock stops with the replay (and the last frame waits)
+            self.create_timer(0.1, self._on_tick, clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def _report_frames(self) -> None:
         """Frames finished with on /fluo/progress (registered, failed, dropped, another worker's, or parked
@@ -137,7 +158,7 @@ class RegistrationNode(Node):
         the work queue (issue 15)."""
         with self._lock:
             seen = self._frames_seen
-        outstanding = self._queue.outstanding()
+            outstanding = self._queue.outstanding() + self.stream.held
         report_frames(self, seen - outstanding, outstanding)
 
     # ------------------------------------------------------------ callbacks: convert, join, enqueue
@@ -177,15 +198,23 @@ class RegistrationNode(Node):
             return self.stream.add_image(index, stamp_ns, image, frame)
 
     def _on_init(self, msg: PoseStamped) -> None:
-        T, _, index = pose_msg_to_transform(msg, child_frame="bone")
+        T, stamp_ns, index = pose_msg_to_transform(msg, child_frame="bone")
         if T.to_frame != CAM:
             self.status.warn(f"/init/pose in frame {T.to_frame!r} ignored (expected 'cam#<index>')")
             return
         with self._lock:
             self.counts["init_poses"] += 1
-            if not self._mine(index):
+            # another worker's frame still counts for its neighbours' smear
+            mine = self._mine(index)
+            if index is None:
                 return
-            jobs = self.stream.add_init(index, T)
+            jobs = self.stream.add_init(index, T, stamp_ns, mine=mine)
+        self._enqueue(jobs)
+
+    def _on_tick(self) -> None:
+        busy = not self._queue.idle()
+        with self._lock:
+            jobs = self.stream.tick(busy=busy)
         self._enqueue(jobs)
 
     def _on_mask(self, msg: Image) -> None:
@@ -216,7 +245,7 @@ class RegistrationNode(Node):
     def _work(self, job: FrameJob) -> None:
         res, how = self.stream.run(job)
         with self._lock:
-            self.tally.add(job.index, res, how)
+            self.tally.add(job.index, res, how, job)
         self.status.increment(f"quality:{res.quality}")
         if not res.ok:
             self.status.warn(f"frame {job.index}: not registered: {res.reason}")
@@ -245,15 +274,19 @@ class RegistrationNode(Node):
         return self._queue.pending()
 
     def idle(self) -> bool:
-        """No ready frame waits and none is in work (the runner waits for this before it ends a run)."""
-        return self._queue.idle()
+        """No ready frame waits, none is held for the smear and none is in work (the runner waits for this
+        before it ends a run)."""
+        with self._lock:
+            held = self.stream.held
+        return not held and self._queue.idle()
 
     def summary(self) -> dict:
         q = self._queue.stats
         with self._lock:
             return {"role": ROLE, "metric": self.config.metric, "bounds": self.config.bounds,
                     "model": self.model_source,
-                    "start": self.stream.stream.start, **self.counts, **self.tally.summary(),
+                    "start": self.stream.stream.start, "exposure_ms": self.stream.exposure_ms,
+                    "exposure_source": self.exposure_source, **self.counts, **self.tally.summary(),
                     "dropped_indices": list(q.dropped_ids), "discarded_at_exit": q.discarded,
                     "max_queue": q.max_depth, "busy_s": round(q.busy_s, 3),
                     "never_ready": self.stream.never_ready + self.stream.waiting(),

@@ -1,0 +1,126 @@
+"""RegisterStream (the registration node's ROS-free core): joining by index and the motion smear's hold."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from _register_helpers import femur_like_volume
+
+from fluo_common.camera import Intrinsics, project_points
+from fluo_common.frames import CAM
+from fluo_common.transforms import RigidTransform
+from fluo_register.optimise import RegisterConfig, Registrar, exposure_smear_px
+from fluo_register.render import RenderModel, render
+from fluo_register.stream import RegisterStream, StreamConfig
+
+K = Intrinsics.from_sid(sid_mm=1400.0, pixel_spacing_mm=1.28, width_px=96, height_px=96)
+R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+PERIOD_NS = 66_666_667
+
+
+@pytest.fixture(scope="module")
+def model():
+    return RenderModel.from_volume(femur_like_volume())
+
+
+def _pose(k: int) -> RigidTransform:
+    """The bone moving 40 mm per frame along camera x (a fast swing: several px of smear in 6 ms)."""
+    return RigidTransform(R, np.array([40.0 * (k - 4), 1100.0, 10.0]), CAM, "bone")
+
+
+class Clock:
+    def __init__(self):
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def _stream(model, exposure_ms: float, clock=None, **kw) -> RegisterStream:
+    s = RegisterStream(model, RegisterConfig(metric="ned", max_evals_stage=30),
+                       StreamConfig(exposure_ms=exposure_ms, **kw), clock=clock or Clock())
+    s.set_intrinsics(K)
+    return s
+
+
+def _feed(s: RegisterStream, k: int, *, image: bool = True) -> list:
+    out = s.add_image(k, k * PERIOD_NS, np.zeros((96, 96), np.uint16)) if image else []
+    return out + s.add_init(k, _pose(k), k * PERIOD_NS)
+
+
+def test_without_an_exposure_time_a_complete_frame_is_ready_at_once(model):
+    s = _stream(model, 0.0)
+    assert s.exposure_ms == 0.0
+    jobs = _feed(s, 3)
+    assert [j.index for j in jobs] == [3] and jobs[0].smear == "off" and jobs[0].smear_px is None
+    assert s.held == 0
+    # the default (-1) takes the exposure time read from the fluoroscopy; none read: no smear
+    assert RegisterStream(model, RegisterConfig(), exposure_ms=6.0).exposure_ms == 6.0
+    assert RegisterStream(model, RegisterConfig()).exposure_ms == 0.0
+    assert RegisterStream(model, RegisterConfig(), StreamConfig(exposure_ms=2.0), exposure_ms=6.0).exposure_ms == 2.0
+    with pytest.raises(ValueError, match="exposure_ms must be >= 0"):
+        RegisterStream(model, RegisterConfig(), exposure_ms=-3.0)
+
+
+def test_a_frame_waits_for_the_next_initial_pose_and_gets_the_central_difference(model):
+    s = _stream(model, 6.0)
+    s.add_init(2, _pose(2), 2 * PERIOD_NS, mine=False)  # another worker's frame
+    assert _feed(s, 3) == [] and s.held == 1  # frame 3 holds for frame 4's initial pose
+    assert s.waiting() == [{"index": 3, "waiting_for": ["next frame's initial pose (for the motion smear)"]}]
+    jobs = _feed(s, 4)
+    assert [j.index for j in jobs] == [3] and s.held == 1  # and now 4 waits for 5
+    j = jobs[0]
+    assert j.smear == "central"
+    # the same estimate as fluo eval register's: the rotation centre projected at the neighbours' poses
+    uv = np.array([project_points(model.centre_mm[None], K, _pose(k))[0] for k in (2, 3, 4)])
+    expected = exposure_smear_px(np.array([2, 3, 4]) * PERIOD_NS * 1e-9, uv, 1, 0.006)
+    np.testing.assert_allclose(j.smear_px, expected)
+    assert abs(j.smear_px[0]) > 3.0  # 40 mm per frame: a smear the metric will use (>= 2.5 px)
+
+
+def test_a_later_frame_or_the_wait_lets_a_held_frame_go_one_sided(model):
+    clock = Clock()
+    s = _stream(model, 6.0, clock, smear_wait_s=1.0)
+    _feed(s, 3)
+    _feed(s, 4)  # releases 3 (forward: frame 2 never came)
+    jobs = _feed(s, 6)  # frame 5 has no initial pose: 6's arrival says it will not come
+    assert [(j.index, j.smear) for j in jobs] == [(4, "backward")]
+    assert s.tick() == [] and s.held == 1  # frame 6 waits for 7, within its second
+    clock.t = 0.9
+    assert s.tick(busy=True) == []  # the worker is behind: frame 7 cannot come yet, the wait starts again
+    clock.t = 1.5
+    assert s.tick() == []
+    clock.t = 1.91
+    assert [(j.index, j.smear) for j in s.tick()] == [(6, "none")]  # neither neighbour: no smear
+    # a frame released by its wait takes whichever neighbour it has
+    _feed(s, 8)
+    _feed(s, 9)
+    clock.t = 3.0
+    assert [(j.index, j.smear) for j in s.tick()] == [(9, "backward")]
+    _feed(s, 10)
+    assert [(j.index, j.smear) for j in s.flush()] == [(10, "backward")] and s.held == 0
+
+
+def test_another_workers_initial_pose_counts_for_the_smear_but_makes_no_job(model):
+    s = _stream(model, 6.0)
+    _feed(s, 4)
+    jobs = s.add_init(5, _pose(5), 5 * PERIOD_NS, mine=False)
+    assert [(j.index, j.smear) for j in jobs] == [(4, "forward")]
+    assert s.waiting() == [] and s.held == 0
+
+
+def test_run_registers_with_the_frames_smear(model):
+    s = _stream(model, 6.0)
+    image = np.clip(3700 - 40 * render(model, _pose(4), K).full(), 0, 4095).astype(np.uint16)
+    s.add_image(4, 4 * PERIOD_NS, image)
+    s.add_init(4, _pose(4), 4 * PERIOD_NS)
+    (job,) = s.add_init(5, _pose(5), 5 * PERIOD_NS, mine=False)
+    res, how = s.run(job)
+    assert res.ok and how == "init"
+    reg = Registrar(model, K, RegisterConfig(metric="ned", max_evals_stage=30))
+    fixed = reg.prepare(image, smear_px=job.smear_px)
+    assert fixed["fine"].smear_px is not None  # long enough to be applied
+    expected = reg.register(image, _pose(4), fixed=fixed)
+    assert res.score == pytest.approx(expected.score, abs=1e-12)
+    dt, dr = res.T_cam_from_bone.distance_to(expected.T_cam_from_bone)
+    assert dt < 1e-9 and dr < 1e-9
