@@ -209,6 +209,10 @@ def test_run_param_flag_reads_ros_values_and_refuses_what_it_cannot_pass():
                                                                         (-10.0, 10.5))
     assert parse_param("segmentation.model=a=b") == ("segmentation", "model", "a=b")  # the first "=" splits
     assert ros_value((-10.0, 10.5)) == "[-10.0, 10.5]" and ros_value(("a", "b")) == "[a, b]"
+    # YAML 1.1's other booleans stay strings here, and are quoted for rcl, which would read them as booleans
+    assert parse_param("initializer.bias_mode=off") == ("initializer", "bias_mode", "off")
+    assert parse_param("registration.metric=yes")[2] == "yes" and parse_param("a.b=True")[2] is True
+    assert ros_value("off") == "'off'" and ros_value("1.0") == "'1.0'" and ros_value("") == "''"
     for bad, why in [("registration.metric", "ROLE.NAME=VALUE"), ("metric=wems", "ROLE.NAME=VALUE"),
                      ("registration.metric=", "ROLE.NAME=VALUE"), ("registration.x={a: 1}", "no ROS parameter"),
                      ("registration.x=[1, a]", "one type")]:

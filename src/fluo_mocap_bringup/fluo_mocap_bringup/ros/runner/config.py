@@ -27,11 +27,28 @@ RESPAWN_BACKOFF_S = 0.5
 EXECUTORS = ("events", "single")
 
 
+def _param_loader():
+    """A YAML SafeLoader whose booleans are only true / false (any case), as YAML 1.2's core schema."""
+    import re
+
+    import yaml
+
+    class Loader(yaml.SafeLoader):
+        pass
+
+    bool_tag = "tag:yaml.org,2002:bool"
+    Loader.yaml_implicit_resolvers = {k: [r for r in v if r[0] != bool_tag]
+                                      for k, v in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+    Loader.add_implicit_resolver(bool_tag, re.compile(r"^(?:true|True|TRUE|false|False|FALSE)$"), list("tTfF"))
+    return Loader
+
+
 def parse_param(text: str) -> tuple[str, str, bool | int | float | str | tuple]:
     """One ``--param ROLE.NAME=VALUE``: the role, the ROS parameter name and its value.
 
     The value is read as ``-p NAME:=VALUE`` reads it (YAML): ``true``/``false``, an integer, a float, a
-    list of one of these (``[1.0, 2.5]``), anything else a string.
+    list of one of these (``[1.0, 2.5]``), anything else a string. Only ``true`` and ``false`` are
+    booleans (YAML 1.2): ``off``, ``on``, ``yes`` and ``no`` stay strings (``initializer.bias_mode=off``).
 
     Parameters
     ----------
@@ -56,7 +73,7 @@ def parse_param(text: str) -> tuple[str, str, bool | int | float | str | tuple]:
     if not (eq and dot and role and name and raw):
         raise ValueError(f"--param {text!r}: give ROLE.NAME=VALUE, e.g. --param registration.metric=wems")
     try:
-        value = yaml.safe_load(raw)
+        value = yaml.load(raw, Loader=_param_loader())
     except yaml.YAMLError:
         value = raw
     if isinstance(value, list):

@@ -136,13 +136,20 @@ def user_param_names(role: str, config: RunConfig) -> list[str]:
 
 
 def ros_value(v) -> str:
-    """``v`` as the value of a ``--ros-args -p name:=value`` (YAML: ``true``, ``1.0``, ``''``)."""
+    """``v`` as the value of a ``--ros-args -p name:=value`` (YAML: ``true``, ``1.0``, ``''``, ``'off'``)."""
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, float):
         return repr(v)
     if isinstance(v, str):
-        return v if v else "''"
+        import yaml
+
+        try:
+            plain = isinstance(yaml.safe_load(v), str) and yaml.safe_load(v) == v
+        except yaml.YAMLError:
+            plain = False
+        # quoted where ROS would read something else: off / on / yes / no (booleans to rcl), 1.0, ''
+        return v if v and plain else "'" + v.replace("'", "''") + "'"
     if isinstance(v, (tuple, list)):
         return "[" + ", ".join(ros_value(x) for x in v) + "]"
     return str(v)
