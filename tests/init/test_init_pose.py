@@ -157,6 +157,36 @@ def test_rigid_bias_removes_a_bone_frame_offset_while_the_bone_rotates():
     assert worst_cam > 1.0  # a camera translation cannot follow a rotating bone-frame offset
 
 
+def test_camera_bias_at_the_knee_is_not_the_rotation_error_times_the_lever_arm():
+    """Initial poses 8 deg off about the bone's x axis at a point 62 mm below the origin (the realistic
+    phantom's case, fluo_init.bias): the origin's offset moves the knee by the lever arm; measured at the
+    knee, the correction leaves the knee where it belongs, and both agree for a pure translation."""
+    from scipy.spatial.transform import Rotation
+
+    knee = np.array([-1.0, 1.7, -62.1])
+    truth = [lateral_pose(a) for a in np.linspace(-10, 30, 8)]
+    R = Rotation.from_euler("x", 8.0, degrees=True).as_matrix()
+    turn = RigidTransform(R, knee - R @ knee, BONE, BONE)  # 8 deg about the bone's x axis, at the knee
+    init = [T @ turn for T in truth]  # the knee itself is where it belongs; the rest turns about it
+    assert max(np.linalg.norm(i.apply(knee) - t.apply(knee)) for i, t in zip(init, truth, strict=True)) < 1e-9
+    at_origin = estimate_bias(init[:4], truth[:4], mode="camera")
+    at_knee = estimate_bias(init[:4], truth[:4], mode="camera", pivot_mm=knee)
+    moved = [np.linalg.norm(b.apply(i).apply(knee) - t.apply(knee)) for b in (at_origin, at_knee)
+             for i, t in [(init[6], truth[6])]]
+    assert moved[0] > 5.0 and moved[1] < 1e-9, moved  # 62 mm x sin 8 deg = 8.6 mm of lever arm
+    d = np.array([2.0, -36.4, 7.5])
+    shifted = [RigidTransform(T.R, T.t_mm - d, CAM, BONE) for T in truth]
+    for pivot in (None, knee):
+        np.testing.assert_allclose(estimate_bias(shifted, truth, pivot_mm=pivot).offset_cam_mm, d, atol=1e-9)
+    corrector = DepthBiasCorrector(pivot_mm=knee)
+    corrector.add_pair(init[0], truth[0])
+    assert np.linalg.norm(corrector.estimate.offset_cam_mm) < 1e-9
+    # depth (the node's default): the same offset, only its depth (camera y) applied
+    depth = estimate_bias(shifted, truth, mode="depth", pivot_mm=knee)
+    np.testing.assert_allclose(depth.offset_cam_mm, d, atol=1e-9)
+    np.testing.assert_allclose(depth.apply(shifted[0]).t_mm - shifted[0].t_mm, [0.0, d[1], 0.0], atol=1e-12)
+
+
 def test_depth_bias_corrector_keeps_first_or_last():
     truth = [lateral_pose(0.0, (0, 0, 0))] * 4
     init = [RigidTransform(truth[0].R, truth[0].t_mm - [0, d, 0], CAM, BONE) for d in (30, 40, 50, 60)]
@@ -168,8 +198,8 @@ def test_depth_bias_corrector_keeps_first_or_last():
         last.add_pair(i, t)
     assert first.n_pairs == 1 and first.estimate.offset_cam_mm[1] == pytest.approx(30.0)
     assert last.n_pairs == 2 and last.estimate.offset_cam_mm[1] == pytest.approx(55.0)
-    with pytest.raises(ValueError, match="camera, rigid"):
-        DepthBiasCorrector(mode="depth")
+    with pytest.raises(ValueError, match="camera, rigid, depth"):
+        DepthBiasCorrector(mode="thesis")
 
 
 # ---------------------------------------------------------------- smoothing

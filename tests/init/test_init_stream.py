@@ -83,4 +83,4 @@ def test_registered_poses_correct_the_following_frames(setup):
     np.testing.assert_allclose(out1.T_cam_from_bone.t_mm - truth[1].t_mm, offset, atol=1e-6)
     assert s.summary()["bias_pairs"] == 1
     with pytest.raises(ValueError, match="bias_mode"):
-        StreamConfig(bias_mode="depth")
+        StreamConfig(bias_mode="thesis")

@@ -8,10 +8,24 @@ of the same frames is measured and removed from the following frames.
 Models
 ------
 ``camera`` (default, what the thesis' table shows): a constant translation in the camera frame,
-    ``d = mean_k (t_reg,k - t_init,k)`` with ``t`` the bone origin in the camera frame
-    (``T_cam_from_bone.t_mm``, the DiffDRR ``t_used``); corrected ``t = t_init + d``, rotation kept.
-    Exact for an error of the camera pose's translation (an SID error seen through PnP is mostly
-    that) and for a bone-frame offset while the bone does not rotate much.
+    ``d = mean_k (T_reg,k p - T_init,k p)`` measured at a bone point ``p`` (``pivot_mm``; the bone
+    origin by default, i.e. ``t_reg - t_init`` of ``T_cam_from_bone.t_mm``, the DiffDRR ``t_used``);
+    corrected ``t = t_init + d``, rotation kept. Exact for an error of the camera pose's translation (an
+    SID error seen through PnP is mostly that) at any ``p``, and for a bone-frame offset while the bone
+    does not rotate much. Where the initial rotation is off, the offset of a point far from the knee is
+    mostly that rotation times the lever arm: on the realistic phantom (seed 5, initial poses 8 deg off
+    about the bone's x axis, the origin 62 mm above the knee) the origin's offset of 20 registered
+    frames, applied to the next six, moved their knee 5.7 mm further off in x and took five of six
+    outside the registration's Normal bounds.
+``depth`` (the initializer node's default): the ``camera`` offset measured at ``pivot_mm`` (the node
+    gives the epicondyle midpoint, where the registration measures), and only its depth component
+    (camera y) applied. The thesis's bias is a depth bias, and depth is what a single-plane
+    registration hardly sees; the in-plane offset between MoCap and registered poses follows the
+    soft-tissue artefact through the gait cycle (seed 5: -7 to +10 mm in x at the knee), so a mean of
+    it is no constant to remove, and the registration finds the in-plane position from the image
+    anyway. In the graph on seed 5 (20 frames, NCC, MoCap starts), the registration succeeded on 12
+    frames with ``camera`` at the origin, 14 with ``camera`` at the knee, 15 with ``rigid`` and 16
+    with no correction (the phantom has no systematic depth bias to remove).
 ``rigid``: a constant rigid offset in the bone frame, ``C_k = T_init,k^-1 T_reg,k``, averaged
     (rotation mean of the ``C_k``, mean translation); corrected ``T_init C``. Exact for cube
     construction errors (a constant misplacement of the anatomical frame on the bone) whatever the
@@ -34,7 +48,7 @@ from fluo_common.transforms import RigidTransform
 
 __all__ = ["BIAS_MODES", "BiasEstimate", "DepthBiasCorrector", "estimate_bias"]
 
-BIAS_MODES = ("camera", "rigid")
+BIAS_MODES = ("camera", "rigid", "depth")
 _KEEP = ("first", "last")
 
 
@@ -44,7 +58,7 @@ class BiasEstimate:
 
     Attributes
     ----------
-    mode : {"camera", "rigid"}
+    mode : {"camera", "rigid", "depth"}
     n_pairs : int
         Pairs it was estimated from.
     offset_cam_mm : ndarray, shape (3,)
@@ -63,15 +77,17 @@ class BiasEstimate:
 
     def apply(self, T_cam_from_bone: RigidTransform) -> RigidTransform:
         """Corrected ``T_cam_from_bone``."""
-        if self.mode == "camera":
-            return RigidTransform(T_cam_from_bone.R, T_cam_from_bone.t_mm + self.offset_cam_mm,
+        if self.mode in ("camera", "depth"):
+            d = self.offset_cam_mm if self.mode == "camera" else np.array([0.0, self.offset_cam_mm[1], 0.0])
+            return RigidTransform(T_cam_from_bone.R, T_cam_from_bone.t_mm + d,
                                   T_cam_from_bone.to_frame, T_cam_from_bone.from_frame)
         C = self.correction.relabel(to_frame=T_cam_from_bone.from_frame, from_frame=T_cam_from_bone.from_frame)
         return T_cam_from_bone @ C
 
 
 def estimate_bias(
-    initial: list[RigidTransform], registered: list[RigidTransform], *, mode: str = "camera"
+    initial: list[RigidTransform], registered: list[RigidTransform], *, mode: str = "camera",
+    pivot_mm: np.ndarray | None = None,
 ) -> BiasEstimate:
     """Offset between paired initial and registered ``T_cam_from_bone`` (module docstring).
 
@@ -79,7 +95,9 @@ def estimate_bias(
     ----------
     initial, registered : list of RigidTransform
         Same length, same frames (pair k = the same fluoroscopy frame).
-    mode : {"camera", "rigid"}
+    mode : {"camera", "rigid", "depth"}
+    pivot_mm : ndarray, shape (3,), optional
+        The bone point (bone frame, mm) the camera-frame offset is measured at; None: the bone origin.
 
     Raises
     ------
@@ -91,7 +109,8 @@ def estimate_bias(
     if len(initial) != len(registered) or not initial:
         raise ValueError(f"need equal, non-zero numbers of initial and registered poses, got "
                          f"{len(initial)} and {len(registered)}")
-    d = np.array([r.t_mm - i.t_mm for i, r in zip(initial, registered, strict=True)])
+    p = np.zeros(3) if pivot_mm is None else np.asarray(pivot_mm, float).reshape(3)
+    d = np.array([r.apply(p) - i.apply(p) for i, r in zip(initial, registered, strict=True)])
     correction = None
     if mode == "rigid":
         Cs = [(i.inverse() @ r) for i, r in zip(initial, registered, strict=True)]
@@ -107,14 +126,17 @@ class DepthBiasCorrector:
 
     Parameters
     ----------
-    mode : {"camera", "rigid"}
+    mode : {"camera", "rigid", "depth"}
     max_pairs : int, optional
         How many pairs to keep (None = all).
     keep : {"first", "last"}
         With ``max_pairs``: freeze on the first pairs (reference frames) or keep a running window.
+    pivot_mm : ndarray, shape (3,), optional
+        Where the ``camera`` offset is measured (:func:`estimate_bias`); None: the bone origin.
     """
 
-    def __init__(self, *, mode: str = "camera", max_pairs: int | None = None, keep: str = "last"):
+    def __init__(self, *, mode: str = "camera", max_pairs: int | None = None, keep: str = "last",
+                 pivot_mm: np.ndarray | None = None):
         if mode not in BIAS_MODES:
             raise ValueError(f"bias mode must be one of {', '.join(BIAS_MODES)}; got {mode!r}")
         if keep not in _KEEP:
@@ -122,6 +144,7 @@ class DepthBiasCorrector:
         if max_pairs is not None and max_pairs < 1:
             raise ValueError(f"max_pairs must be at least 1 or None, got {max_pairs}")
         self.mode = mode
+        self.pivot_mm = None if pivot_mm is None else np.asarray(pivot_mm, float).reshape(3)
         self.max_pairs = max_pairs
         self.keep = keep
         self._pairs: deque[tuple[RigidTransform, RigidTransform]] = deque(
@@ -144,7 +167,7 @@ class DepthBiasCorrector:
             return False
         self._pairs.append((initial, registered))
         ini, reg = zip(*self._pairs, strict=True)
-        self._estimate = estimate_bias(list(ini), list(reg), mode=self.mode)
+        self._estimate = estimate_bias(list(ini), list(reg), mode=self.mode, pivot_mm=self.pivot_mm)
         return True
 
     def correct(self, T_cam_from_bone: RigidTransform) -> RigidTransform:

@@ -116,6 +116,12 @@ class ReferenceCube:
     lateral_mm: np.ndarray
 
     @property
+    def epicondyle_midpoint_mm(self) -> np.ndarray:
+        """Midpoint of the two epicondyles, shape (3,): the knee point the depth-bias correction is
+        measured at (:mod:`fluo_init.bias`)."""
+        return (np.asarray(self.medial_mm, float) + np.asarray(self.lateral_mm, float)) / 2.0
+
+    @property
     def u(self) -> np.ndarray:
         return self.axes[0]
 

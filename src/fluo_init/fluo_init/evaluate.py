@@ -393,8 +393,11 @@ def evaluate_session(
     if reg is not None:
         for mode in BIAS_MODES:
             for ref in ("running", "first"):
+                # camera and rigid as the thesis measures (at the bone origin, t_used); depth at the knee,
+                # as the initializer node corrects (fluo_init.bias)
                 corr = DepthBiasCorrector(mode=mode, max_pairs=bias_frames if ref == "first" else None,
-                                          keep="first")
+                                          keep="first",
+                                          pivot_mm=bone.cube.epicondyle_midpoint_mm if mode == "depth" else None)
                 rows, rows_true, used = [], [], []
                 for i in ok_idx:
                     reg_T = reg.get(int(acq_p[i]))

@@ -61,9 +61,10 @@ class StreamConfig:
 
     Attributes
     ----------
-    bias_mode : {"off", "camera", "rigid"}
-        Depth-bias correction from registered poses (:mod:`fluo_init.bias`, thesis 3.2.2). The
-        default ``camera`` does nothing until ``/register/pose`` pairs arrive.
+    bias_mode : {"off", "camera", "rigid", "depth"}
+        Depth-bias correction from registered poses (:mod:`fluo_init.bias`, thesis 3.2.2), measured at
+        the epicondyle midpoint of the bone cube. The default ``depth`` corrects only the depth (camera
+        y) and does nothing until ``/register/pose`` pairs arrive.
     bias_max_pairs : int, optional
         Pairs the bias estimate keeps (None = all); with ``bias_keep="first"`` the first ones.
     bias_keep : {"first", "last"}
@@ -75,7 +76,7 @@ class StreamConfig:
         Raw initial poses kept for pairing with registrations.
     """
 
-    bias_mode: str = "camera"
+    bias_mode: str = "depth"
     bias_max_pairs: int | None = None
     bias_keep: str = "last"
     smoothing_time_constant_s: float = 0.0
@@ -107,7 +108,8 @@ class InitStream:
         self.config = config
         self.initializer = initializer
         self.bias = None if config.bias_mode == "off" else DepthBiasCorrector(
-            mode=config.bias_mode, max_pairs=config.bias_max_pairs, keep=config.bias_keep)
+            mode=config.bias_mode, max_pairs=config.bias_max_pairs, keep=config.bias_keep,
+            pivot_mm=initializer.bone.cube.epicondyle_midpoint_mm)  # the offset at the knee (fluo_init.bias)
         self.smoother = ExponentialPoseSmoother(time_constant_s=config.smoothing_time_constant_s)
         self.T_cam_from_mocap: RigidTransform | None = None
         self._pending: deque[tuple[int | None, int | None, dict]] = deque()

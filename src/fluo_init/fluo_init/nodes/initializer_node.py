@@ -55,7 +55,7 @@ class InitializerNode(Node):
         fallback) or ras_superior.
     bias_mode, bias_max_pairs, bias_keep, smoothing_time_constant_s, pending_max, keep_raw
         The fields of :class:`fluo_init.stream.StreamConfig` (same names, types and defaults, declared
-        from the dataclass): depth-bias correction from registered frames (off, camera or rigid; the
+        from the dataclass): depth-bias correction from registered frames (off, camera, rigid or depth; the
         pairs kept, unset = all; first or last), causal smoothing time constant (0 = off), frames kept
         while no camera has arrived, raw poses kept for pairing with registrations.
     summary_json : string, ""
