@@ -55,6 +55,14 @@ def session(tmp_path_factory):
     return root, RenderModel.from_volume(vol)
 
 
+def _close(node, ex, src) -> None:
+    """The node's summary written, the executor and both nodes gone."""
+    node.close()
+    ex.shutdown()
+    node.destroy_node()
+    src.destroy_node()
+
+
 def test_registration_node_registers_each_frame_with_an_initial_pose(ctx, session, tmp_path):
     from fluo_register.nodes.registration_node import RegistrationNode
 
@@ -114,10 +122,7 @@ def test_registration_node_registers_each_frame_with_an_initial_pose(ctx, sessio
         ov, _, idx = msg_to_image(overlays[0])
         assert ov.dtype == np.uint8 and ov.shape == (160, 160) and (ov == 255).any() and idx in (3, 5)
     finally:
-        node.close()
-        ex.shutdown()
-        node.destroy_node()
-        src.destroy_node()
+        _close(node, ex, src)
     s = json.loads(summary.read_text())
     assert s["registered"] == 2 and s["published"] == 2 and s["dropped"] == 0
     assert s["never_ready"] == [{"index": 4, "waiting_for": ["initial pose (/init/pose)"]}]
@@ -173,10 +178,7 @@ def test_with_an_exposure_time_each_frame_waits_for_its_neighbour_and_is_smeared
         assert spin_until(ex, lambda: len(poses) == 3 and node.idle(), timeout_s=120)
         got = {pose_msg_to_transform(m, child_frame="bone")[2]: m for m in poses}
     finally:
-        node.close()
-        ex.shutdown()
-        node.destroy_node()
-        src.destroy_node()
+        _close(node, ex, src)
     s = json.loads(summary.read_text())
     assert s["exposure_ms"] == 6.0 and s["exposure_source"] == "parameter exposure_ms"
     assert [(f["index"], f["smear"]) for f in s["frames"]] == [(3, "forward"), (4, "central"), (5, "backward")]
