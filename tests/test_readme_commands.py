@@ -356,6 +356,18 @@ def test_the_foxglove_layouts_topics_are_in_the_recording(ws):
     assert {m.encoding for m in topics["/register/overlay"]} <= {"mono8", "rgb8", "mono16"}
 
 
+@runs("fluo eval register lab/P001/walk01 --bag runs/P001_walk01.mcap")
+def test_eval_register_scores_what_the_recorded_graph_published(ws):
+    bag = ws.path("runs/P001_walk01.mcap")
+    if not bag.is_file():
+        pytest.fail("the recording of test_run_records_the_whole_graph is missing (run this file as a whole)")
+    topics = _topics(bag)
+    out = ws.sh("fluo eval register lab/P001/walk01 --bag runs/P001_walk01.mcap").stdout
+    head = out.splitlines()[0]
+    assert head.endswith(f": {len(topics['/register/pose'])} /register/pose, {len(topics['/init/pose'])} /init/pose")
+    assert any(line.startswith("register ") for line in out.splitlines()), out
+
+
 @runs("fluo eval init lab/P001/walk01 --json")
 def test_eval_init_against_the_truth(ws):
     out = json.loads(ws.sh("fluo eval init lab/P001/walk01 --json").stdout)
