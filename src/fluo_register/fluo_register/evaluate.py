@@ -229,6 +229,24 @@ def _truth_for_comparison(session: Session, acq: list[int], T_cam_from_mocap: Ri
                  "as_is_knee": dict(zip(_DOF, np.round(as_is.mean(0), 3).tolist(), strict=True))}
 
 
+def _comparison_geometry(session: Session, intrinsics: Intrinsics, shape: tuple[int, int]
+                         ) -> tuple[Intrinsics, np.ndarray, np.ndarray]:
+    """What every comparison with the answer key needs: the calibrated intrinsics at the frames' size
+    ``shape`` (rows, columns), the rotation centre of ``files.bone``'s model (the knee point the errors
+    are measured at, bone frame, mm) and about 4000 of its bone points, shape (N, 3), for
+    :func:`_truth_for_comparison`."""
+    from fluo_common.io.volume import read_volume
+
+    K = intrinsics
+    if (K.height_px, K.width_px) != tuple(shape):
+        K = K.scaled(shape[1] / K.width_px)
+    bone_volume = read_volume(session.bone_path)
+    centre = RenderModel.from_volume(bone_volume).centre_mm
+    ijk = np.argwhere(np.asarray(bone_volume.data) > 0.5)
+    points = bone_volume.voxel_to_bone(ijk[:: max(1, len(ijk) // 4000)].astype(float))
+    return K, centre, points
+
+
 def _errors(T: RigidTransform, T_true: RigidTransform, centre_mm: np.ndarray) -> dict[str, np.ndarray]:
     knee = perturbation_of(T, T_true, centre_mm)
     a = Pose6.from_T_cam_from_bone(T).as_array()
@@ -314,7 +332,6 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
     """
     from fluo_common.camera import project_points
     from fluo_common.io.dicom import read_fluoro
-    from fluo_common.io.volume import read_volume
     from fluo_init.evaluate import lab_initial_poses
 
     for s in strategies:
@@ -343,16 +360,9 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
     if not usable:
         raise ValueError(f"{session.root}: no frame has an initial pose (see unused_frames)")
     # errors and Reference starts about one centre for every metric: that of files.bone's model
-    bone_volume = read_volume(session.bone_path)
-    centre = RenderModel.from_volume(bone_volume).centre_mm
     models: dict[str, SessionModel] = {}
-    K = lab.intrinsics
-    img0 = series.frame(pos[usable[0][0]])
-    if (K.height_px, K.width_px) != img0.shape:
-        K = K.scaled(img0.shape[1] / K.width_px)
+    K, centre, points = _comparison_geometry(session, lab.intrinsics, series.frame(pos[usable[0][0]]).shape)
     # the answer key: compared with, and the centre of the Reference starts (module docstring)
-    ijk = np.argwhere(np.asarray(bone_volume.data) > 0.5)
-    points = bone_volume.voxel_to_bone(ijk[:: max(1, len(ijk) // 4000)].astype(float))
     answer_key, camera_frame = _truth_for_comparison(session, [k for k, _ in usable], lab.T_cam_from_mocap,
                                                      K, points, centre)
     smear = {}
@@ -475,7 +485,6 @@ def evaluate_recording(session_path: str | Path, bag: str | Path, *, calibration
     """
     from fluo_common.io.dicom import read_fluoro
     from fluo_common.io.recorded import poses_from_bag
-    from fluo_common.io.volume import read_volume
     from fluo_init.evaluate import lab_initial_poses
 
     session = load_session(session_path)
@@ -486,13 +495,7 @@ def evaluate_recording(session_path: str | Path, bag: str | Path, *, calibration
                          "the run, and the bag recorded with --record?)")
     lab = lab_initial_poses(session, calibration=calibration)
     series = read_fluoro(session.fluoro_path)
-    K = lab.intrinsics
-    if (K.height_px, K.width_px) != (series.rows, series.columns):
-        K = K.scaled(series.columns / K.width_px)
-    bone_volume = read_volume(session.bone_path)
-    centre = RenderModel.from_volume(bone_volume).centre_mm
-    ijk = np.argwhere(np.asarray(bone_volume.data) > 0.5)
-    points = bone_volume.voxel_to_bone(ijk[:: max(1, len(ijk) // 4000)].astype(float))
+    K, centre, points = _comparison_geometry(session, lab.intrinsics, (series.rows, series.columns))
     acq = sorted(set(registered) | set(inits))
     answer_key, camera_frame = _truth_for_comparison(session, acq, lab.T_cam_from_mocap, K, points, centre)
     rows = []

@@ -145,7 +145,7 @@ def ros_value(v) -> str:
         import yaml
 
         try:
-            plain = isinstance(yaml.safe_load(v), str) and yaml.safe_load(v) == v
+            plain = yaml.safe_load(v) == v
         except yaml.YAMLError:
             plain = False
         # quoted where ROS would read something else: off / on / yes / no (booleans to rcl), 1.0, ''
