@@ -199,12 +199,13 @@ def test_a_killed_sync_is_restarted_locks_anew_and_the_frames_it_lost_are_named(
     from fluo_common.session import load_session
 
     n_frames = read_fluoro(load_session(walk).fluoro_path).n_frames
-    # killed on a mask, i.e. anywhere in the sync's loop (a kill on its own /sync/markers would always land
-    # between two of its publish calls)
-    # the full registration paces the replays: with the light one they had sent all 60 images before the 3rd
-    # mask (one CI run), the predecessor had paired everything and the successor nothing to do
-    rc, out = _run(walk, tmp_path, ("fluo_mocap_bringup.nodes.sync_node", "/segment/mask", Image, 3),
-                   registration=())
+    # killed on the 10th of the replay's 60 images, i.e. anywhere in the sync's loop (a kill on its own
+    # /sync/markers would always land between two of its publish calls) and mid-stream: the replay runs at most
+    # its credit window (1.5 s of frames) ahead of the sync; in five runs the successor resumed at image 34 to 45.
+    # A kill on the 3rd mask
+    # depended on the consumers' pace: in one CI run the registration process was not yet built, nothing held
+    # the replay back, and all 60 images were paired before that mask (the successor had nothing to do)
+    rc, out = _run(walk, tmp_path, ("fluo_mocap_bringup.nodes.sync_node", "/fluoro/image", Image, 10))
     sup = out["supervision"]
     assert out["ended_early"] is None, out["ended_early"]
     assert [e["role"] for e in sup["exits"]] == ["sync"] and sup["exits"][0]["how"] == "killed by SIGKILL"
