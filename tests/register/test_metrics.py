@@ -191,6 +191,47 @@ def test_misuse_is_refused(phantom):
         MetricConfig(fixed_low_noise=5.0, fixed_high_noise=3.0)
     with pytest.raises(ValueError, match="blur_sigma_px"):
         MetricConfig(blur_sigma_px=0.0)
+    with pytest.raises(ValueError, match="ncc_robust_c"):
+        MetricConfig(ncc_robust_c=-0.5)
+    with pytest.raises(ValueError, match="ncc_robust_iterations"):
+        MetricConfig(ncc_robust_iterations=0)
+
+
+def _ncc_of(a, b, c, iterations=2):
+    from fluo_register.metrics import _robust_moments
+
+    saa, sab, sbb = _robust_moments(a, b, c, iterations)
+    return sab / np.sqrt(saa * sbb)
+
+
+def test_robust_ncc_discounts_the_pixels_the_model_does_not_explain():
+    """7.5 % of the pixels carry something else (another bone's edges, where the legs cross). Measured: clean
+    0.958 plain, 0.979 robust; with the outliers plain 0.665, robust 0.938 (c 0.5, two passes), 0.900 with one."""
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=4000)
+    b = 2.0 * a + 0.6 * rng.normal(size=4000)
+    assert _ncc_of(a, b, 0.0) == pytest.approx(np.corrcoef(a, b)[0, 1], abs=1e-12)  # c 0: the plain NCC
+    other = b.copy()
+    other[:300] += 8.0 * rng.normal(size=300)
+    plain, robust = _ncc_of(a, other, 0.0), _ncc_of(a, other, MetricConfig().ncc_robust_c)
+    assert plain < 0.70 and robust > 0.93
+    assert _ncc_of(a, other, 0.5, iterations=1) < robust  # the second pass gains
+    assert _ncc_of(a, b, 0.5) >= _ncc_of(a, b, 0.0)  # noise alone: the weights never make it worse here
+
+
+def test_robust_ncc_is_smooth_along_a_scan(phantom):
+    """Powell needs a smooth cost: along x over +-1 mm in 0.02 mm steps the slope of the default (robust)
+    NCC changes sign as rarely as the plain one's (measured here: 1 and 3 times; on seed 5's frame 9 3 and 5,
+    and 31 with a median scale instead of the RMS)."""
+    T = phantom["T"]
+    steps = np.arange(-1.0, 1.0, 0.02)
+    signs = {}
+    for name, cfg in (("plain", MetricConfig(ncc_robust_c=0.0)), ("robust", MetricConfig())):
+        fixed = FixedImage.from_image(phantom["image"], scale=SCALE, config=cfg)
+        v = np.array([_costs(phantom, _shift(T, [d, 0, 0]), fixed)["ncc"] for d in steps])
+        signs[name] = int(np.sum(np.diff(np.sign(np.diff(v))) != 0))
+    print("slope sign changes:", signs)
+    assert signs["robust"] <= max(signs["plain"], 3) + 2, signs
 
 
 def test_config_for_another_pixel_size_keeps_the_lengths_in_mm():

@@ -73,11 +73,15 @@ plateaus::
     SM = 2 sum(s m) / (sum(s) + sum(m))       over the padded box, explainable pixels only
     cost = 1 - SM                             worst 1
 
-NCC (normalised cross-correlation of intensities, high-passed)::
+NCC (normalised cross-correlation of intensities, high-passed, robustly weighted)::
 
     a = path - G_h * path             rendered path (mm, bone bright), high-passed
     b = -(I - G_h * I)                fixed frame negated (bone dark -> bright), high-passed
-    NCC  = sum((a - mean a)(b - mean b)) / sqrt(sum (a - mean a)^2 sum (b - mean b)^2)
+    w = 1, then ncc_robust_iterations times:
+        r = (b - m_w b) - k (a - m_w a),  k = S_ab / S_aa     residual of the weighted linear fit
+        s = sqrt((S_bb - S_ab^2 / S_aa) / sum w)              its weighted RMS
+        w = min(1, c s / |r|)                                 Huber weights, c = ncc_robust_c
+    NCC  = S_ab / sqrt(S_aa S_bb),    S_xy = sum w (x - m_w x)(y - m_w y),  m_w the weighted mean
            over the padded box, explainable pixels inside the (eroded) field of view
     cost = 1 - min(NCC, NCC f_fov)    in [0, 2], worst 2
 
@@ -88,6 +92,15 @@ the thigh: on the realistic phantom the plain NCC's in-plane minimum was 2-8 mm 
 than 0.01 at 3 mm; high-passed, its minimum is within 0.5 mm). It is the difference-image idea of
 Penney et al. (1998, IEEE TMI 17:586) reduced to a Gaussian high-pass. The phantom's frames are already
 logarithmic (``3700 + 560 ln(I / N0)``); a linear detector's frame would be log-transformed first.
+
+The weights make it an M-estimator (iteratively reweighted least squares) of the correlation: pixels whose
+intensity the model cannot explain, above all the other knee where the legs cross in a lateral view (most
+of NCC's misses on seed 5's walk: frames 0, 9, 25 and 26), have large residuals after the best linear fit
+and count less. ``ncc_robust_c = 0`` is the plain NCC. The scale is the weighted RMS of the residual, not
+its median: a median of the box's changing pixel set jumps as the pose moves (31 sign changes of the
+slope along a 2 mm scan of x on frame 9, against 5 for plain NCC and 3 with the RMS), and Powell then ran
+every fine search to its evaluation limit. Measured on seed 5 (20 frames) and seed 8 (24 frames),
+``fluo eval register --exposure-ms 6``, docs/registration.md "Robust NCC".
 
 Motion smear
 ------------
@@ -179,6 +192,13 @@ class MetricConfig:
         Soft ramp of the rendered edge weight, fractions of the rendering's 99th-percentile gradient.
     ncc_highpass_px : float
         Sigma of the Gaussian whose blur is subtracted from both images before NCC, px at scale 1.
+    ncc_robust_c : float
+        Huber threshold of the reweighted NCC, a multiple of the residual's weighted RMS (module
+        docstring, "NCC"); 0: plain NCC. Measured (MoCap-Normal and tracking successes over seeds 5 and
+        8, 44 frames): 0 gave 21 and 35, 0.5 28 and 36, 0.7 24 and 38, 1.0 15 and 19 on seed 5 alone (against
+        15 and 19 plain); 0.5 also needed the fewest evaluations (536 a frame in the benchmark, 605 plain).
+    ncc_robust_iterations : int
+        Reweighting passes of the robust NCC (each one weighted fit and one set of weights).
     pad_px : float
         Padding of the rendering's box (px at scale 1) for blur, SM and NCC.
     min_pad_px : int
@@ -220,6 +240,8 @@ class MetricConfig:
     render_low: float = 0.05
     render_high: float = 0.3
     ncc_highpass_px: float = 2.0
+    ncc_robust_c: float = 0.5
+    ncc_robust_iterations: int = 2
     pad_px: float = 8.0
     min_pad_px: int = 4
     fov_threshold: float = 0.05
@@ -251,6 +273,12 @@ class MetricConfig:
                              f"got {self.render_low!r}, {self.render_high!r}")
         if not 0.0 < self.fov_threshold < 1.0:
             raise ValueError(f"MetricConfig.fov_threshold must be in (0, 1), got {self.fov_threshold!r}")
+        if not (isinstance(self.ncc_robust_c, (int, float)) and math.isfinite(self.ncc_robust_c)
+                and self.ncc_robust_c >= 0):
+            raise ValueError(f"MetricConfig.ncc_robust_c must be >= 0 (0: plain NCC), got {self.ncc_robust_c!r}")
+        if int(self.ncc_robust_iterations) != self.ncc_robust_iterations or self.ncc_robust_iterations < 1:
+            raise ValueError(f"MetricConfig.ncc_robust_iterations must be a positive integer, "
+                             f"got {self.ncc_robust_iterations!r}")
         if int(self.min_pad_px) != self.min_pad_px or self.min_pad_px < 0:
             raise ValueError(f"MetricConfig.min_pad_px must be a non-negative integer, got {self.min_pad_px!r}")
 
@@ -723,6 +751,43 @@ def _sm(prep: _Prepared | None, fixed: FixedImage) -> float:
     return float(1.0 - 2.0 * float((s * m)[e].sum()) / den)
 
 
+
+@numba.njit(cache=True, nogil=True)
+def _robust_moments(a, b, c, iterations):  # pragma: no cover - compiled
+    """Weighted central moments ``(S_aa, S_ab, S_bb)`` of ``a``, ``b`` (n,) after ``iterations`` Huber
+    reweightings of the residual ``r = b - (S_ab / S_aa) a`` at ``c`` times its weighted RMS (``c`` 0:
+    unweighted, plain NCC's moments)."""
+    n = a.size
+    w = np.ones(n)
+    saa = sab = sbb = 0.0
+    for it in range(iterations + 1):
+        sw = swa = swb = 0.0
+        for i in range(n):
+            sw += w[i]
+            swa += w[i] * a[i]
+            swb += w[i] * b[i]
+        ma = swa / sw
+        mb = swb / sw
+        saa = sab = sbb = 0.0
+        for i in range(n):
+            da = a[i] - ma
+            db = b[i] - mb
+            saa += w[i] * da * da
+            sab += w[i] * da * db
+            sbb += w[i] * db * db
+        if it == iterations or c <= 0.0 or not saa > 0.0:
+            break
+        var = (sbb - sab * sab / saa) / sw  # the weighted mean square of the residual
+        if not var > 0.0:
+            break
+        k = sab / saa
+        lim = c * np.sqrt(var)
+        for i in range(n):
+            r = abs((b[i] - mb) - k * (a[i] - ma))
+            w[i] = 1.0 if r <= lim else lim / r
+    return saa, sab, sbb
+
+
 def _ncc(prep: _Prepared | None, fixed: FixedImage) -> float:
     if prep is None:
         return WORST["ncc"]
@@ -734,13 +799,13 @@ def _ncc(prep: _Prepared | None, fixed: FixedImage) -> float:
     hp = prep.path - ndimage.gaussian_filter(prep.path, fixed.highpass_px, mode="nearest", truncate=3.0)
     a = hp[valid]
     b = fixed.ncc_image[prep.rows, prep.cols][valid].astype(np.float64)
-    a = a - a.mean()
-    b = b - b.mean()
-    # plain sums, not BLAS dot: a threaded BLAS costs ms per call on a busy machine
-    den = math.sqrt(float(np.sum(a * a)) * float(np.sum(b * b)))
+    cfg = fixed.config
+    saa, sab, sbb = _robust_moments(np.ascontiguousarray(a), np.ascontiguousarray(b), float(cfg.ncc_robust_c),
+                                    int(cfg.ncc_robust_iterations))
+    den = math.sqrt(saa * sbb)
     if not den > 0:
         return WORST["ncc"]
-    ncc = float(np.sum(a * b)) / den
+    ncc = sab / den
     f_fov = float(prep.path[valid].sum()) / total
     # bone outside the field of view explains nothing: it scales a positive correlation down and never
     # lifts a negative one

@@ -252,8 +252,10 @@ class RegisterConfig:
         A penalty ``weight * (d / depth_prior_mm) ** 2`` on the depth offset ``d`` (mm) from the start
         is added to the cost the search minimises (not to the reported :attr:`RegistrationResult.score`):
         where the image does not fix depth, depth stays near the start instead of drifting. 0.01 at
-        10 mm is 0.0025 of NCC at 5 mm, against cost gains of 0.01-0.1 where depth is seen. Weight 0:
-        no prior.
+        3 mm is 0.028 of NCC at 5 mm, against cost gains of 0.01-0.1 where depth is seen and a MoCap
+        start's depth error of about 1 mm on the phantom's walks (10 mm until the robust NCC; with both,
+        MoCap-Normal 28 of 44 frames of seeds 5 and 8 against 21, docs/registration.md "Robust NCC").
+        Weight 0: no prior.
     xtol, xtol_coarse, ftol : float
         Powell's tolerances: ``xtol`` (fine stage) and ``xtol_coarse`` (stages 1-2) in bound-normalised
         units (0.02 of Normal's bounds = 0.2 mm in-plane, 0.8 mm in depth, 0.2-0.4 deg), ``ftol``
@@ -296,7 +298,7 @@ class RegisterConfig:
     restart_min_gain: float = 0.002
     restart_dofs: str = "tx,ty,tz,rx,ry,rz"
     depth_along_ray: bool = True
-    depth_prior_mm: float = 10.0
+    depth_prior_mm: float = 3.0
     depth_prior_weight: float = 0.01
     xtol: float = 5e-3
     xtol_coarse: float = 0.02
