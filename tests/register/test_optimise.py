@@ -211,24 +211,26 @@ def test_depth_along_the_ray_keeps_the_centre_on_its_image_point():
     assert np.allclose(T_y.apply(c) - T0.apply(c), [0.0, 25.0, 0.0])
 
 
-def test_the_probe_grid_finds_a_start_inside_the_basin(scene):
-    """A start 3 mm off in x and 4 deg in rx, exactly one grid step each: of the 3 x 3 x 3 in-plane probes
-    (and the start itself, which competes), the best is the one that lands on the truth."""
+@pytest.mark.parametrize("steps", [1, 2])
+def test_the_probe_grid_finds_a_start_inside_the_basin(scene, steps):
+    """A start ``steps`` grid steps off in x (3 mm each) and in rx (4 deg each): of the 5 x 5 x 5 in-plane
+    probes (and the start itself, which competes), the best is the one that lands on the truth. Two steps
+    (6 mm, 8 deg) is why the grid has two levels: seed 8's initial poses are 7-17 mm off in x."""
     from fluo_register.optimise import _Counter
 
     model, T_true, image, _mask = scene
-    T0 = perturb(T_true, [3.0, 0.0, 0.0, 4.0, 0.0, 0.0], model.centre_mm)
+    T0 = perturb(T_true, [3.0 * steps, 0.0, 0.0, 4.0 * steps, 0.0, 0.0], model.centre_mm)
     cfg = RegisterConfig()
-    assert cfg.probe_dofs == "tx,tz,rx" and cfg.probe_step == (3.0, 3.0, 4.0) and cfg.probe_levels == 1
+    assert cfg.probe_dofs == "tx,tz,rx" and cfg.probe_step == (3.0, 3.0, 4.0) and cfg.probe_levels == 2
     reg = Registrar(model, K, cfg)
     fixed = reg.prepare(image)
     counter = _Counter()
     Kc = K.scaled(cfg.coarse_scale)
     (best,) = reg._best_probes(T0, fixed["coarse"], Kc, reg._level(Kc, T0), counter)
-    assert counter.n == 27  # 26 probes and the start
+    assert counter.n == 125  # 124 probes and the start
     x = best * reg.bounds
-    # the probe undoes the offset about the start's own frame: -3 mm in x and -4 deg in rx
-    np.testing.assert_allclose(x, [-3.0, 0.0, 0.0, -4.0, 0.0, 0.0], atol=1e-9)
+    # the probe undoes the offset about the start's own frame
+    np.testing.assert_allclose(x, [-3.0 * steps, 0.0, 0.0, -4.0 * steps, 0.0, 0.0], atol=1e-9)
 
 
 def test_exposure_smear_is_the_neighbours_velocity_times_the_exposure():

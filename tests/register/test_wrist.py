@@ -151,10 +151,10 @@ CONVERGED_DEPTH_MM = 10.0
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason=(
     "issue 14's search comes back to the same place in the image but not to the same 3D rotation on the real "
-    "wrist: from the five starts (14-27 px mean reprojection from the reference) the robust NCC ends 2.3, 2.5, "
-    "1.0, 3.6 and 2.7 px from it, depth within 2.3 mm, rotations 3.97, 4.15, 1.63, 5.81 and 4.48 deg (the goal: "
-    "5 px, 2 deg); each scores worse than the reference, the search stops short in a valley some 4 deg wide in "
-    "the out-of-plane tilts (docs/registration.md, 'The wrist case')"))
+    "wrist: from the five starts (14-27 px mean reprojection from the reference) the robust NCC ends 2.3, 0.6, "
+    "1.0, 3.4 and 2.0 px from it, depth within 2.4 mm, rotations 3.97, 0.57, 1.63, 5.59 and 3.22 deg (the goal: "
+    "5 px, 2 deg; 2 of 5 meet it); the three misses stop short in a valley some 4 deg wide in the out-of-plane "
+    "tilts (docs/registration.md, 'The wrist case')"))
 def test_registration_converges_from_perturbed_starts(wrist, tmp_path, capsys):
     """Register from the hand start (the reference), then from five starts within +-5 mm / +-4 deg of it;
     every run must come back to the reference."""

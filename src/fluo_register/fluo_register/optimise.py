@@ -218,7 +218,10 @@ class RegisterConfig:
         Grid spacing of each probed DoF, mm or degrees.
     probe_levels : int
         The grid runs over ``-n..n`` steps per DoF: ``(2n + 1) ** len(probe_dofs)`` coarse evaluations
-        (27 by default).
+        (125 by default: +-6 mm in tx and tz, +-8 deg in rx). 1 (27 probes, +-3 mm) until the robust NCC;
+        with it, 2 took MoCap-Normal from 18 to 19 of 20 frames on seed 5 and from 10 to 16 of 24 on seed 8
+        (whose initial poses are 7-17 mm off in x), tracking 19 and 17 -> 19 and 19, at 1.86 s and 717
+        evaluations a frame in the benchmark (docs/registration.md, "Robust NCC").
     probe_keep_start : bool
         Search from the start as well as from the best probes (twice the coarse work). Off: the start
         competes with the probes. Measured (6 frames x 3 starts, two start seeds, 5 x 5 x 5 grid): 8/18
@@ -291,7 +294,7 @@ class RegisterConfig:
     probe_starts: int = 1
     probe_dofs: str = "tx,tz,rx"
     probe_step: tuple[float, ...] = (3.0, 3.0, 4.0)
-    probe_levels: int = 1
+    probe_levels: int = 2
     probe_keep_start: bool = False
     fine_fraction: float = 0.15
     fine_restarts: int = 3
