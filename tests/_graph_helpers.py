@@ -8,9 +8,10 @@ from pathlib import Path
 from fluo_common.domains import TEST_DOMAINS, pick_domain_id
 
 #: ``fluo run`` flags for a graph test that needs the registration node to run but not to be accurate: one fine
-#: pass at half scale, no restarts (the supervision tests' 4 s walk: 13-17 s instead of 30 s of ``--processes``).
+#: pass at half scale, no restarts, the small probe grid (the supervision tests' 4 s walk: 13-17 s instead of 30 s of
+#: ``--processes``).
 LIGHT_REGISTRATION = ("--param", "registration.fine_restarts=0", "--param", "registration.fine_scale=0.5",
-                      "--param", "registration.max_evals_stage=100")
+                      "--param", "registration.max_evals_stage=100", "--param", "registration.probe_levels=1")
 
 
 def phantom(out: Path, **kw) -> Path:
