@@ -194,9 +194,10 @@ class MetricConfig:
         Sigma of the Gaussian whose blur is subtracted from both images before NCC, px at scale 1.
     ncc_robust_c : float
         Huber threshold of the reweighted NCC, a multiple of the residual's weighted RMS (module
-        docstring, "NCC"); 0: plain NCC. Measured (MoCap-Normal and tracking successes over seeds 5 and
-        8, 44 frames): 0 gave 21 and 35, 0.5 28 and 36, 0.7 24 and 38, 1.0 15 and 19 on seed 5 alone (against
-        15 and 19 plain); 0.5 also needed the fewest evaluations (536 a frame in the benchmark, 605 plain).
+        docstring, "NCC"); 0: plain NCC. Measured with the 3 mm depth prior and the 3 x 3 x 3 probe grid
+        (MoCap-Normal and tracking successes over seeds 5 and 8, 44 frames): 0 gave 22 and 33, 0.5 28 and 36,
+        0.7 24 and 38; 1.0 15 and 19 on seed 5 alone (plain: 15 and 19). 0.5 also needed the fewest
+        evaluations (536 a frame in the benchmark, 605 plain).
     ncc_robust_iterations : int
         Reweighting passes of the robust NCC (each one weighted fit and one set of weights).
     pad_px : float
@@ -751,7 +752,6 @@ def _sm(prep: _Prepared | None, fixed: FixedImage) -> float:
     return float(1.0 - 2.0 * float((s * m)[e].sum()) / den)
 
 
-
 @numba.njit(cache=True, nogil=True)
 def _robust_moments(a, b, c, iterations):  # pragma: no cover - compiled
     """Weighted central moments ``(S_aa, S_ab, S_bb)`` of ``a``, ``b`` (n,) after ``iterations`` Huber
@@ -800,8 +800,7 @@ def _ncc(prep: _Prepared | None, fixed: FixedImage) -> float:
     a = hp[valid]
     b = fixed.ncc_image[prep.rows, prep.cols][valid].astype(np.float64)
     cfg = fixed.config
-    saa, sab, sbb = _robust_moments(np.ascontiguousarray(a), np.ascontiguousarray(b), float(cfg.ncc_robust_c),
-                                    int(cfg.ncc_robust_iterations))
+    saa, sab, sbb = _robust_moments(a, b, float(cfg.ncc_robust_c), int(cfg.ncc_robust_iterations))
     den = math.sqrt(saa * sbb)
     if not den > 0:
         return WORST["ncc"]
