@@ -92,8 +92,8 @@ def _local_minima(v: np.ndarray) -> int:
 #: smallest cost increase over the truth among the 10 perturbations (+-3 mm in x and z, +-3 deg about
 #: each bone axis). The weakest is always the rotation about the bone's long axis (z), which barely
 #: changes a lateral projection: measured wems 0.0100 (rz +3), ned 0.0137 (rz -3), sm 0.0016 (rz -3),
-#: ncc 0.0127 (rz -3); the in-plane translations rise by 0.016-0.18.
-MIN_MARGIN = {"wems": 0.005, "ned": 0.005, "sm": 0.0008, "ncc": 0.005}
+#: ncc 0.0127 (rz -3), gc 0.0144 (rz -3); the in-plane translations rise by 0.016-0.35.
+MIN_MARGIN = {"wems": 0.005, "ned": 0.005, "sm": 0.0008, "ncc": 0.005, "gc": 0.012}
 
 
 @pytest.mark.parametrize("metric", METRICS)
@@ -106,7 +106,7 @@ def test_true_pose_beats_every_perturbation(evaluated, metric):
 
 
 #: local minima of the in-plane x scan (0.5 mm steps) within +-6 mm: measured 1 for every metric
-MAX_LOCAL_MINIMA = {"wems": 1, "ned": 1, "sm": 1, "ncc": 1}
+MAX_LOCAL_MINIMA = {"wems": 1, "ned": 1, "sm": 1, "ncc": 1, "gc": 1}
 
 
 @pytest.mark.parametrize("metric", METRICS)
@@ -122,10 +122,10 @@ def test_inplane_scan_has_its_minimum_at_the_truth_and_is_smooth(evaluated, metr
     assert n_min <= MAX_LOCAL_MINIMA[metric]
 
 
-#: depth (camera y) scan over +-30 mm, 2 mm steps. Measured argmin: wems -6, ned -6, sm +2, ncc -6 mm;
+#: depth (camera y) scan over +-30 mm, 2 mm steps. Measured argmin: wems -6, ned -6, sm 0, ncc -4, gc -4 mm;
 #: cost rise from the minimum to the worse end of the scan: see the printout. Depth is determined to a few
 #: mm by every metric on this frame, the edge metrics and NCC biased towards the source.
-MAX_DEPTH_ERROR_MM = {"wems": 10.0, "ned": 10.0, "sm": 6.0, "ncc": 10.0}
+MAX_DEPTH_ERROR_MM = {"wems": 10.0, "ned": 10.0, "sm": 6.0, "ncc": 10.0, "gc": 10.0}
 
 
 @pytest.mark.parametrize("metric", METRICS)
@@ -164,7 +164,7 @@ def test_sm_needs_the_mask_and_cost_all_omits_it(phantom):
         cost("sm", r, fixed)
     with pytest.raises(ValueError, match="mask"):
         cost("sm", None, fixed)
-    assert set(cost_all(r, fixed)) == {"wems", "ned", "ncc"}
+    assert set(cost_all(r, fixed)) == {"wems", "ned", "ncc", "gc"}
     assert list(cost_all(r, phantom["fixed"])) == list(METRICS)
 
 
@@ -283,3 +283,31 @@ def test_a_smear_below_its_minimum_is_not_applied_and_one_above_changes_the_cost
     assert all(smeared[m] != pytest.approx(sharp[m], abs=1e-4) for m in sharp), (smeared, sharp)
     with pytest.raises(ValueError, match="smear_px"):
         FixedImage.from_image(image, scale=SCALE, smear_px=(np.nan, 0.0))
+
+
+def test_gc_is_the_correlation_of_the_stacked_gradients(phantom):
+    """GC with the plain weights (c 0) is numpy's correlation coefficient of the central-difference gradients
+    (rows, then columns) of the two high-passed images over the valid pixels of the box, less its border."""
+    from scipy import ndimage
+
+    from fluo_register.metrics import _prepare
+
+    model, K, T = phantom["model"], phantom["K"], phantom["T"]
+    fixed = FixedImage.from_image(phantom["image"], scale=SCALE, config=MetricConfig(ncc_robust_c=0.0))
+    r = render(model, T, K)
+    h, w = r.path_mm.shape
+    ex = explainable_mask(model, T, K, (r.row0, r.row0 + h, r.col0, r.col0 + w))
+    prep = _prepare(r, fixed, ex, edges=False)
+    valid = prep.explainable & fixed.fov_edges[prep.rows, prep.cols]
+    valid[[0, -1], :] = False
+    valid[:, [0, -1]] = False
+    hp = prep.path - ndimage.gaussian_filter(prep.path, fixed.highpass_px, mode="nearest", truncate=3.0)
+    fixed_hp = fixed.ncc_image.astype(np.float64)
+    a = np.concatenate([g[valid] for g in np.gradient(hp)])
+    b = np.concatenate([g[prep.rows, prep.cols][valid] for g in np.gradient(fixed_hp)])
+    want = np.corrcoef(a, b)[0, 1]
+    f_fov = float(prep.path[valid].sum()) / float(prep.path[prep.explainable].sum())
+    got = cost("gc", r, fixed, explainable=ex)
+    assert got == pytest.approx(1.0 - min(want, want * f_fov), abs=1e-5)
+    # and the robust default discounts what the model does not explain: it correlates better
+    assert cost("gc", r, phantom["fixed"], explainable=ex) < got

@@ -1,4 +1,4 @@
-"""Similarity metrics between a rendered bone and a fluoroscopy frame: WEMS, NED, SM, NCC (thesis 2.2.5).
+"""Similarity metrics between a rendered bone and a fluoroscopy frame: WEMS, NED, SM, NCC, GC (thesis 2.2.5).
 
 The thesis registered with three metrics (2.2.5): WEMS "assigns higher weights to strong edges in the DRR
 and compares them to edges in the fluoroscopy" [34, Tsai et al. 2010], NED "computes the average
@@ -6,8 +6,8 @@ distance between detected edges in the DRR and those in the fluoroscopy" [33, Fr
 "quantifies the contour overlap between the fluoroscopy segmentation mask and the DRR-rendered bone
 silhouette". The papers' exact equations were not available to us; the definitions below are ours, each
 following what the thesis and the cited papers describe. NCC is added as the classical intensity metric
-of DRR registration. Every cost is *lower is better* and bounded, so that a bounded Powell search can
-compare any two poses.
+of DRR registration, GC (gradient correlation) as its edge-weighted variant. Every cost is *lower is
+better* and bounded, so that a bounded Powell search can compare any two poses.
 
 Shared preparation
 ------------------
@@ -93,6 +93,21 @@ than 0.01 at 3 mm; high-passed, its minimum is within 0.5 mm). It is the differe
 Penney et al. (1998, IEEE TMI 17:586) reduced to a Gaussian high-pass. The phantom's frames are already
 logarithmic (``3700 + 560 ln(I / N0)``); a linear detector's frame would be log-transformed first.
 
+GC (gradient correlation; after Penney et al. 1998, who found it among the most accurate of six
+similarity measures for DRR registration)::
+
+    g_a = grad(a),  g_b = grad(b)      central differences of the high-passed images above
+    GC  = the (robust) NCC above of the stacked components (g_a,row, g_a,col) and (g_b,row, g_b,col)
+          over the same pixels, less the box's own border
+    cost = 1 - min(GC, GC f_fov)      in [0, 2], worst 2
+
+Penney et al. averaged one NCC per gradient component; one NCC of both stacked weighs the two
+directions by their own gradient energy and reweights their residuals together. A gradient is large
+at outlines, so GC counts the bone's edges (the condyles' outlines, the articular rims) more than NCC,
+which the uniform interior of a shaft dominates. Measured with NCC's robust weights and defaults:
+seed 5's walk, MoCap-Normal 19 of 20 frames, strict band 17 (NCC 19 and 15), tracking 19 (17) against
+19 (12); docs/registration.md, "Gradient correlation".
+
 The weights make it an M-estimator (iteratively reweighted least squares) of the correlation: pixels whose
 intensity the model cannot explain, above all the other knee where the legs cross in a lateral view (most
 of NCC's misses on seed 5's walk: frames 0, 9, 25 and 26), have large residuals after the best linear fit
@@ -151,10 +166,10 @@ __all__ = [
 ]
 
 #: The metrics :func:`cost` knows, in the order :func:`cost_all` reports them.
-METRICS = ("wems", "ned", "sm", "ncc")
+METRICS = ("wems", "ned", "sm", "ncc", "gc")
 
 #: The worst (largest) value of each cost: a missing, empty or out-of-view rendering gets it.
-WORST = {"wems": 1.0, "ned": 1.0, "sm": 1.0, "ncc": 2.0}
+WORST = {"wems": 1.0, "ned": 1.0, "sm": 1.0, "ncc": 2.0, "gc": 2.0}
 
 #: Pixel size (mm) of the images the defaults were tuned on.
 REFERENCE_PIXEL_MM = 1.28
@@ -388,6 +403,15 @@ def _edges_kernel(img, tan, mag, keep, off, sr, sc):  # pragma: no cover - compi
                     off[r, c] = min(max(o, -0.5), 0.5)
 
 
+def _gradient(img: np.ndarray) -> np.ndarray:
+    """Central-difference gradient ``(d/drow, d/dcol)`` of ``img`` (h, w), shape (2, h, w); zero on the
+    border rows and columns."""
+    g = np.zeros((2, *img.shape))
+    g[0, 1:-1, :] = 0.5 * (img[2:, :] - img[:-2, :])
+    g[1, :, 1:-1] = 0.5 * (img[:, 2:] - img[:, :-2])
+    return g
+
+
 def _bilinear(img: np.ndarray, r: np.ndarray, c: np.ndarray, outside: float) -> np.ndarray:
     """Bilinear samples of ``img`` (H, W) at float positions; ``outside`` beyond the image."""
     H, W = img.shape
@@ -460,6 +484,8 @@ class FixedImage:
         The bone's motion in the image during the exposure (columns, rows; px at this scale): every rendering
         is averaged over that segment, centred on its pose, before any metric sees it (motion blur of a
         pulsed exposure); ``(0, 0)``: none.
+    gradient_image : ndarray, float32, shape (2, h, w)
+        Central-difference gradient (rows, columns) of ``ncc_image``, for GC.
     """
 
     shape: tuple[int, int]
@@ -478,6 +504,7 @@ class FixedImage:
     pad_px: int
     mask: np.ndarray | None = None
     smear_px: tuple[float, float] = (0.0, 0.0)
+    gradient_image: np.ndarray | None = None
 
     @classmethod
     def from_image(cls, image: np.ndarray, *, scale: float = 1.0, mask: np.ndarray | None = None,
@@ -609,7 +636,8 @@ class FixedImage:
         return cls(shape=shape, scale=float(scale), config=cfg, sigma_px=sigma, render_sigma_px=render_sigma,
                    ncc_image=ncc_img.astype(np.float32), highpass_px=hp, fov=fov, fov_edges=fov_edges, edges=edges,
                    wems_map=wems_tol.astype(np.float32), distance_px=dist.astype(np.float32),
-                   truncation_px=float(trunc), pad_px=pad, mask=m, smear_px=smear)
+                   truncation_px=float(trunc), pad_px=pad, mask=m, smear_px=smear,
+                   gradient_image=_gradient(ncc_img).astype(np.float32))
 
     @property
     def has_mask(self) -> bool:
@@ -756,25 +784,34 @@ def _sm(prep: _Prepared | None, fixed: FixedImage) -> float:
 def _robust_moments(a, b, c, iterations):  # pragma: no cover - compiled
     """Weighted central moments ``(S_aa, S_ab, S_bb)`` of ``a``, ``b`` (n,) after ``iterations`` Huber
     reweightings of the residual ``r = b - (S_ab / S_aa) a`` at ``c`` times its weighted RMS (``c`` 0:
-    unweighted, plain NCC's moments)."""
+    unweighted, plain NCC's moments). One pass over the data per fit: each pass weighs every pixel by the
+    previous fit and sums its raw moments (the high-passed inputs have means near 0, so the central
+    moments lose nothing to cancellation)."""
     n = a.size
-    w = np.ones(n)
+    ma = mb = k = lim = 0.0
+    fitted = False
     saa = sab = sbb = 0.0
     for it in range(iterations + 1):
-        sw = swa = swb = 0.0
+        sw = swa = swb = swaa = swab = swbb = 0.0
         for i in range(n):
-            sw += w[i]
-            swa += w[i] * a[i]
-            swb += w[i] * b[i]
+            x = a[i]
+            y = b[i]
+            wi = 1.0
+            if fitted:
+                r = abs((y - mb) - k * (x - ma))
+                if r > lim:
+                    wi = lim / r
+            sw += wi
+            swa += wi * x
+            swb += wi * y
+            swaa += wi * x * x
+            swab += wi * x * y
+            swbb += wi * y * y
         ma = swa / sw
         mb = swb / sw
-        saa = sab = sbb = 0.0
-        for i in range(n):
-            da = a[i] - ma
-            db = b[i] - mb
-            saa += w[i] * da * da
-            sab += w[i] * da * db
-            sbb += w[i] * db * db
+        saa = swaa - sw * ma * ma
+        sab = swab - sw * ma * mb
+        sbb = swbb - sw * mb * mb
         if it == iterations or c <= 0.0 or not saa > 0.0:
             break
         var = (sbb - sab * sab / saa) / sw  # the weighted mean square of the residual
@@ -782,9 +819,7 @@ def _robust_moments(a, b, c, iterations):  # pragma: no cover - compiled
             break
         k = sab / saa
         lim = c * np.sqrt(var)
-        for i in range(n):
-            r = abs((b[i] - mb) - k * (a[i] - ma))
-            w[i] = 1.0 if r <= lim else lim / r
+        fitted = True
     return saa, sab, sbb
 
 
@@ -811,8 +846,55 @@ def _ncc(prep: _Prepared | None, fixed: FixedImage) -> float:
     return float(1.0 - min(ncc, ncc * f_fov))
 
 
+@numba.njit(cache=True, nogil=True)
+def _gradient_pairs(hp, fg, valid):  # pragma: no cover - compiled
+    """The central-difference gradient components of ``hp`` (h, w) and the fixed ones ``fg`` (2, h, w) at
+    the ``valid`` pixels (never on the border), stacked: ``(a, b)``, each (2 n,)."""
+    h, w = hp.shape
+    n = 0
+    for r in range(1, h - 1):
+        for c in range(1, w - 1):
+            if valid[r, c]:
+                n += 1
+    a = np.empty(2 * n)
+    b = np.empty(2 * n)
+    k = 0
+    for r in range(1, h - 1):
+        for c in range(1, w - 1):
+            if valid[r, c]:
+                a[k] = 0.5 * (hp[r + 1, c] - hp[r - 1, c])
+                b[k] = fg[0, r, c]
+                a[n + k] = 0.5 * (hp[r, c + 1] - hp[r, c - 1])
+                b[n + k] = fg[1, r, c]
+                k += 1
+    return a, b
+
+
+def _gc(prep: _Prepared | None, fixed: FixedImage) -> float:
+    if prep is None:
+        return WORST["gc"]
+    e = prep.explainable
+    valid = e & fixed.fov_edges[prep.rows, prep.cols]
+    valid[0, :] = valid[-1, :] = False  # the box's own border has no central difference
+    valid[:, 0] = valid[:, -1] = False
+    total = float(prep.path[e].sum())
+    if valid.sum() < 4 or not total > 0:
+        return WORST["gc"]
+    hp = prep.path - ndimage.gaussian_filter(prep.path, fixed.highpass_px, mode="nearest", truncate=3.0)
+    fg = fixed.gradient_image[:, prep.rows, prep.cols]
+    a, b = _gradient_pairs(hp, fg, valid)
+    cfg = fixed.config
+    saa, sab, sbb = _robust_moments(a, b, float(cfg.ncc_robust_c), int(cfg.ncc_robust_iterations))
+    den = math.sqrt(saa * sbb)
+    if not den > 0:
+        return WORST["gc"]
+    gc = sab / den
+    f_fov = float(prep.path[valid].sum()) / total
+    return float(1.0 - min(gc, gc * f_fov))
+
+
 _EDGE_METRICS = {"wems": _wems, "ned": _ned}
-_AREA_METRICS = {"sm": _sm, "ncc": _ncc}
+_AREA_METRICS = {"sm": _sm, "ncc": _ncc, "gc": _gc}
 
 
 def cost(metric: str, rendering: Rendering | None, fixed: FixedImage, *,
@@ -821,7 +903,7 @@ def cost(metric: str, rendering: Rendering | None, fixed: FixedImage, *,
 
     Parameters
     ----------
-    metric : {"wems", "ned", "sm", "ncc"}
+    metric : {"wems", "ned", "sm", "ncc", "gc"} or a sum such as "sm+ned"
     rendering : Rendering or None
         :func:`fluo_register.render.render` at the fixed image's scale (``Intrinsics.scaled(fixed.scale)``);
         None (behind the source, outside the image) gets the metric's worst value (:data:`WORST`).
@@ -832,9 +914,9 @@ def cost(metric: str, rendering: Rendering | None, fixed: FixedImage, *,
     Returns
     -------
     float
-        ``1 - WEMS``, ``NED``, ``1 - SM`` in [0, 1]; ``1 - NCC f_fov`` in [0, 2] (module docstring). An
-        empty rendering, one without explainable pixels or edges, or one outside the field of view gets
-        the worst value.
+        ``1 - WEMS``, ``NED``, ``1 - SM`` in [0, 1]; ``1 - NCC f_fov`` and ``1 - GC f_fov`` in [0, 2]
+        (module docstring). An empty rendering, one without explainable pixels or edges, or one outside the
+        field of view gets the worst value.
 
     Raises
     ------

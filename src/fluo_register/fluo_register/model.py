@@ -29,7 +29,7 @@ from fluo_register.render import RenderModel
 __all__ = ["SessionModel", "session_model"]
 
 #: Metrics that render the CT when the session has one.
-_IMAGE_METRICS = ("wems", "ned", "ncc")
+_IMAGE_METRICS = ("wems", "ned", "ncc", "gc")
 
 
 @dataclass(frozen=True, eq=False)

@@ -187,7 +187,7 @@ class RegisterConfig:
 
     Attributes
     ----------
-    metric : {"wems", "ned", "sm", "ncc"} or a sum such as "sm+ned"
+    metric : {"wems", "ned", "sm", "ncc", "gc"} or a sum such as "sm+ned"
         The similarity driving the search (``sm`` needs a segmentation mask;
         :func:`fluo_register.metrics.parse_metric`).
     bounds : {"normal", "large"}
