@@ -139,7 +139,9 @@ def test_search_options_are_checked():
                        ({"depth_prior_weight": -1.0}, "depth_prior_weight >= 0"),
                        ({"powell_step": 0.0}, "powell_step must be positive"),
                        ({"first_stages": "tx;roll"}, "'roll' is not one of"),
-                       ({"coarse_highpass_factor": 0.0}, "coarse_highpass_factor must be positive")):
+                       ({"coarse_highpass_factor": 0.0}, "coarse_highpass_factor must be positive"),
+                       ({"tilt_kick_deg": -1.0}, r"tilt_kick_deg must be in \[0, 30\]"),
+                       ({"tilt_kick_deg": 45.0}, r"tilt_kick_deg must be in \[0, 30\]")):
         with pytest.raises(ValueError, match=match):
             RegisterConfig(**bad)
     RegisterConfig(powell_step=None, probe_starts=0, first_stages="tx,tz,rx;ry,rz", fine_dofs="tx,tz")
@@ -177,6 +179,30 @@ def test_the_restarts_never_end_worse_and_the_score_is_the_metrics(scene):
     assert with_.n_evals > without.n_evals
     assert with_.score == pytest.approx(reg.score(reg.prepare(image), with_.T_cam_from_bone), abs=1e-12)
     assert np.allclose(perturb(T0, with_.x, model.centre_mm).as_matrix(), with_.T_cam_from_bone.as_matrix())
+
+
+def test_tilt_kicks_turn_out_of_the_image_plane_and_never_end_worse(scene):
+    """``tilt_kick_deg``: four more searches from the result turned each way about two axes perpendicular to
+    the viewing ray; the best metric score wins, within the bounds about the original start."""
+    model, T_true, image, _mask = scene
+    reg = Registrar(model, K, RegisterConfig(tilt_kick_deg=3.0))
+    kicks = reg._tilt_kicks(T_true)
+    p = T_true.apply(model.centre_mm)
+    ray = T_true.R.T @ (p / np.linalg.norm(p))  # bone axes
+    assert len(kicks) == 4
+    for k in kicks:
+        assert np.linalg.norm(k) == pytest.approx(3.0) and abs(float(k @ ray)) < 1e-9
+    assert np.allclose(kicks[0], -kicks[1]) and np.allclose(kicks[2], -kicks[3])
+    assert abs(float(kicks[0] @ kicks[2])) < 1e-9
+    T0 = perturb(T_true, [2.0, 6.0, -2.0, 2.0, -2.0, 1.5], model.centre_mm)
+    one = Registrar(model, K, RegisterConfig()).register(image, T0)
+    kicked = reg.register(image, T0)
+    assert one.ok and kicked.ok
+    assert kicked.score <= one.score + 1e-12
+    assert kicked.n_evals > 3 * one.n_evals
+    assert np.all(np.abs(kicked.x) <= reg.bounds + 1e-9)
+    assert kicked.score == pytest.approx(reg.score(reg.prepare(image), kicked.T_cam_from_bone), abs=1e-12)
+    assert np.allclose(perturb(T0, kicked.x, model.centre_mm).as_matrix(), kicked.T_cam_from_bone.as_matrix())
 
 
 def test_the_depth_prior_holds_depth_near_the_start(scene):

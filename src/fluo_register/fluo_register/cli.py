@@ -2,9 +2,10 @@
 
 Usage::
 
-    fluo register IMAGE --bone MODEL --camera CAM --start POSE.json [--metric ned|wems|sm|ncc]
-                  [--bounds normal|large] [--pixel-mm MM] [--mask MASK.png] [--out POSE_OUT.json] [--overlay OUT.png]
-                  [--silhouette OUT.png] [--no-optimise] [--frame N] [--invert] [--crop]
+    fluo register IMAGE --bone MODEL --camera CAM --start POSE.json [--metric ned|wems|sm|ncc|gc]
+                  [--bounds normal|large] [--tilt-kick-deg DEG] [--pixel-mm MM] [--mask MASK.png]
+                  [--out POSE_OUT.json] [--overlay OUT.png] [--silhouette OUT.png] [--no-optimise] [--frame N]
+                  [--invert] [--crop]
                   [--voxel-size-mm SX SY SZ] [--bone-kind fraction|ct] [--threshold X]
 
 This module reads and writes the files (through :mod:`fluo_register.inputs`) and draws the pictures;
@@ -90,6 +91,17 @@ examples:
 See docs/registration.md."""
 
 
+def _kick_arg(text: str) -> float:
+    """``--tilt-kick-deg``: an angle in [0, 30] degrees."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of degrees: {text!r}") from None
+    if not 0.0 <= v <= 30.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 30] degrees, got {v:g}")
+    return v
+
+
 def _metric_arg(text: str) -> str:
     """``--metric``: one of the metrics or a sum (:func:`fluo_register.metrics.parse_metric`)."""
     from fluo_register.metrics import parse_metric
@@ -115,10 +127,15 @@ def build_parser(prog: str = "fluo register") -> argparse.ArgumentParser:
     p.add_argument("--camera", required=True, help="fluo calibration .yaml or MayaCam .txt")
     p.add_argument("--start", required=True, help="start pose JSON (T_cam_from_bone or T_world_from_bone)")
     p.add_argument("--metric", type=_metric_arg, default=RegisterConfig.metric, metavar="METRIC",
-                   help=f"similarity metric: ned, wems, sm, ncc or a sum of different ones such as ncc+ned "
+                   help=f"similarity metric: ned, wems, sm, ncc, gc (gradient correlation) or a sum of different "
+                        f"ones such as ncc+ned "
                         f"(default {RegisterConfig.metric}; sm needs --mask)")
     p.add_argument("--bounds", choices=("normal", "large"), default="normal",
                    help="search range about the start (thesis Table 2.2; default normal)")
+    p.add_argument("--tilt-kick-deg", type=_kick_arg, default=RegisterConfig.tilt_kick_deg, metavar="DEG",
+                   help="after the search, search four more times from its result tilted by DEG each way out of "
+                        "the image plane, and keep the best (5x the time; the wrist case in "
+                        "docs/registration.md uses 3; default 0: one search)")
     p.add_argument("--pixel-mm", type=float, default=None,
                    help="detector pixel size (mm) the metric's pixel lengths are scaled for (default: the "
                         "calibration file's pixel spacing; for a MayaCam file 1.3 x depth / f at the start)")
@@ -285,7 +302,8 @@ def _run(args: argparse.Namespace) -> int:
         from fluo_register.optimise import RegisterConfig, Registrar
 
         pixel_mm = _metric_pixel_mm(args.pixel_mm, camera, model, T_start)
-        registrar = Registrar(model, intr, RegisterConfig(metric=args.metric, bounds=args.bounds))
+        registrar = Registrar(model, intr, RegisterConfig(metric=args.metric, bounds=args.bounds,
+                                                              tilt_kick_deg=args.tilt_kick_deg))
         fixed = registrar.prepare(image.pixels, mask=mask, metric_config=MetricConfig.for_pixel_mm(pixel_mm))
         result = registrar.register(image.pixels, T_start, mask=mask, fixed=fixed)
         summary = {k: v for k, v in result.as_dict().items() if not k.startswith(("T_", "pose6"))}

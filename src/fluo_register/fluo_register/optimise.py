@@ -278,6 +278,12 @@ class RegisterConfig:
         Cost rise defining the depth half-width (quality).
     depth_halfwidth_ok_mm : float
         Depth half-width above which the result is flagged.
+    tilt_kick_deg : float
+        0 (the default): one search. Otherwise, after the search, four more whole searches from its result
+        turned by this angle each way about the two axes perpendicular to the viewing ray (the out-of-plane
+        tilts, which a single view sees least); the best score wins, among the results within the bounds
+        about the start (module docstring, "Tilt kicks"). Five times the time: for a single radiograph
+        (``fluo register --tilt-kick-deg``), not for a stream.
     """
 
     metric: str = "ncc"
@@ -312,6 +318,7 @@ class RegisterConfig:
     max_px_per_voxel: float = 2.5
     curvature_rise: float = 0.002
     depth_halfwidth_ok_mm: float = 10.0
+    tilt_kick_deg: float = 0.0
 
     def __post_init__(self) -> None:
         try:
@@ -350,6 +357,8 @@ class RegisterConfig:
                              f"{self.depth_prior_mm} and {self.depth_prior_weight}")
         if not 0 < self.fine_fraction <= 1:
             raise ValueError(f"RegisterConfig.fine_fraction must be in (0, 1], got {self.fine_fraction}")
+        if not (math.isfinite(self.tilt_kick_deg) and 0.0 <= self.tilt_kick_deg <= 30.0):
+            raise ValueError(f"RegisterConfig.tilt_kick_deg must be in [0, 30] degrees, got {self.tilt_kick_deg}")
         for name in ("max_evals_stage", "max_evals_fine"):
             if getattr(self, name) < 10:
                 raise ValueError(f"RegisterConfig.{name} must be >= 10, got {getattr(self, name)}")
@@ -689,10 +698,59 @@ class Registrar:
             return RegistrationResult(False, "the start pose puts the bone outside the image or behind "
                                       "the source", T_start=T_start, metric=cfg.metric)
         fixed = fixed or self.prepare(img, mask=mask)
+        counter = _Counter()
+        z6, searched, iters = self._search(T_start, fixed, counter)
+        xs = z6 * self.bounds
+        T = self._pose(T_start, xs)
+        score = searched - self._prior(xs)  # the metric's cost, without the depth prior's penalty
+        on_bound = tuple(d for d, v in zip(DOF, np.abs(z6), strict=True) if v >= 0.98)
+        if cfg.tilt_kick_deg > 0:
+            for kick in self._tilt_kicks(T):  # the axes at the first result, each kick from the best so far
+                T_k = perturb(T, np.concatenate([np.zeros(3), kick]), self.model.centre_mm)
+                z_k, s_k, it_k = self._search(T_k, fixed, counter)
+                iters += it_k
+                T_r = self._pose(T_k, z_k * self.bounds)
+                s_r = s_k - self._prior(z_k * self.bounds)
+                z_r = perturbation_of(T_r, T_start, self.model.centre_mm) / self.bounds
+                if s_r < score and np.all(np.abs(z_r) <= 1.0):  # a winner stays within the start's bounds
+                    T, score = T_r, s_r
+                    on_bound = tuple(d for d, v in zip(DOF, np.abs(z_r), strict=True) if v >= 0.98)
+        x = perturbation_of(T, T_start, self.model.centre_mm)  # camera axes, as documented
+        n_search = counter.n
+        basis = self._quality_basis(T, T_start, x, score, fixed["fine"], self.intrinsics.scaled(cfg.fine_scale),
+                                    self._level(self.intrinsics.scaled(cfg.fine_scale), T_start), counter)
+        issues = int(bool(on_bound)) + int(not basis["metrics_agree"]) + int(
+            not basis["depth_halfwidth_mm"] <= cfg.depth_halfwidth_ok_mm)
+        quality = ("good", "check")[issues] if issues < 2 else "poor"
+        basis["on_bound"] = list(on_bound)
+        basis["search_evals"] = n_search
+        return RegistrationResult(
+            True, "", T, Pose6.from_T_cam_from_bone(T), T_start, x, score, counter.n, iters,
+            time.perf_counter() - t0, on_bound, quality, basis, cfg.metric)
+
+    def _tilt_kicks(self, T: RigidTransform) -> list[np.ndarray]:
+        """Rotation vectors (degrees, bone axes) of the tilt kicks at pose ``T``: ``tilt_kick_deg`` each way
+        about two orthogonal axes perpendicular to the viewing ray through the rotation centre, shape (3,)
+        each, four in all."""
+        p = T.apply(self.model.centre_mm)
+        d = T.R.T @ (p / np.linalg.norm(p))  # the ray, in bone axes
+        ref = np.eye(3)[int(np.argmin(np.abs(d)))]
+        u = np.cross(d, ref)
+        u /= np.linalg.norm(u)
+        v = np.cross(d, u)
+        k = self.config.tilt_kick_deg
+        return [s * k * a for a in (u, v) for s in (1.0, -1.0)]
+
+    def _search(self, T_start: RigidTransform, fixed: dict[float, FixedImage], counter: _Counter
+                ) -> tuple[np.ndarray, float, int]:
+        """One search from ``T_start`` (stages 1-3 of the module docstring): the result as bound-normalised
+        search coordinates about ``T_start`` (shape (6,)), its searched cost (the depth prior included) and
+        Powell's iterations."""
+        cfg = self.config
+        K = self.intrinsics
         scales = (cfg.coarse_scale, cfg.fine_scale)
         Kc, Kf = K.scaled(scales[0]), K.scaled(scales[1])
         lev_c, lev_f = self._level(Kc, T_start), self._level(Kf, T_start)
-        counter = _Counter()
         iters = 0
         one = np.ones(6)
         free6 = np.ones(6, dtype=bool)
@@ -751,21 +809,7 @@ class Registrar:
                 z6, score = zr, s_r
             if not gain > cfg.restart_min_gain:
                 break
-        xs = z6 * self.bounds
-        score -= self._prior(xs)  # the metric's cost, without the depth prior's penalty
-        T = self._pose(T_start, xs)
-        x = perturbation_of(T, T_start, self.model.centre_mm)  # camera axes, as documented
-        n_search = counter.n
-        basis = self._quality_basis(T, T_start, x, score, fixed["fine"], Kf, lev_f, counter)
-        on_bound = tuple(d for d, v in zip(DOF, np.abs(z6), strict=True) if v >= 0.98)
-        issues = int(bool(on_bound)) + int(not basis["metrics_agree"]) + int(
-            not basis["depth_halfwidth_mm"] <= cfg.depth_halfwidth_ok_mm)
-        quality = ("good", "check")[issues] if issues < 2 else "poor"
-        basis["on_bound"] = list(on_bound)
-        basis["search_evals"] = n_search
-        return RegistrationResult(
-            True, "", T, Pose6.from_T_cam_from_bone(T), T_start, x, score, counter.n, iters,
-            time.perf_counter() - t0, on_bound, quality, basis, cfg.metric)
+        return z6, score, iters
 
     def score(self, fixed: dict[float, FixedImage], T: RigidTransform) -> float:
         """The configured metric's cost of pose ``T`` at the fine scale, as :meth:`register` scores its result.
