@@ -780,33 +780,51 @@ def _sm(prep: _Prepared | None, fixed: FixedImage) -> float:
     return float(1.0 - 2.0 * float((s * m)[e].sum()) / den)
 
 
-@numba.njit(cache=True, nogil=True)
-def _robust_moments(a, b, c, iterations):  # pragma: no cover - compiled
-    """Weighted central moments ``(S_aa, S_ab, S_bb)`` of ``a``, ``b`` (n,) after ``iterations`` Huber
-    reweightings of the residual ``r = b - (S_ab / S_aa) a`` at ``c`` times its weighted RMS (``c`` 0:
-    unweighted, plain NCC's moments). One pass over the data per fit: each pass weighs every pixel by the
-    previous fit and sums its raw moments (the high-passed inputs have means near 0, so the central
-    moments lose nothing to cancellation)."""
+@numba.njit(cache=True, nogil=True, fastmath=True)
+def _weighted_sums(a, b, ma, mb, k, lim, fitted):  # pragma: no cover - compiled
+    """``(sum w, sum w a, sum w b, sum w a a, sum w a b, sum w b b)`` with the Huber weights
+    ``w = min(1, lim / |(b - mb) - k (a - ma)|)`` of a fit, or ``w = 1`` before the first (``fitted``
+    False). Branch-free, so that the compiler vectorises the sums (``fastmath``: the inputs are finite):
+    ~30x faster than a loop with the weight's branch."""
+    sw = swa = swb = swaa = swab = swbb = 0.0
     n = a.size
-    ma = mb = k = lim = 0.0
-    fitted = False
-    saa = sab = sbb = 0.0
-    for it in range(iterations + 1):
-        sw = swa = swb = swaa = swab = swbb = 0.0
+    if fitted:
         for i in range(n):
             x = a[i]
             y = b[i]
-            wi = 1.0
-            if fitted:
-                r = abs((y - mb) - k * (x - ma))
-                if r > lim:
-                    wi = lim / r
+            r = abs((y - mb) - k * (x - ma))
+            wi = min(1.0, lim / max(r, 1e-300))
             sw += wi
             swa += wi * x
             swb += wi * y
             swaa += wi * x * x
             swab += wi * x * y
             swbb += wi * y * y
+    else:
+        for i in range(n):
+            x = a[i]
+            y = b[i]
+            sw += 1.0
+            swa += x
+            swb += y
+            swaa += x * x
+            swab += x * y
+            swbb += y * y
+    return sw, swa, swb, swaa, swab, swbb
+
+
+@numba.njit(cache=True, nogil=True)
+def _robust_moments(a, b, c, iterations):  # pragma: no cover - compiled
+    """Weighted central moments ``(S_aa, S_ab, S_bb)`` of ``a``, ``b`` (n,) after ``iterations`` Huber
+    reweightings of the residual ``r = b - (S_ab / S_aa) a`` at ``c`` times its weighted RMS (``c`` 0:
+    unweighted, plain NCC's moments). One pass over the data per fit (:func:`_weighted_sums`): each pass
+    weighs every pixel by the previous fit and sums its raw moments (the high-passed inputs have means near
+    0, so the central moments lose nothing to cancellation)."""
+    ma = mb = k = lim = 0.0
+    fitted = False
+    saa = sab = sbb = 0.0
+    for it in range(iterations + 1):
+        sw, swa, swb, swaa, swab, swbb = _weighted_sums(a, b, ma, mb, k, lim, fitted)
         ma = swa / sw
         mb = swb / sw
         saa = swaa - sw * ma * ma
