@@ -2,7 +2,7 @@
 
 A realistic phantom frame (324x332, the femur nearest the image centre) is cropped to 256x256 around the
 bone (the principal point moves with the crop), and registered with the default configuration
-(:class:`fluo_register.optimise.RegisterConfig`, metric ``ncc``, rendering the session's CT as the node
+(:class:`fluo_register.optimise.RegisterConfig`, metric ``gc``, rendering the session's CT as the node
 does) from five Reference starts (each DoF
 uniform in +-6.2 mm / +-4.2 deg about the true pose, thesis 2.2.5). Recorded: seconds and cost
 evaluations per frame, and DiffDRR 0.6.1's time for the same search (its Siddon render of the same

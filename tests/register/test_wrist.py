@@ -142,22 +142,25 @@ def test_hand_start_is_where_the_bone_is_darkest_across(wrist):
 #: Perturbations of the reference pose, uniform in +-5 mm (camera axes) and +-4 deg (bone axes), seed 14.
 N_STARTS = 5
 #: "Back to the same pose": the bone's voxels reproject within this mean distance of the reference's
-#: (5 px = 0.85 mm at the radius), the rotation within 2 deg, the rotation centre's depth within 10 mm.
-CONVERGED_REPROJ_PX = 5.0
-CONVERGED_ROTATION_DEG = 2.0
-CONVERGED_DEPTH_MM = 10.0
+#: (1 px = 0.17 mm at the radius), the rotation within 1.2 deg, the rotation centre's depth within 3.5 mm:
+#: just past what was measured (below), well inside the thesis's success band (2 deg).
+CONVERGED_REPROJ_PX = 1.0
+CONVERGED_ROTATION_DEG = 1.2
+CONVERGED_DEPTH_MM = 3.5
+
+
+#: The settings of the convergence run (docs/registration.md, "The wrist case"): gradient correlation and four
+#: tilt kicks of 3 deg (five searches a run). With NCC and no kicks 2 of 5 starts converged (3.2-5.6 deg
+#: off: a valley in the out-of-plane tilts); with NCC and the kicks 5 of 5 within 1.62 deg; with GC and the
+#: kicks 5 of 5 within 0.72 deg (0.1-0.5 px, depth within 2.4 mm; 150-200 s a run on one core).
+CONVERGENCE_ARGS = ("--metric", "gc", "--tilt-kick-deg", "3")
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "issue 14's search comes back to the same place in the image but not to the same 3D rotation on the real "
-    "wrist: from the five starts (14-27 px mean reprojection from the reference) the robust NCC ends 2.3, 0.6, "
-    "1.0, 3.4 and 2.0 px from it, depth within 2.4 mm, rotations 3.97, 0.57, 1.63, 5.59 and 3.22 deg (the goal: "
-    "5 px, 2 deg; 2 of 5 meet it); the three misses stop short in a valley some 4 deg wide in the out-of-plane "
-    "tilts (docs/registration.md, 'The wrist case')"))
+@pytest.mark.timeout(3600)
 def test_registration_converges_from_perturbed_starts(wrist, tmp_path, capsys):
     """Register from the hand start (the reference), then from five starts within +-5 mm / +-4 deg of it;
-    every run must come back to the reference."""
+    every run must come back to the reference (measured: 0.1-0.5 px, 0.15-0.72 deg, depth within 2.4 mm)."""
     from fluo_common.camera import project_points
     from fluo_register.inputs import read_bone_model, read_camera, read_start_pose, write_json
     from fluo_register.optimise import perturb
@@ -166,7 +169,7 @@ def test_registration_converges_from_perturbed_starts(wrist, tmp_path, capsys):
     model, _ = read_bone_model(wrist["ct"], kind="ct", threshold=float(CT_THRESHOLD),
                                voxel_size_mm=tuple(float(v) for v in VOXEL_MM))
     ref_json = tmp_path / "ref.json"
-    assert main(_args(wrist, START, "--pixel-mm", PIXEL_MM, "--out", str(ref_json))) == 0
+    assert main(_args(wrist, START, "--pixel-mm", PIXEL_MM, *CONVERGENCE_ARGS, "--out", str(ref_json))) == 0
     ref = read_start_pose(ref_json, cam).T_cam_from_bone
     pts = model.levels[2].points_mm
     uv_ref = project_points(pts, cam.intrinsics, ref)
@@ -177,7 +180,8 @@ def test_registration_converges_from_perturbed_starts(wrist, tmp_path, capsys):
         start = write_json(tmp_path / f"start{k}.json",
                            {"T_cam_from_bone": perturb(ref, x, model.centre_mm).as_matrix().tolist()})
         out = tmp_path / f"out{k}.json"
-        assert main(_args(wrist, start, "--pixel-mm", PIXEL_MM, "--out", str(out))) == 0, capsys.readouterr().err
+        assert main(_args(wrist, start, "--pixel-mm", PIXEL_MM, *CONVERGENCE_ARGS, "--out", str(out))) == 0, \
+            capsys.readouterr().err
         T = read_start_pose(out, cam).T_cam_from_bone
         depth = (T.apply(model.centre_mm) - ref.apply(model.centre_mm))[1]
         reproj = float(np.linalg.norm(project_points(pts, cam.intrinsics, T) - uv_ref, axis=1).mean())

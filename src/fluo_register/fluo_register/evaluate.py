@@ -303,7 +303,8 @@ def _cell_summary(rows: list[dict]) -> dict:
 
 
 def evaluate_session(session_path: str | Path, *, calibration: str | Path | None = None,
-                     strategies: tuple[str, ...] = STRATEGIES, metrics: tuple[str, ...] = ("wems", "ned", "ncc"),
+                     strategies: tuple[str, ...] = STRATEGIES,
+                     metrics: tuple[str, ...] = ("wems", "ned", "ncc", "gc"),
                      frames: int | None = 10, masks: str | Path | None = None, reference_starts: int = 10,
                      seed: int = 0, progress: bool = True,
                      exposure_ms: float | None = None) -> tuple[dict, list[dict]]:
@@ -638,8 +639,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--calibration", help="calibration file instead of the session's calibration.file")
     p.add_argument("--strategies", default=",".join(STRATEGIES),
                    help=f"comma-separated, of {', '.join(STRATEGIES)} (default all)")
-    p.add_argument("--metrics", default="wems,ned,ncc",
-                   help=f"comma-separated, of {', '.join(METRICS)} (default wems,ned,ncc; sm needs --masks)")
+    p.add_argument("--metrics", default="wems,ned,ncc,gc",
+                   help=f"comma-separated, of {', '.join(METRICS)} (default wems,ned,ncc,gc; sm needs --masks)")
     p.add_argument("--frames", type=int, default=10,
                    help="the first N frames with an initial pose (default 10; 0 = all)")
     p.add_argument("--masks", help="segmentation masks for sm: a bag of `fluo run --record` (its /segment/mask) "

@@ -189,7 +189,9 @@ class RegisterConfig:
     ----------
     metric : {"wems", "ned", "sm", "ncc", "gc"} or a sum such as "sm+ned"
         The similarity driving the search (``sm`` needs a segmentation mask;
-        :func:`fluo_register.metrics.parse_metric`).
+        :func:`fluo_register.metrics.parse_metric`). ``gc`` (gradient correlation) by default, ``ncc``
+        until it: the same successes from MoCap starts on the phantom's walks, more of them in the strict
+        band, and the real wrist's tilts (docs/registration.md, "Gradient correlation").
     bounds : {"normal", "large"}
         Table 2.2's ``max_error`` setting.
     coarse_scale, fine_scale : float
@@ -286,7 +288,7 @@ class RegisterConfig:
         (``fluo register --tilt-kick-deg``), not for a stream.
     """
 
-    metric: str = "ncc"
+    metric: str = "gc"
     bounds: str = "normal"
     coarse_scale: float = 0.5
     fine_scale: float = 1.0
