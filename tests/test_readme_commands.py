@@ -77,9 +77,10 @@ MAPPED = {
     "fluo register $W/wrist/xr_rad_uln_cam01_UND.0099.tif --bone $W/wrist_volumes/rad_dcm_cropped.tif "
     "--voxel-size-mm 0.39625 0.39625 0.625 --bone-kind ct --threshold 1024 --camera "
     "$W/calibration/xr_calib_wrist_cam01.txt --start tests/register/data/wrist_radius_start.json --pixel-mm 0.22 "
-    "--out runs/radius.json --overlay runs/radius.png --crop":
+    "--tilt-kick-deg 3 --out runs/radius.json --overlay runs/radius.png --crop":
         "the search of fluo register: tests/register/test_register_cli.py::test_registration_from_a_perturbed_start "
-        "(a phantom frame); this wrist search itself (tens of seconds): tests/register/test_wrist.py (slow)",
+        "(a phantom frame); this wrist search itself with its tilt kicks (minutes): "
+        "tests/register/test_wrist.py::test_registration_converges_from_perturbed_starts (slow)",
 }
 
 #: README commands run by the tests below (filled by @runs at import).

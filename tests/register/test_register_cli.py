@@ -24,9 +24,10 @@ IOU_MIN = 0.83
 PRECISION_MIN = 0.98
 #: The optimising path from a start ~3 mm / ~3 deg off the truth. What this file holds is the CLI's
 #: contract (a result inside the bounds, better than the start by its own metric, every statistic
-#: written); the optimiser's accuracy is tests/register/test_optimise.py's. Measured with the default NCC
-#: search: in-plane error at the rotation centre 0.26 mm (start 2.5 mm), depth 0.19 mm, 481 evaluations
-#: (the previous NED search: 2.8 mm in-plane, 35 mm in depth).
+#: written); the optimiser's accuracy is tests/register/test_optimise.py's. Measured with the default GC
+#: search: in-plane error at the rotation centre 0.06 mm (start 2.5 mm), depth 0.51 mm, 974 evaluations
+#: (NCC before it: 0.26 mm, 0.19 mm, 481 evaluations with the earlier 3 x 3 x 3 probe grid; the NED search
+#: before that: 2.8 mm in-plane, 35 mm in depth).
 IN_PLANE_MAX_MM = 0.5
 
 
@@ -245,6 +246,7 @@ def test_registration_from_a_perturbed_start(phantom, tmp_path, capsys):
     T = read_start_pose(out, read_camera(phantom["camera"])).T_cam_from_bone
     np.testing.assert_allclose(T.as_matrix(), perturb(T_start, x, model.centre_mm).as_matrix(), atol=1e-3)
     d = T.apply(model.centre_mm) - T_true.apply(model.centre_mm)
+    print(f"\nin-plane {np.hypot(d[0], d[2]):.2f} mm, depth {d[1]:+.2f} mm, {reg['n_evals']} evaluations")
     assert np.hypot(d[0], d[2]) <= IN_PLANE_MAX_MM, f"in-plane error {d}"
     rgb = np.asarray(Image.open(ov))
     assert np.any(np.all(rgb == (255, 0, 255), axis=-1))  # the start's outline, in magenta
