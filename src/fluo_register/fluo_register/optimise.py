@@ -99,6 +99,18 @@ probes as coarse starts (``probe_starts=2``) 10/18, 9/18 and 5/6 in ~50 % more e
 exhaustive in-plane search instead of the probe grid (one render per ``rx`` probe scored at every
 whole-pixel shift within +-10 mm) 7/18 on seed 0.
 
+Tilt kicks
+----------
+With ``tilt_kick_deg`` (off by default; ``fluo register --tilt-kick-deg``) the search is followed by
+four more whole searches, from its result turned by that angle each way about two orthogonal axes
+perpendicular to the viewing ray through the rotation centre (:meth:`Registrar._tilt_kicks`), each kick
+from the best result so far; the best metric score among the results that lie within the bounds about
+the original start wins. A single view sees these out-of-plane tilts least, and on a real radiograph
+(Autoscoper's wrist, docs/registration.md "The wrist case") their valley holds shallow minima a few
+degrees apart: more fine restarts stayed in the one they started in (1 of 4 starts converged), kicks of
+3 deg brought all five perturbed starts within 1.62 deg (NCC) and 0.72 deg (GC) of the reference, in
+five times the time.
+
 Quality
 -------
 Every result carries its evaluations, iterations, score and time, the DoFs that ended on a bound, the
