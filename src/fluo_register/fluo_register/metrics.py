@@ -852,16 +852,21 @@ def _ncc(prep: _Prepared | None, fixed: FixedImage) -> float:
     hp = prep.path - ndimage.gaussian_filter(prep.path, fixed.highpass_px, mode="nearest", truncate=3.0)
     a = hp[valid]
     b = fixed.ncc_image[prep.rows, prep.cols][valid].astype(np.float64)
+    return _correlation_cost(a, b, fixed, float(prep.path[valid].sum()) / total, "ncc")
+
+
+def _correlation_cost(a: np.ndarray, b: np.ndarray, fixed: FixedImage, f_fov: float, metric: str) -> float:
+    """``1 - min(r, r f_fov)`` of the robust correlation ``r`` of ``a`` and ``b`` (n,) (NCC and GC): bone
+    outside the field of view (``f_fov``: the fraction of the rendered path inside it) explains nothing, so
+    it scales a positive correlation down and never lifts a negative one; the metric's worst value when
+    either side is constant."""
     cfg = fixed.config
     saa, sab, sbb = _robust_moments(a, b, float(cfg.ncc_robust_c), int(cfg.ncc_robust_iterations))
     den = math.sqrt(saa * sbb)
     if not den > 0:
-        return WORST["ncc"]
-    ncc = sab / den
-    f_fov = float(prep.path[valid].sum()) / total
-    # bone outside the field of view explains nothing: it scales a positive correlation down and never
-    # lifts a negative one
-    return float(1.0 - min(ncc, ncc * f_fov))
+        return WORST[metric]
+    r = sab / den
+    return float(1.0 - min(r, r * f_fov))
 
 
 @numba.njit(cache=True, nogil=True)
@@ -901,14 +906,7 @@ def _gc(prep: _Prepared | None, fixed: FixedImage) -> float:
     hp = prep.path - ndimage.gaussian_filter(prep.path, fixed.highpass_px, mode="nearest", truncate=3.0)
     fg = fixed.gradient_image[:, prep.rows, prep.cols]
     a, b = _gradient_pairs(hp, fg, valid)
-    cfg = fixed.config
-    saa, sab, sbb = _robust_moments(a, b, float(cfg.ncc_robust_c), int(cfg.ncc_robust_iterations))
-    den = math.sqrt(saa * sbb)
-    if not den > 0:
-        return WORST["gc"]
-    gc = sab / den
-    f_fov = float(prep.path[valid].sum()) / total
-    return float(1.0 - min(gc, gc * f_fov))
+    return _correlation_cost(a, b, fixed, float(prep.path[valid].sum()) / total, "gc")
 
 
 _EDGE_METRICS = {"wems": _wems, "ned": _ned}
