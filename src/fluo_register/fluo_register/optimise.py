@@ -731,8 +731,8 @@ class Registrar:
                     on_bound = tuple(d for d, v in zip(DOF, np.abs(z_r), strict=True) if v >= 0.98)
         x = perturbation_of(T, T_start, self.model.centre_mm)  # camera axes, as documented
         n_search = counter.n
-        basis = self._quality_basis(T, T_start, x, score, fixed["fine"], self.intrinsics.scaled(cfg.fine_scale),
-                                    self._level(self.intrinsics.scaled(cfg.fine_scale), T_start), counter)
+        Kf = K.scaled(cfg.fine_scale)
+        basis = self._quality_basis(T, T_start, x, score, fixed["fine"], Kf, self._level(Kf, T_start), counter)
         issues = int(bool(on_bound)) + int(not basis["metrics_agree"]) + int(
             not basis["depth_halfwidth_mm"] <= cfg.depth_halfwidth_ok_mm)
         quality = ("good", "check")[issues] if issues < 2 else "poor"
