@@ -14,11 +14,14 @@ from fluo_register.optimise import (
     DOF,
     RegisterConfig,
     Registrar,
+    RegistrationResult,
+    consensus_tracking_start,
     perturb,
     perturbation_of,
     tracking_start,
 )
 from fluo_register.render import RenderModel, render
+from fluo_register.stream import tracking_history
 
 K = Intrinsics.from_sid(sid_mm=1400.0, pixel_spacing_mm=1.28, width_px=200, height_px=200)
 
@@ -72,6 +75,55 @@ def test_tracking_start_carries_the_previous_correction():
     assert p[1] == pytest.approx(init_cur.apply(c)[1], abs=1e-9)
     assert np.allclose(p[[0, 2]] / p[1], q[[0, 2]] / q[1], atol=1e-12)
     assert np.allclose(d.R, start.R)
+
+
+def test_consensus_tracking_start_outvotes_one_frame_that_went_astray():
+    rng = np.random.default_rng(5)
+    c = np.array([3.0, -2.0, -60.0])
+    C = RigidTransform.from_rotvec([0.05, -0.02, 0.03], [-9.0, 1.0, 2.0], to_frame="bone", from_frame="bone")
+    astray = RigidTransform.from_rotvec([0.0, 0.17, 0.0], [0.0, 0.0, 0.0], to_frame="bone", from_frame="bone")
+
+    def init():
+        return RigidTransform.from_rotvec(rng.normal(0, 0.2, 3), rng.normal(0, 30, 3) + np.array([0.0, 1100.0, 0.0]),
+                                          to_frame="cam", from_frame="bone")
+
+    inits = [init() for _ in range(4)]
+    cur = init()
+    good = [(T, T @ C) for T in inits]
+    want = (cur @ C).as_matrix()
+    # one frame: exactly tracking_start; the same correction everywhere: that correction
+    one = consensus_tracking_start(good[-1:], cur, centre_mm=c, depth_from_init=False)
+    assert np.allclose(one.as_matrix(), tracking_start(good[-1][1], good[-1][0], cur).as_matrix())
+    assert np.allclose(consensus_tracking_start(good[1:], cur, centre_mm=c, depth_from_init=False).as_matrix(), want)
+    # the newest frame registered 10 deg astray: three frames outvote it, two cannot
+    bad = [*good[:3], (inits[3], inits[3] @ C @ astray)]
+    start = consensus_tracking_start(bad[1:], cur, centre_mm=c, depth_from_init=False)
+    assert np.allclose(start.as_matrix(), want)
+    two = consensus_tracking_start(bad[2:], cur, centre_mm=c, depth_from_init=False)
+    assert not np.allclose(two.as_matrix(), want)
+    # depth from the current initial pose, as tracking_start
+    d = consensus_tracking_start(bad[1:], cur, centre_mm=c)
+    assert d.apply(c)[1] == pytest.approx(cur.apply(c)[1], abs=1e-9)
+    with pytest.raises(ValueError, match="at least one"):
+        consensus_tracking_start([], cur, centre_mm=c)
+
+
+def test_tracking_history_takes_the_newest_usable_frames_within_the_gap():
+    T = RigidTransform.from_rotvec([0.0, 0.0, 0.0], [0.0, 1100.0, 0.0], to_frame="cam", from_frame="bone")
+
+    def done(q):
+        return (T, RegistrationResult(ok=q != "failed", T_cam_from_bone=T if q != "failed" else None, quality=q))
+
+    hist = {3: done("good"), 4: done("check"), 5: done("poor"), 6: done("good"), 7: done("good")}
+    assert len(tracking_history(hist, 8, 2, 3)) == 3
+    assert len(tracking_history(hist, 8, 2, 1)) == 1
+    # 5 was "poor": skipped, not a reason to fall back
+    assert len(tracking_history({k: hist[k] for k in (3, 4, 5)}, 6, 2, 3)) == 2
+    # the newest usable frame must be within the gap
+    assert tracking_history({k: hist[k] for k in (3, 4, 5)}, 7, 2, 3) == []
+    assert tracking_history({k: hist[k] for k in (3, 4)}, 7, 2, 3) == []
+    assert len(tracking_history({k: hist[k] for k in (3, 4)}, 6, 2, 3)) == 2
+    assert tracking_history({9: done("good")}, 8, 2, 3) == []  # never from a later frame
 
 
 def test_bounds_are_table_2_2_and_config_is_checked():
@@ -216,6 +268,22 @@ def test_the_depth_prior_holds_depth_near_the_start(scene):
     assert free.ok and held.ok
     assert free.x[1] < -5.0, free.x  # measured -9.8
     assert abs(held.x[1]) < 0.1 and np.abs(held.x[[0, 2]]).max() > 1.0, held.x
+
+
+def test_the_depth_prior_pulls_toward_the_pose_it_is_given(scene):
+    """``depth_prior_from``: a heavy prior holds the rotation centre at that pose's depth (the frame's MoCap
+    pose for a Reference start), not at the start's; the in-plane DoFs still move."""
+    model, T_true, image, _mask = scene
+    T0 = perturb(T_true, [1.5, 6.0, -1.5, 0, 0, 0], model.centre_mm)
+    T_mocap = perturb(T_true, [0.0, -2.0, 0.0, 0, 0, 0], model.centre_mm)
+    reg = Registrar(model, K, RegisterConfig(depth_prior_weight=10.0))
+    res = reg.register(image, T0, depth_prior_from=T_mocap)
+    assert res.ok
+    depth = lambda T: float(T.apply(model.centre_mm)[1])  # noqa: E731
+    assert abs(depth(res.T_cam_from_bone) - depth(T_mocap)) < 0.1, res.x
+    assert np.abs(res.x[[0, 2]]).max() > 1.0, res.x
+    # the reported score is the metric's alone, without the prior's penalty
+    assert res.score == pytest.approx(reg.score(reg.prepare(image), res.T_cam_from_bone), abs=1e-12)
 
 
 def test_depth_along_the_ray_keeps_the_centre_on_its_image_point():

@@ -11,7 +11,7 @@ from fluo_common.frames import CAM
 from fluo_common.transforms import RigidTransform
 from fluo_register.optimise import RegisterConfig, Registrar, exposure_smear_px
 from fluo_register.render import RenderModel, render
-from fluo_register.stream import RegisterStream, StreamConfig
+from fluo_register.stream import RegisterStream, StreamConfig, young_track_config
 
 K = Intrinsics.from_sid(sid_mm=1400.0, pixel_spacing_mm=1.28, width_px=96, height_px=96)
 R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
@@ -124,3 +124,34 @@ def test_run_registers_with_the_frames_smear(model):
     assert res.score == pytest.approx(expected.score, abs=1e-12)
     dt, dr = res.T_cam_from_bone.distance_to(expected.T_cam_from_bone)
     assert dt < 1e-9 and dr < 1e-9
+
+
+def test_tracking_kicks_the_young_frames_of_a_track_and_then_starts_from_the_window(model):
+    cfg = RegisterConfig(metric="ned", max_evals_stage=30)
+    s = RegisterStream(model, cfg, StreamConfig(exposure_ms=0.0, start="tracking"), clock=Clock())
+    s.set_intrinsics(K)
+    young = young_track_config(cfg, s.stream, 0)
+    assert (young.tilt_kick_deg, young.tilt_kick_search) == (5.0, "coarse")
+    assert young_track_config(cfg, s.stream, 3) is cfg  # a full window: as configured
+    assert young_track_config(cfg, StreamConfig(start="init"), 0) is cfg  # no track, no kicks
+    assert young_track_config(cfg, StreamConfig(start="tracking", young_kick_deg=0.0), 0) is cfg
+    own = RegisterConfig(metric="ned", tilt_kick_deg=3.0)
+    assert young_track_config(own, s.stream, 0) is own  # kicks of its own are kept
+    hows = []
+    for k in range(4):
+        pose = RigidTransform(R, np.array([3.0 * k, 1100.0, 10.0]), CAM, "bone")  # a slow walk
+        image = np.clip(3700 - 40 * render(model, pose, K).full(), 0, 4095).astype(np.uint16)
+        s.add_image(k, k * PERIOD_NS, image)
+        (job,) = s.add_init(k, pose, k * PERIOD_NS)
+        T0, how, n = s.start_for(job)
+        res, how = s.run(job)
+        assert res.ok and res.quality in ("good", "check"), (k, res.quality)
+        hows.append((how, n))
+        # the same result as a Registrar with the young-track (or the stream's own) settings
+        expected = Registrar(model, K, young_track_config(cfg, s.stream, n)).register(image, T0)
+        assert res.score == pytest.approx(expected.score, abs=1e-12)
+    assert hows == [("init", 0), ("tracking", 1), ("tracking", 2), ("tracking", 3)]
+    with pytest.raises(ValueError, match="young_kick_deg"):
+        StreamConfig(young_kick_deg=45.0)
+    with pytest.raises(ValueError, match="tracking_window"):
+        StreamConfig(tracking_window=0)

@@ -13,10 +13,11 @@ Strategies (thesis 2.2.5; ``tracking`` is ours):
 * ``reference``: ``--reference-starts`` (10) starts per frame, each DoF uniform in +-6.2 mm / +-4.2 deg
   about the TRUE pose (the thesis's protocol: perturbed manual registrations), Normal bounds;
 * ``mocap_normal`` / ``mocap_large``: from the MoCap-based initial pose, Table 2.2's bounds;
-* ``tracking``: the first frame from its initial pose, every next one from the previous registered
-  pose moved by the MoCap motion between the two exposures (:func:`fluo_register.optimise.tracking_start`),
-  with the current initial pose's depth (:attr:`fluo_register.stream.StreamConfig.tracking_depth`, as the
-  node), falling back to the initial pose after a "poor" or failed frame; Normal bounds.
+* ``tracking``: the first frame from its initial pose, every next one from the registered poses of the
+  last frames moved by the MoCap motion between the exposures, their medoid
+  (:func:`fluo_register.optimise.consensus_tracking_start`), with the current initial pose's depth
+  (:attr:`fluo_register.stream.StreamConfig.tracking_depth`); the frames, their gap and the fall-back to the
+  initial pose are the node's (:func:`fluo_register.stream.tracking_history`); Normal bounds.
 
 What it reads from truth/, and only in ``_truth_for_comparison``: the true ``T_cam_from_bone`` of each
 frame (matched by acquisition index) and the true camera's ``T_cam_from_mocap``, which carries the true
@@ -64,17 +65,21 @@ from fluo_register.model import SessionModel, session_model
 from fluo_register.optimise import (
     RegisterConfig,
     Registrar,
+    consensus_tracking_start,
     exposure_smear_px,
     perturb,
     perturbation_of,
-    tracking_start,
 )
 from fluo_register.render import RenderModel
-from fluo_register.stream import StreamConfig
+from fluo_register.stream import StreamConfig, tracking_history, young_track_config
 
 __all__ = ["ACCEPTANCE", "STRATEGIES", "SUCCESS", "THESIS", "evaluate_recording", "evaluate_session", "main",
            "write_plots"]
 
+#: The node's tracking settings, which the ``tracking`` strategy follows.
+TRACKING = StreamConfig(start="tracking")
+#: What a Reference registration's depth prior pulls toward (``--reference-depth``).
+REFERENCE_DEPTHS = ("mocap", "start")
 #: Start strategies.
 STRATEGIES = ("reference", "mocap_normal", "mocap_large", "tracking")
 #: Success thresholds (issue 14): in-plane mm, out-of-plane mm, rotation deg.
@@ -307,7 +312,8 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
                      metrics: tuple[str, ...] = ("wems", "ned", "ncc", "gc"),
                      frames: int | None = 10, masks: str | Path | None = None, reference_starts: int = 10,
                      seed: int = 0, progress: bool = True,
-                     exposure_ms: float | None = None) -> tuple[dict, list[dict]]:
+                     exposure_ms: float | None = None,
+                     reference_depth: str = "mocap") -> tuple[dict, list[dict]]:
     """Run the evaluation; returns ``(report, rows)`` (rows: one per registration, for the plots).
 
     Parameters
@@ -326,6 +332,10 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
         Starts per frame of the Reference strategy.
     seed : int
         Random seed of the Reference starts.
+    reference_depth : {"mocap", "start"}
+        What the depth prior of a Reference registration pulls toward: the frame's MoCap initial pose's
+        depth (what the graph has for every frame; the default) or the perturbed start's (the thesis's
+        protocol as it was, a registration that knows nothing but its start).
     exposure_ms : float, optional
         The fluoroscope's exposure time: each frame's renderings are smeared by the bone's image motion
         during it (the rotation centre at the neighbouring frames' MoCap initial poses,
@@ -335,6 +345,8 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
     from fluo_common.io.dicom import read_fluoro
     from fluo_init.evaluate import lab_initial_poses
 
+    if reference_depth not in REFERENCE_DEPTHS:
+        raise ValueError(f"--reference-depth must be one of {', '.join(REFERENCE_DEPTHS)}; got {reference_depth!r}")
     for s in strategies:
         if s not in STRATEGIES:
             raise ValueError(f"--strategies: {s!r} is not one of {', '.join(STRATEGIES)}")
@@ -385,7 +397,7 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
     t_start = time.perf_counter()
     total = len(usable) * sum(reference_starts if s == "reference" else 1 for s in strategies) * len(metrics)
     done = 0
-    prev: dict[str, tuple] = {}
+    prev: dict[str, dict[int, tuple]] = {}
     for k, est in usable:
         image = series.frame(pos[k])
         mask = mask_by_index.get(k)
@@ -402,22 +414,28 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
                     registrars[key] = Registrar(smodel.model, K, RegisterConfig(metric=metric, bounds=bounds))
                 reg = registrars[key]
                 fixed = reg.prepare(image, mask=mask, smear_px=smear.get(k))
+                history = None
                 if strategy == "reference":
                     starts = []
                     for _ in range(reference_starts):
                         x0 = np.concatenate([rng.uniform(-1, 1, 3) * REFERENCE_RANGE["translation_mm"],
                                              rng.uniform(-1, 1, 3) * REFERENCE_RANGE["rotation_deg"]])
                         starts.append(perturb(answer_key[k], x0, centre))
-                elif strategy == "tracking" and metric in prev and prev[metric][2].ok \
-                        and prev[metric][2].quality in ("good", "check"):
-                    _, p_init, p_res = prev[metric]
-                    at = centre if StreamConfig.tracking_depth == "init" else None
-                    starts = [tracking_start(p_res.T_cam_from_bone, p_init, est.T_cam_from_bone,
-                                             depth_from_init_at_mm=at)]
+                elif strategy == "tracking" and (history := tracking_history(
+                        prev.get(metric, {}), k, TRACKING.tracking_max_gap, TRACKING.tracking_window)):
+                    starts = [consensus_tracking_start(history, est.T_cam_from_bone, centre_mm=centre,
+                                                       depth_from_init=TRACKING.tracking_depth == "init")]
                 else:
                     starts = [est.T_cam_from_bone]
+                if strategy == "tracking":  # the node's settings for a young track (young_track_config)
+                    cfg = young_track_config(reg.config, TRACKING, len(history or []))
+                    if cfg != reg.config:
+                        reg = Registrar(smodel.model, K, cfg)
+                prior_from = (smodel.to_model(est.T_cam_from_bone)
+                              if strategy == "reference" and reference_depth == "mocap" else None)
                 for T0 in starts:
-                    res = reg.register(image, smodel.to_model(T0), mask=mask, fixed=fixed)
+                    res = reg.register(image, smodel.to_model(T0), mask=mask, fixed=fixed,
+                                       depth_prior_from=prior_from)
                     if res.ok:  # back to files.bone's frame
                         res = replace(res, T_cam_from_bone=smodel.to_bone(res.T_cam_from_bone), T_start=T0)
                     done += 1
@@ -437,7 +455,7 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
                                                   smodel.to_model(answer_key[k]))
                     rows.append(row)
                     if strategy == "tracking":
-                        prev[metric] = (k, est.T_cam_from_bone, res)
+                        prev.setdefault(metric, {})[k] = (est.T_cam_from_bone, res)
                     if progress:
                         print(f"\r[{done}/{total}] frame {k} {metric} {strategy}: "
                               f"{'ok' if row.get('success') else 'miss'} {res.time_s:.2f} s",
@@ -451,6 +469,7 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
         "session": str(session.root), "frames": len(usable), "frame_indices": [k for k, _ in usable],
         "unused_frames": unused, "camera": lab.camera, "strategies": list(strategies), "metrics": list(metrics),
         "success_thresholds": SUCCESS, "strict_thresholds": ACCEPTANCE, "reference_range": REFERENCE_RANGE,
+        "reference_depth": reference_depth,
         "table": cells,
         "failed_registrations": len(failed), "notes": notes, "thesis": THESIS, "camera_frame": camera_frame,
         "wall_s": round(time.perf_counter() - t_start, 1), "euler_order": "ZXY",
@@ -647,6 +666,10 @@ def main(argv: list[str] | None = None) -> int:
                                    "or a folder of <DICOM stem>_mask.png files")
     p.add_argument("--reference-starts", type=int, default=10, help="starts per frame of Reference (default 10)")
     p.add_argument("--seed", type=int, default=0, help="seed of the Reference starts (default 0)")
+    p.add_argument("--reference-depth", choices=REFERENCE_DEPTHS, default="mocap",
+                   help="what the depth prior of a Reference registration pulls toward: the frame's MoCap "
+                        "initial pose (default; the graph has one for every frame) or the perturbed start "
+                        "(the thesis's protocol as it was)")
     p.add_argument("--exposure-ms", type=float, default=None, metavar="MS",
                    help="the fluoroscope's exposure time: smear each rendering by the bone's motion during it, "
                         "from the MoCap initial poses of the neighbouring frames (default: no smear; the "
@@ -674,7 +697,7 @@ def main(argv: list[str] | None = None) -> int:
             a.session, calibration=a.calibration, strategies=tuple(s for s in a.strategies.split(",") if s),
             metrics=tuple(m for m in a.metrics.split(",") if m), frames=a.frames or None, masks=a.masks,
             reference_starts=a.reference_starts, seed=a.seed, progress=not a.json,
-            exposure_ms=a.exposure_ms)
+            exposure_ms=a.exposure_ms, reference_depth=a.reference_depth)
     except ValueError as exc:
         print(f"fluo eval register: error: {exc}", file=sys.stderr)
         return 2

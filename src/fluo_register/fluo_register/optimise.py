@@ -142,11 +142,15 @@ __all__ = [
     "RegisterConfig",
     "Registrar",
     "RegistrationResult",
+    "consensus_tracking_start",
     "exposure_smear_px",
     "perturb",
     "perturbation_of",
     "tracking_start",
 ]
+
+#: What each tilt kick searches (:attr:`RegisterConfig.tilt_kick_search`).
+KICK_SEARCHES = ("whole", "coarse")
 
 #: Names of the search parameters, in order.
 DOF = ("tx", "ty", "tz", "rx", "ry", "rz")
@@ -298,6 +302,11 @@ class RegisterConfig:
         tilts, which a single view sees least); the best score wins, among the results within the bounds
         about the start (module docstring, "Tilt kicks"). Five times the time: for a single radiograph
         (``fluo register --tilt-kick-deg``), not for a stream.
+    tilt_kick_search : {"whole", "coarse"}
+        What each kick searches: ``"whole"`` (the default) a whole search (probes, coarse and fine stages)
+        from the kicked pose, each kick from the best result so far; ``"coarse"`` the coarse stage alone
+        from each kicked pose (no probes), and only the best of the four, if it scores better than the
+        search's result at the fine scale, goes on through the fine stage and its restarts.
     """
 
     metric: str = "gc"
@@ -333,6 +342,7 @@ class RegisterConfig:
     curvature_rise: float = 0.002
     depth_halfwidth_ok_mm: float = 10.0
     tilt_kick_deg: float = 0.0
+    tilt_kick_search: str = "whole"
 
     def __post_init__(self) -> None:
         try:
@@ -371,6 +381,9 @@ class RegisterConfig:
                              f"{self.depth_prior_mm} and {self.depth_prior_weight}")
         if not 0 < self.fine_fraction <= 1:
             raise ValueError(f"RegisterConfig.fine_fraction must be in (0, 1], got {self.fine_fraction}")
+        if self.tilt_kick_search not in KICK_SEARCHES:
+            raise ValueError(f"RegisterConfig.tilt_kick_search must be one of {', '.join(KICK_SEARCHES)}; got "
+                             f"{self.tilt_kick_search!r}")
         if not (math.isfinite(self.tilt_kick_deg) and 0.0 <= self.tilt_kick_deg <= 30.0):
             raise ValueError(f"RegisterConfig.tilt_kick_deg must be in [0, 30] degrees, got {self.tilt_kick_deg}")
         for name in ("max_evals_stage", "max_evals_fine"):
@@ -552,6 +565,50 @@ def tracking_start(T_registered_prev: RigidTransform, T_init_prev: RigidTransfor
     return RigidTransform(T.R, T.t_mm + p * (y_init / p[1] - 1.0), T.to_frame, T.from_frame)
 
 
+def consensus_tracking_start(history: list[tuple[RigidTransform, RigidTransform]], T_init_cur: RigidTransform,
+                             *, centre_mm: np.ndarray, depth_from_init: bool = True) -> RigidTransform:
+    """Tracking start from the last few registered frames: the medoid of their :func:`tracking_start`
+    poses, so that one registration that went astray (and was not flagged) is outvoted instead of
+    carried on.
+
+    Parameters
+    ----------
+    history : list of (T_init, T_registered)
+        ``T_cam_from_bone`` pairs of earlier frames, oldest first (:func:`tracking_history`).
+    T_init_cur : RigidTransform
+        The current frame's initial pose.
+    centre_mm : ndarray, shape (3,)
+        The model's rotation centre (bone frame): where the candidates are compared and, with
+        ``depth_from_init``, whose depth the start takes from ``T_init_cur``.
+    depth_from_init : bool
+
+    Returns
+    -------
+    RigidTransform
+        With one or two candidates the newest one's start (two cannot outvote each other); with more,
+        the candidate whose summed distance to the others (centre displacement in mm plus rotation angle
+        in degrees) is smallest, the newer on a tie. Each candidate is
+        ``T_init_k T_init_j^-1 T_reg_j``, i.e. ``T_init_k`` corrected by frame j's offset between its
+        initial and its registered pose; with one frame this is :func:`tracking_start`.
+    """
+    if not history:
+        raise ValueError("consensus_tracking_start needs at least one registered frame")
+    c = np.asarray(centre_mm, float).reshape(3)
+    cands = [tracking_start(T_reg, T_init, T_init_cur, depth_from_init_at_mm=c if depth_from_init else None)
+             for T_init, T_reg in history]
+    if len(cands) <= 2:
+        return cands[-1]
+    pts = np.array([T.apply(c) for T in cands])
+    n = len(cands)
+    d = np.zeros((n, n))
+    for a in range(n):
+        for b in range(a + 1, n):
+            ang = Rotation.from_matrix(cands[a].R.T @ cands[b].R).magnitude()
+            d[a, b] = d[b, a] = float(np.linalg.norm(pts[a] - pts[b])) + math.degrees(ang)
+    total = d.sum(axis=1)
+    return cands[n - 1 - int(np.argmin(total[::-1]))]
+
+
 #: Cost per squared bound-normalised unit outside the search box (local Powell, ``powell_step``).
 _BOX_PENALTY = 10.0
 
@@ -582,6 +639,7 @@ class Registrar:
         self.intrinsics = intrinsics
         self.config = config
         self.bounds = BOUNDS[config.bounds].as_array()
+        self._depth_target_mm: float | None = None  # the depth prior's target in hand (register()); None: T0's
 
     # ------------------------------------------------------------------ helpers
     def _level(self, K: Intrinsics, T: RigidTransform) -> int:
@@ -598,7 +656,7 @@ class Registrar:
             counter.n += 1
             xs = base.copy()
             xs[free] = np.clip(z, lo[free], hi[free]) * self.bounds[free]
-            return self._cost_at(self._pose(T0, xs), fixed, K, metric, level) + self._prior(xs)
+            return self._cost_at(self._pose(T0, xs), fixed, K, metric, level) + self._prior(xs, T0)
         return f
 
     def _pose(self, T0: RigidTransform, xs: np.ndarray) -> RigidTransform:
@@ -613,9 +671,17 @@ class Registrar:
                 xs[2] += xs[1] * p0[2] / p0[1]
         return perturb(T0, xs, self.model.centre_mm)
 
-    def _prior(self, xs: np.ndarray) -> float:
-        """The depth prior's penalty at search coordinates ``xs`` (``depth_prior_*``)."""
-        return self.config.depth_prior_weight * (float(xs[1]) / self.config.depth_prior_mm) ** 2
+    def _centre_depth(self, T: RigidTransform) -> float:
+        """Camera-y depth of the rotation centre at pose ``T``, mm."""
+        return float((T.R @ self.model.centre_mm + T.t_mm)[1])
+
+    def _prior(self, xs: np.ndarray, T0: RigidTransform) -> float:
+        """The depth prior's penalty at search coordinates ``xs`` about ``T0`` (``depth_prior_*``): on the
+        rotation centre's depth (``y`` at ``T0`` plus ``xs[1]``, which moves it along the ray or along y)
+        from this registration's depth target (:meth:`register`'s ``depth_prior_from``, else its start)."""
+        y0 = self._centre_depth(T0)
+        d = float(xs[1]) + (0.0 if self._depth_target_mm is None else y0 - self._depth_target_mm)
+        return self.config.depth_prior_weight * (d / self.config.depth_prior_mm) ** 2
 
     def _first_stages(self) -> list[tuple[str, ...]]:
         stages = [tuple(_dof_names(g)) for g in self.config.first_stages.split(";")
@@ -643,7 +709,7 @@ class Registrar:
             x[idx] = off
             x = np.clip(x, -self.bounds, self.bounds)
             counter.n += 1
-            v = self._cost_at(self._pose(T_start, x), fixed, K, cfg.metric, level) + self._prior(x)
+            v = self._cost_at(self._pose(T_start, x), fixed, K, cfg.metric, level) + self._prior(x, T_start)
             scored.append((v, x / self.bounds))
         if not cfg.probe_keep_start:  # the start competes with the probes for the coarse searches
             counter.n += 1
@@ -677,7 +743,8 @@ class Registrar:
 
     # ------------------------------------------------------------------ the search
     def register(self, image: np.ndarray, T_start: RigidTransform, *, mask: np.ndarray | None = None,
-                 fixed: dict[float, FixedImage] | None = None) -> RegistrationResult:
+                 fixed: dict[float, FixedImage] | None = None,
+                 depth_prior_from: RigidTransform | None = None) -> RegistrationResult:
         """Register ``image`` from ``T_start``.
 
         Parameters
@@ -691,6 +758,10 @@ class Registrar:
         fixed : dict, optional
             Prepared :class:`FixedImage` of each stage (``{"coarse": ..., "fine": ...}``, from
             :meth:`prepare`), to share between several registrations of the same frame.
+        depth_prior_from : RigidTransform, optional
+            A pose whose rotation-centre depth (camera y) the depth prior pulls toward: the frame's MoCap
+            initial pose when the start comes from elsewhere (a perturbed or a hand registration). None:
+            the start's depth (module docstring, "Depth").
 
         Returns
         -------
@@ -712,23 +783,16 @@ class Registrar:
             return RegistrationResult(False, "the start pose puts the bone outside the image or behind "
                                       "the source", T_start=T_start, metric=cfg.metric)
         fixed = fixed or self.prepare(img, mask=mask)
+        self._depth_target_mm = self._centre_depth(depth_prior_from if depth_prior_from is not None else T_start)
         counter = _Counter()
         z6, searched, iters = self._search(T_start, fixed, counter)
         xs = z6 * self.bounds
         T = self._pose(T_start, xs)
-        score = searched - self._prior(xs)  # the metric's cost, without the depth prior's penalty
+        score = searched - self._prior(xs, T_start)  # the metric's cost, without the depth prior's penalty
         on_bound = tuple(d for d, v in zip(DOF, np.abs(z6), strict=True) if v >= 0.98)
         if cfg.tilt_kick_deg > 0:
-            for kick in self._tilt_kicks(T):  # the axes at the first result, each kick from the best so far
-                T_k = perturb(T, np.concatenate([np.zeros(3), kick]), self.model.centre_mm)
-                z_k, s_k, it_k = self._search(T_k, fixed, counter)
-                iters += it_k
-                T_r = self._pose(T_k, z_k * self.bounds)
-                s_r = s_k - self._prior(z_k * self.bounds)
-                z_r = perturbation_of(T_r, T_start, self.model.centre_mm) / self.bounds
-                if s_r < score and np.all(np.abs(z_r) <= 1.0):  # a winner stays within the start's bounds
-                    T, score = T_r, s_r
-                    on_bound = tuple(d for d, v in zip(DOF, np.abs(z_r), strict=True) if v >= 0.98)
+            T, score, on_bound, it_k = self._kicked(T, score, on_bound, T_start, fixed, counter)
+            iters += it_k
         x = perturbation_of(T, T_start, self.model.centre_mm)  # camera axes, as documented
         n_search = counter.n
         Kf = K.scaled(cfg.fine_scale)
@@ -741,6 +805,48 @@ class Registrar:
         return RegistrationResult(
             True, "", T, Pose6.from_T_cam_from_bone(T), T_start, x, score, counter.n, iters,
             time.perf_counter() - t0, on_bound, quality, basis, cfg.metric)
+
+    def _kicked(self, T, score, on_bound, T_start, fixed, counter):
+        """The tilt kicks after the search (module docstring, "Tilt kicks"): ``(T, score, on_bound,
+        iterations)`` of the best result, the search's own unless a kick found a better one within the
+        bounds about ``T_start``."""
+        cfg = self.config
+        iters = 0
+
+        def take(T_k, z_k, s_k):
+            T_r = self._pose(T_k, z_k * self.bounds)
+            s_r = s_k - self._prior(z_k * self.bounds, T_k)
+            z_r = perturbation_of(T_r, T_start, self.model.centre_mm) / self.bounds
+            if s_r < score and np.all(np.abs(z_r) <= 1.0):  # a winner stays within the start's bounds
+                return T_r, s_r, tuple(d for d, v in zip(DOF, np.abs(z_r), strict=True) if v >= 0.98)
+            return None
+
+        if cfg.tilt_kick_search == "whole":
+            for kick in self._tilt_kicks(T):  # the axes at the first result, each kick from the best so far
+                T_k = perturb(T, np.concatenate([np.zeros(3), kick]), self.model.centre_mm)
+                z_k, s_k, it_k = self._search(T_k, fixed, counter)
+                iters += it_k
+                won = take(T_k, z_k, s_k)
+                if won:
+                    T, score, on_bound = won
+            return T, score, on_bound, iters
+        # "coarse": every kick runs the coarse stage alone, from the search's result; the best of them at
+        # the fine scale goes through stages 2-3 when it beats the result there
+        best = None
+        for kick in self._tilt_kicks(T):
+            T_k = perturb(T, np.concatenate([np.zeros(3), kick]), self.model.centre_mm)
+            z_k, s_k, it_k = self._search(T_k, fixed, counter, probes=False, fine=False)
+            iters += it_k
+            if best is None or s_k < best[2]:
+                best = (T_k, z_k, s_k)
+        T_k, z_k, s_k = best
+        if s_k - self._prior(z_k * self.bounds, T_k) < score:
+            z_f, s_f, it_k = self._search(T_k, fixed, counter, z_fine=z_k)
+            iters += it_k
+            won = take(T_k, z_f, s_f)
+            if won:
+                T, score, on_bound = won
+        return T, score, on_bound, iters
 
     def _tilt_kicks(self, T: RigidTransform) -> list[np.ndarray]:
         """Rotation vectors (degrees, bone axes) of the tilt kicks at pose ``T``: ``tilt_kick_deg`` each way
@@ -755,11 +861,14 @@ class Registrar:
         k = self.config.tilt_kick_deg
         return [s * k * a for a in (u, v) for s in (1.0, -1.0)]
 
-    def _search(self, T_start: RigidTransform, fixed: dict[float, FixedImage], counter: _Counter
+    def _search(self, T_start: RigidTransform, fixed: dict[float, FixedImage], counter: _Counter, *,
+                probes: bool = True, fine: bool = True, z_fine: np.ndarray | None = None
                 ) -> tuple[np.ndarray, float, int]:
         """One search from ``T_start`` (stages 1-3 of the module docstring): the result as bound-normalised
-        search coordinates about ``T_start`` (shape (6,)), its searched cost (the depth prior included) and
-        Powell's iterations."""
+        search coordinates about ``T_start`` (shape (6,)), its searched cost at the fine scale (the depth
+        prior included) and Powell's iterations. ``probes`` False: the coarse stage from the start alone;
+        ``fine`` False: stop after the coarse stage (stage 1 and the fine-scale choice of its result);
+        ``z_fine``: skip the coarse stage, stages 2-3 from these coordinates."""
         cfg = self.config
         K = self.intrinsics
         scales = (cfg.coarse_scale, cfg.fine_scale)
@@ -771,12 +880,15 @@ class Registrar:
         coarse_free = _dof_mask(cfg.coarse_dofs)
         f_fine = self._objective(T_start, fixed["fine"], Kf, cfg.metric, counter, -one, one, lev_f, free6)
         candidates = [np.zeros(6)]  # the start itself: a search must never end worse than it began
-        starts = [np.zeros(6)] if cfg.probe_keep_start or cfg.probe_starts == 0 else []
+        use_probes = probes and cfg.probe_starts > 0
+        starts = [np.zeros(6)] if cfg.probe_keep_start or not use_probes else []
+        if z_fine is not None:
+            candidates, starts = [np.asarray(z_fine, float)], []
         for dy in (d for d in cfg.depth_starts_mm if d != 0.0):
             z0 = np.zeros(6)
             z0[1] = np.clip(dy / self.bounds[1], -0.95, 0.95)
             starts.append(z0)
-        if cfg.probe_starts > 0:
+        if use_probes and z_fine is None:
             starts += self._best_probes(T_start, fixed["coarse"], Kc, lev_c, counter)
         for z_start in starts:
             z0 = z_start.copy()
@@ -797,6 +909,8 @@ class Registrar:
         # the fine stage starts from the best candidate AT THE FINE SCALE: the coarse scale's minimum is not
         # always the fine one's
         z6 = min(candidates, key=f_fine)
+        if not fine:
+            return z6, f_fine(z6), iters
 
         def fine_search(z, free):
             """Powell over the ``free`` DoFs in a box of ``fine_fraction`` about ``z`` (inside the bounds),

@@ -3,10 +3,12 @@ tracking, bookkeeping (the ROS-free core of the registration node).
 
 A frame is ready when its image, its initial pose (``/init/pose``), the calibrated intrinsics and, for
 the ``sm`` metric, its segmentation mask have all arrived, matched by acquisition index. The start
-pose is the initial pose (``start="init"``) or, with ``start="tracking"``, the previous registered
-frame's pose moved by the MoCap motion between the two exposures
-(:func:`fluo_register.optimise.tracking_start`) when that frame registered with quality "good" or
-"check" and is at most ``tracking_max_gap`` indices back; else the initial pose.
+pose is the initial pose (``start="init"``) or, with ``start="tracking"``, a registered frame's pose
+moved by the MoCap motion between the two exposures (:func:`fluo_register.optimise.tracking_start`):
+of the last ``tracking_window`` frames that registered with quality "good" or "check", the newest at
+most ``tracking_max_gap`` indices back, the medoid of their starts
+(:func:`fluo_register.optimise.consensus_tracking_start`, :func:`tracking_history`); with none, the
+initial pose.
 
 Motion smear (docs/registration.md, "Motion smear"). With an exposure time (``exposure_ms`` > 0), a
 complete frame k is held until frame k+1's initial pose arrives, so that the bone's image velocity is
@@ -36,12 +38,13 @@ from fluo_register.optimise import (
     RegisterConfig,
     Registrar,
     RegistrationResult,
+    consensus_tracking_start,
     exposure_smear_px,
-    tracking_start,
 )
 from fluo_register.render import RenderModel
 
-__all__ = ["STARTS", "TRACKING_DEPTHS", "FrameJob", "RegisterStream", "StreamConfig"]
+__all__ = ["STARTS", "TRACKING_DEPTHS", "FrameJob", "RegisterStream", "StreamConfig", "tracking_history",
+           "young_track_config"]
 
 #: Start-pose strategies.
 STARTS = ("init", "tracking")
@@ -60,10 +63,22 @@ class StreamConfig:
         stream each must start from the initial pose, so the split does not change results.
     tracking_max_gap : int
         Largest index gap bridged by tracking.
+    tracking_window : int
+        How many of the last registered frames a tracking start is made from
+        (:func:`fluo_register.optimise.consensus_tracking_start`, :func:`tracking_history`): each gives a
+        candidate start, and the medoid of three or more wins, so that one frame that registered astray
+        without being flagged is outvoted. 1: the previous frame alone.
     tracking_depth : {"init", "registered"}
         Where a tracking start takes its depth from: the current initial pose (along the viewing ray of
         the model's rotation centre, :func:`fluo_register.optimise.tracking_start`) or the previous
         registered pose, as the rest of the start.
+    young_kick_deg : float
+        With ``start="tracking"``: a frame whose start rests on fewer than ``tracking_window`` registered
+        frames (the first of a track, and the next ones until the window is full) is registered with tilt
+        kicks of this angle, each searching the coarse stage (:attr:`RegisterConfig.tilt_kick_deg`,
+        ``tilt_kick_search="coarse"``; :func:`young_track_config`): a track begins from an initial pose
+        and carries what its first frames find, so those search wider. 0: no kicks. Frames tracked from
+        a full window are registered as configured.
     keep : int
         Frames kept waiting for their missing parts before the oldest is reported as never ready.
     exposure_ms : float
@@ -79,7 +94,9 @@ class StreamConfig:
 
     start: str = "init"
     tracking_max_gap: int = 2
+    tracking_window: int = 3
     tracking_depth: str = "init"
+    young_kick_deg: float = 5.0
     keep: int = 256
     exposure_ms: float = -1.0
     smear_wait_s: float = 1.0
@@ -89,10 +106,49 @@ class StreamConfig:
             raise ValueError(f"start must be one of {', '.join(STARTS)}; got {self.start!r}")
         if self.tracking_depth not in TRACKING_DEPTHS:
             raise ValueError(f"tracking_depth must be one of {', '.join(TRACKING_DEPTHS)}; got {self.tracking_depth!r}")
-        if self.tracking_max_gap < 1 or self.keep < 1:
-            raise ValueError("tracking_max_gap and keep must be >= 1")
+        if self.tracking_max_gap < 1 or self.keep < 1 or self.tracking_window < 1:
+            raise ValueError("tracking_max_gap, tracking_window and keep must be >= 1")
+        if not (np.isfinite(self.young_kick_deg) and 0.0 <= self.young_kick_deg <= 30.0):
+            raise ValueError(f"young_kick_deg must be in [0, 30] degrees, got {self.young_kick_deg}")
         if not np.isfinite(self.exposure_ms) or not self.smear_wait_s >= 0:
             raise ValueError("exposure_ms must be finite and smear_wait_s >= 0")
+
+
+def young_track_config(config: RegisterConfig, stream: StreamConfig, n_history: int) -> RegisterConfig:
+    """The registration settings of a frame whose start rests on ``n_history`` registered frames
+    (:attr:`StreamConfig.young_kick_deg`): ``config`` with coarse tilt kicks for a young tracking frame,
+    ``config`` itself otherwise (also when it has kicks of its own)."""
+    if (stream.start != "tracking" or stream.young_kick_deg <= 0 or n_history >= stream.tracking_window
+            or config.tilt_kick_deg > 0):
+        return config
+    return replace(config, tilt_kick_deg=stream.young_kick_deg, tilt_kick_search="coarse")
+
+
+def tracking_history(done: dict[int, tuple[RigidTransform, RegistrationResult]], index: int, max_gap: int,
+                     window: int) -> list[tuple[RigidTransform, RigidTransform]]:
+    """The registered frames a tracking start for frame ``index`` is made from.
+
+    Parameters
+    ----------
+    done : dict
+        Acquisition index -> (initial pose, registration result) of the frames registered so far.
+    index : int
+        The frame to start.
+    max_gap, window : int
+        :attr:`StreamConfig.tracking_max_gap`, :attr:`StreamConfig.tracking_window`.
+
+    Returns
+    -------
+    list of (T_init, T_registered)
+        Oldest first: the newest ``window`` frames before ``index`` that registered with quality "good"
+        or "check", none more than ``max_gap + window - 1`` indices back; empty (start from the initial
+        pose) when the newest of them is more than ``max_gap`` back.
+    """
+    usable = sorted(k for k, (_, r) in done.items()
+                    if index - max_gap - (window - 1) <= k < index and r.ok and r.quality in ("good", "check"))
+    if not usable or usable[-1] < index - max_gap:
+        return []
+    return [(done[k][0], done[k][1].T_cam_from_bone) for k in usable[-window:]]
 
 
 @dataclass
@@ -292,30 +348,34 @@ class RegisterStream:
                                  f"{self.intrinsics.width_px}x{self.intrinsics.height_px} does not scale to it")
         return K
 
-    def registrar_for(self, shape: tuple[int, int]) -> Registrar:
+    def registrar_for(self, shape: tuple[int, int], config: RegisterConfig | None = None) -> Registrar:
+        """The registrar of an image of ``shape`` (``config``: other settings than the stream's, for a young
+        tracking frame, :func:`young_track_config`)."""
         K = self._intrinsics_for(shape)
+        config = config or self.config
         if self._registrar is None or self._registrar.intrinsics != K:
             self._registrar = Registrar(self.model, K, self.config)
-        return self._registrar
+        if config == self.config:
+            return self._registrar
+        return Registrar(self.model, K, config)
 
-    def start_for(self, job: FrameJob) -> tuple[RigidTransform, str]:
-        """The start pose of ``job`` and which strategy gave it."""
+    def start_for(self, job: FrameJob) -> tuple[RigidTransform, str, int]:
+        """The start pose of ``job``, which strategy gave it and how many registered frames it rests on."""
         if self.stream.start == "tracking":
-            prev = [k for k in self._done if job.index - self.stream.tracking_max_gap <= k < job.index]
-            if prev:
-                d = self._done[max(prev)]
-                if d.result.ok and d.result.quality in ("good", "check"):
-                    at = (self.T_bone_from_model.apply(self.model.centre_mm)
-                          if self.stream.tracking_depth == "init" else None)
-                    return tracking_start(d.result.T_cam_from_bone, d.T_init, job.T_init,
-                                          depth_from_init_at_mm=at), "tracking"
-        return job.T_init, "init"
+            history = tracking_history({k: (d.T_init, d.result) for k, d in self._done.items()}, job.index,
+                                       self.stream.tracking_max_gap, self.stream.tracking_window)
+            if history:
+                return consensus_tracking_start(history, job.T_init,
+                                                centre_mm=self.T_bone_from_model.apply(self.model.centre_mm),
+                                                depth_from_init=self.stream.tracking_depth == "init"), \
+                    "tracking", len(history)
+        return job.T_init, "init", 0
 
     def run(self, job: FrameJob) -> tuple[RegistrationResult, str]:
         """Register one ready frame; returns the result (poses in ``files.bone``'s frame) and the start
         strategy used."""
-        reg = self.registrar_for(job.image.shape)
-        T0, how = self.start_for(job)
+        T0, how, n_history = self.start_for(job)
+        reg = self.registrar_for(job.image.shape, young_track_config(self.config, self.stream, n_history))
         fixed = reg.prepare(job.image, mask=job.mask, smear_px=job.smear_px) if job.smear_px is not None else None
         res = reg.register(job.image, T0 @ self.T_bone_from_model, mask=job.mask, fixed=fixed)
         if res.ok:
