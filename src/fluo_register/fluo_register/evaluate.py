@@ -79,7 +79,7 @@ __all__ = ["ACCEPTANCE", "STRATEGIES", "SUCCESS", "THESIS", "evaluate_recording"
 #: The node's tracking settings, which the ``tracking`` strategy follows.
 TRACKING = StreamConfig(start="tracking")
 #: What a Reference registration's depth prior pulls toward (``--reference-depth``).
-REFERENCE_DEPTHS = ("mocap", "start")
+REFERENCE_DEPTHS = ("start", "mocap")
 #: Start strategies.
 STRATEGIES = ("reference", "mocap_normal", "mocap_large", "tracking")
 #: Success thresholds (issue 14): in-plane mm, out-of-plane mm, rotation deg.
@@ -313,7 +313,7 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
                      frames: int | None = 10, masks: str | Path | None = None, reference_starts: int = 10,
                      seed: int = 0, progress: bool = True,
                      exposure_ms: float | None = None,
-                     reference_depth: str = "mocap") -> tuple[dict, list[dict]]:
+                     reference_depth: str = "start") -> tuple[dict, list[dict]]:
     """Run the evaluation; returns ``(report, rows)`` (rows: one per registration, for the plots).
 
     Parameters
@@ -332,10 +332,11 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
         Starts per frame of the Reference strategy.
     seed : int
         Random seed of the Reference starts.
-    reference_depth : {"mocap", "start"}
-        What the depth prior of a Reference registration pulls toward: the frame's MoCap initial pose's
-        depth (what the graph has for every frame; the default) or the perturbed start's (the thesis's
-        protocol as it was, a registration that knows nothing but its start).
+    reference_depth : {"start", "mocap"}
+        What the depth prior of a Reference registration pulls toward: the perturbed start's depth (the
+        default, the thesis's protocol: a registration that knows nothing but its start) or the frame's
+        MoCap initial pose's (what the graph has for every frame). Which is better depends on the MoCap
+        depth's error (docs/registration.md, "Tracking from three frames").
     exposure_ms : float, optional
         The fluoroscope's exposure time: each frame's renderings are smeared by the bone's image motion
         during it (the rotation centre at the neighbouring frames' MoCap initial poses,
@@ -666,10 +667,10 @@ def main(argv: list[str] | None = None) -> int:
                                    "or a folder of <DICOM stem>_mask.png files")
     p.add_argument("--reference-starts", type=int, default=10, help="starts per frame of Reference (default 10)")
     p.add_argument("--seed", type=int, default=0, help="seed of the Reference starts (default 0)")
-    p.add_argument("--reference-depth", choices=REFERENCE_DEPTHS, default="mocap",
-                   help="what the depth prior of a Reference registration pulls toward: the frame's MoCap "
-                        "initial pose (default; the graph has one for every frame) or the perturbed start "
-                        "(the thesis's protocol as it was)")
+    p.add_argument("--reference-depth", choices=REFERENCE_DEPTHS, default="start",
+                   help="what the depth prior of a Reference registration pulls toward: the perturbed start "
+                        "(default, the thesis's protocol) or the frame's MoCap initial pose (the graph has one "
+                        "for every frame)")
     p.add_argument("--exposure-ms", type=float, default=None, metavar="MS",
                    help="the fluoroscope's exposure time: smear each rendering by the bone's motion during it, "
                         "from the MoCap initial poses of the neighbouring frames (default: no smear; the "

@@ -109,7 +109,12 @@ the original start wins. A single view sees these out-of-plane tilts least, and 
 (Autoscoper's wrist, docs/registration.md "The wrist case") their valley holds shallow minima a few
 degrees apart: more fine restarts stayed in the one they started in (1 of 4 starts converged), kicks of
 3 deg brought all five perturbed starts within 1.62 deg (NCC) and 0.72 deg (GC) of the reference, in
-five times the time.
+five times the time. With ``tilt_kick_search="coarse"`` each kicked pose gets the coarse stage alone (no
+probes) and only the best of the four, where it beats the result at the fine scale, goes through the fine
+stage: 1.7 times a plain search's time on the benchmark frame (3.04 against 1.78 s; whole-search kicks
+7.85 s). The stream registers the first frames of a track that way
+(:attr:`fluo_register.stream.StreamConfig.young_kick_deg`; docs/registration.md, "Tracking from three
+frames").
 
 Quality
 -------
@@ -301,7 +306,8 @@ class RegisterConfig:
         turned by this angle each way about the two axes perpendicular to the viewing ray (the out-of-plane
         tilts, which a single view sees least); the best score wins, among the results within the bounds
         about the start (module docstring, "Tilt kicks"). Five times the time: for a single radiograph
-        (``fluo register --tilt-kick-deg``), not for a stream.
+        (``fluo register --tilt-kick-deg``); a stream kicks only the first frames of a track, with
+        ``tilt_kick_search="coarse"`` (:attr:`fluo_register.stream.StreamConfig.young_kick_deg`).
     tilt_kick_search : {"whole", "coarse"}
         What each kick searches: ``"whole"`` (the default) a whole search (probes, coarse and fine stages)
         from the kicked pose, each kick from the best result so far; ``"coarse"`` the coarse stage alone
