@@ -162,6 +162,22 @@ def test_exposure_smears_each_frame_by_its_mocap_motion(walk, tmp_path):
     assert main([str(walk), "--frames", "1", "--exposure-ms", "-1"]) == 2
 
 
+@pytest.mark.timeout(400)
+def test_reference_depth_from_the_mocap_pose_is_an_option_and_is_reported(walk, tmp_path):
+    """``--reference-depth mocap``: the Reference registrations' depth prior pulls toward the frame's MoCap
+    initial pose (``Registrar.register(depth_prior_from=...)``, tested in test_optimise); the default is the
+    start's, the thesis's protocol, and the report says which."""
+    from fluo_register.evaluate import evaluate_session
+
+    common = dict(strategies=("reference",), metrics=("ncc",), frames=1, reference_starts=1, progress=False)
+    start, rows_s = evaluate_session(walk, **common)
+    mocap, rows_m = evaluate_session(walk, reference_depth="mocap", **common)
+    assert start["reference_depth"] == "start" and mocap["reference_depth"] == "mocap"
+    assert rows_s[0]["start_error_knee"] == rows_m[0]["start_error_knee"]  # the same start, another prior
+    with pytest.raises(ValueError, match="--reference-depth"):
+        evaluate_session(walk, reference_depth="truth", **common)
+
+
 def test_a_recording_is_scored_against_the_same_answer_key(walk, tmp_path):
     """``--bag``: the graph's /register/pose scored with the evaluation's answer key and bands, the /init/pose
     it started from beside it; a frame with an initial pose and no registered pose is named. Here the bag
