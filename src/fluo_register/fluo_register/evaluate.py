@@ -444,6 +444,7 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
                            "quality": res.quality, "time_s": res.time_s, "n_evals": res.n_evals,
                            "on_bound": list(res.on_bound), "score": res.score,
                            "depth_halfwidth_mm": res.quality_basis.get("depth_halfwidth_mm"),
+                           "depth_vertex_mm": res.quality_basis.get("depth_vertex_mm"),
                            "smear_px": fixed["fine"].smear_px}
                     start_err = _errors(T0, answer_key[k], centre)["knee"]
                     row["start_error_knee"] = start_err.round(3).tolist()

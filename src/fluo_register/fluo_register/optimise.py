@@ -421,7 +421,10 @@ class RegistrationResult:
     quality_basis : dict
         What the flag is based on: ``score``, ``start_score``, ``on_bound``, ``metrics_agree`` (every
         other metric's cost went down from start to result), ``other_metrics`` (their costs at start
-        and result), ``depth_halfwidth_mm`` (out-of-plane uncertainty from the cost curvature).
+        and result), ``depth_halfwidth_mm`` (out-of-plane uncertainty from the cost curvature),
+        ``depth_vertex_mm`` (the same parabola's vertex: the depth offset from the result at which the
+        image alone, the other DoFs held and without the prior, would put the rotation centre; a
+        diagnostic, docs/registration.md "Tracking from three frames").
     metric : str
     """
 
@@ -1016,6 +1019,8 @@ class Registrar:
         counter.n += 3
         a = (fp + fm - 2.0 * score) / (2.0 * h * h)
         halfwidth = float(np.sqrt(cfg.curvature_rise / a)) if a > 1e-12 else float("inf")
+        # the same parabola's vertex: where the image alone puts depth, the other DoFs held (no prior)
+        vertex = float(np.clip((fm - fp) / (4.0 * a * h), -2.0 * h, 2.0 * h)) if a > 1e-12 else float("nan")
         return {"score": round(score, 5), "start_score": round(start_score, 5), "metrics_agree": bool(agree),
                 "other_metrics": others, "depth_halfwidth_mm": round(halfwidth, 2),
-                "config": asdict(cfg)}
+                "depth_vertex_mm": round(vertex, 3), "config": asdict(cfg)}
