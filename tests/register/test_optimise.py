@@ -342,3 +342,24 @@ def test_exposure_smear_is_the_neighbours_velocity_times_the_exposure():
     assert not exposure_smear_px(t[:3], alone, 1, 0.006).any()  # no neighbour: no velocity
     with pytest.raises(ValueError, match="exposure_s"):
         exposure_smear_px(t, p, 1, -1.0)
+
+
+def test_a_knee_partly_out_of_the_field_of_view_is_poor(scene):
+    """``knee_in_view``: the rotation centre and eight points 25 mm about it must lie in the field of view;
+    a result whose knee sits on the image's edge is "poor" (``knee_out_of_view``) whatever its score."""
+    model, T_true, image, _mask = scene
+    cfg = RegisterConfig(max_evals_stage=20, max_evals_fine=20, fine_restarts=0, probe_starts=0)
+    reg = Registrar(model, K, cfg)
+    inside = reg.register(image, T_true)
+    assert inside.quality_basis["knee_in_view"] == 1.0 and "knee_out_of_view" not in inside.quality_basis["issues"]
+    # the same bone moved until its knee projects 10 px from the left edge
+    p = T_true.apply(model.centre_mm)
+    u = K.fx_px * p[0] / p[1] + K.cx_px
+    shift = (10.0 - u) * p[1] / K.fx_px
+    T_edge = RigidTransform(T_true.R, T_true.t_mm + np.array([shift, 0.0, 0.0]), "cam", "bone")
+    edge_image = np.clip(3700.0 - 40.0 * render(model, T_edge, K).full(), 0, 4095).astype(np.uint16)
+    edge = reg.register(edge_image, T_edge)
+    assert edge.ok and edge.quality == "poor", edge.quality_basis
+    assert "knee_out_of_view" in edge.quality_basis["issues"] and edge.quality_basis["knee_in_view"] < 1.0
+    with pytest.raises(ValueError, match="knee_view_radius_mm"):
+        RegisterConfig(knee_view_radius_mm=-1.0)

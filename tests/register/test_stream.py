@@ -139,10 +139,11 @@ def test_tracking_kicks_the_young_frames_of_a_track_and_then_starts_from_the_win
     assert young_track_config(own, s.stream, 0) is own  # kicks of its own are kept
     hows = []
     for k in range(4):
-        pose = RigidTransform(R, np.array([3.0 * k, 1100.0, 10.0]), CAM, "bone")  # a slow walk
+        pose = RigidTransform(R, np.array([3.0 * k, 1100.0, 30.0]), CAM, "bone")  # a slow walk, the knee in view
         image = np.clip(3700 - 40 * render(model, pose, K).full(), 0, 4095).astype(np.uint16)
         s.add_image(k, k * PERIOD_NS, image)
-        (job,) = s.add_init(k, pose, k * PERIOD_NS)
+        init = RigidTransform(R, pose.t_mm + np.array([2.0, 0.0, -1.5]), CAM, "bone")  # the MoCap pose, a little off
+        (job,) = s.add_init(k, init, k * PERIOD_NS)
         T0, how, n = s.start_for(job)
         res, how = s.run(job)
         assert res.ok and res.quality in ("good", "check"), (k, res.quality)

@@ -289,6 +289,7 @@ def _cell_summary(rows: list[dict]) -> dict:
     ok = np.array([r["success"] for r in rows])
     frames = sorted({r["index"] for r in rows})
     per_frame_ok = [np.mean([r["success"] for r in rows if r["index"] == f]) for f in frames]
+    in_view = [r["success"] for r in rows if r.get("knee_in_view") == 1.0]
     return {
         "registrations": len(rows), "frames": len(frames),
         "mean_abs_error_knee": dict(zip(_DOF, np.round(np.mean(np.abs(knee), 0), 3).tolist(), strict=True)),
@@ -296,6 +297,9 @@ def _cell_summary(rows: list[dict]) -> dict:
         "mean_abs_error_pose6": dict(zip(("tx", "ty", "tz", "alpha", "beta", "gamma"),
                                          np.round(np.mean(np.abs(p6), 0), 3).tolist(), strict=True)),
         "success_rate": round(float(ok.mean()), 4),
+        # what a lab keeps: the results whose knee lies whole in the field of view (RegisterConfig's check)
+        "knee_in_view": len(in_view),
+        "success_rate_knee_in_view": round(float(np.mean(in_view)), 4) if in_view else None,
         "strict_rate": round(float(np.mean([r["strict"] for r in rows])), 4),
         "frames_all_starts_succeeded": round(float(np.mean([v == 1.0 for v in per_frame_ok])), 4),
         "s_per_registration": round(float(np.mean([r["time_s"] for r in rows])), 3),
@@ -445,6 +449,7 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
                            "on_bound": list(res.on_bound), "score": res.score,
                            "depth_halfwidth_mm": res.quality_basis.get("depth_halfwidth_mm"),
                            "depth_vertex_mm": res.quality_basis.get("depth_vertex_mm"),
+                           "knee_in_view": res.quality_basis.get("knee_in_view"),
                            "smear_px": fixed["fine"].smear_px}
                     start_err = _errors(T0, answer_key[k], centre)["knee"]
                     row["start_error_knee"] = start_err.round(3).tolist()

@@ -121,8 +121,10 @@ Quality
 Every result carries its evaluations, iterations, score and time, the DoFs that ended on a bound, the
 costs of the other metrics at the start and at the result (do they agree that it improved?) and the
 out-of-plane uncertainty from the cost's curvature along y (half-width of the parabola at which the
-cost rises by ``curvature_rise``). ``quality`` is "good" with no bound hit, metrics agreeing and a
-depth half-width below ``depth_halfwidth_ok_mm``; "check" with one issue; "poor" otherwise.
+cost rises by ``curvature_rise``) and how much of the knee lies in the field of view (``knee_in_view``,
+``knee_view_radius_mm``). ``quality`` is "good" with no bound hit, metrics agreeing, a depth half-width
+below ``depth_halfwidth_ok_mm`` and the knee in view; "check" with one issue; "poor" with two, or with
+the knee partly out of view alone; the quality basis lists them (``issues``).
 """
 
 from __future__ import annotations
@@ -135,7 +137,7 @@ import numpy as np
 from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
-from fluo_common.camera import Intrinsics
+from fluo_common.camera import Intrinsics, project_points
 from fluo_common.transforms import Pose6, RigidTransform
 from fluo_register.metrics import METRICS, FixedImage, MetricConfig, cost, parse_metric
 from fluo_register.render import RenderModel, explainable_mask, project_bounds, render
@@ -301,6 +303,12 @@ class RegisterConfig:
         Cost rise defining the depth half-width (quality).
     depth_halfwidth_ok_mm : float
         Depth half-width above which the result is flagged.
+    knee_view_radius_mm : float
+        The quality's view check: the rotation centre and eight points this far from it (in the image
+        plane at its depth) must all lie in the detector's field of view, else the result is "poor"
+        (``knee_out_of_view``): with the condyles cut by the image's edge or the intensifier's circle
+        a lateral view no longer fixes the out-of-plane tilts (docs/registration.md, "The knee out of
+        view").
     tilt_kick_deg : float
         0 (the default): one search. Otherwise, after the search, four more whole searches from its result
         turned by this angle each way about the two axes perpendicular to the viewing ray (the out-of-plane
@@ -347,6 +355,7 @@ class RegisterConfig:
     max_px_per_voxel: float = 2.5
     curvature_rise: float = 0.002
     depth_halfwidth_ok_mm: float = 10.0
+    knee_view_radius_mm: float = 25.0
     tilt_kick_deg: float = 0.0
     tilt_kick_search: str = "whole"
 
@@ -385,6 +394,8 @@ class RegisterConfig:
         if not self.depth_prior_mm > 0 or not self.depth_prior_weight >= 0:
             raise ValueError("RegisterConfig.depth_prior_mm must be positive and depth_prior_weight >= 0, got "
                              f"{self.depth_prior_mm} and {self.depth_prior_weight}")
+        if not (math.isfinite(self.knee_view_radius_mm) and self.knee_view_radius_mm >= 0):
+            raise ValueError(f"RegisterConfig.knee_view_radius_mm must be >= 0, got {self.knee_view_radius_mm}")
         if not 0 < self.fine_fraction <= 1:
             raise ValueError(f"RegisterConfig.fine_fraction must be in (0, 1], got {self.fine_fraction}")
         if self.tilt_kick_search not in KICK_SEARCHES:
@@ -419,7 +430,10 @@ class RegistrationResult:
         The DoF names (``tx ty tz rx ry rz``) that ended within 2 % of their bound.
     quality : {"good", "check", "poor", "failed"}
     quality_basis : dict
-        What the flag is based on: ``score``, ``start_score``, ``on_bound``, ``metrics_agree`` (every
+        What the flag is based on: ``issues`` (the names of the issues found: ``on_bound``,
+        ``metrics_disagree``, ``depth_flat``, ``knee_out_of_view``), ``score``, ``start_score``,
+        ``on_bound``, ``knee_in_view`` (the fraction of the knee's nine view points in the field of
+        view, :attr:`RegisterConfig.knee_view_radius_mm`), ``metrics_agree`` (every
         other metric's cost went down from start to result), ``other_metrics`` (their costs at start
         and result), ``depth_halfwidth_mm`` (out-of-plane uncertainty from the cost curvature),
         ``depth_vertex_mm`` (the same parabola's vertex: the depth offset from the result at which the
@@ -806,9 +820,14 @@ class Registrar:
         n_search = counter.n
         Kf = K.scaled(cfg.fine_scale)
         basis = self._quality_basis(T, T_start, x, score, fixed["fine"], Kf, self._level(Kf, T_start), counter)
-        issues = int(bool(on_bound)) + int(not basis["metrics_agree"]) + int(
-            not basis["depth_halfwidth_mm"] <= cfg.depth_halfwidth_ok_mm)
-        quality = ("good", "check")[issues] if issues < 2 else "poor"
+        issues = [name for name, bad in (
+            ("on_bound", bool(on_bound)), ("metrics_disagree", not basis["metrics_agree"]),
+            ("depth_flat", not basis["depth_halfwidth_mm"] <= cfg.depth_halfwidth_ok_mm),
+            ("knee_out_of_view", basis["knee_in_view"] < 1.0)) if bad]
+        quality = ("good", "check")[len(issues)] if len(issues) < 2 else "poor"
+        if "knee_out_of_view" in issues:
+            quality = "poor"  # the condyles cut by the field of view: nothing to trust, nothing to track from
+        basis["issues"] = issues
         basis["on_bound"] = list(on_bound)
         basis["search_evals"] = n_search
         return RegistrationResult(
@@ -1019,8 +1038,21 @@ class Registrar:
         counter.n += 3
         a = (fp + fm - 2.0 * score) / (2.0 * h * h)
         halfwidth = float(np.sqrt(cfg.curvature_rise / a)) if a > 1e-12 else float("inf")
+        # how much of the knee the image shows: the rotation centre and eight points about it in the image
+        # plane, knee_view_radius_mm away at its depth, inside the detector's field of view
+        p = T.apply(self.model.centre_mm)
+        uv = project_points(self.model.centre_mm[None], K, T)[0]
+        r = cfg.knee_view_radius_mm * K.fx_px / p[1] if p[1] > 0 else 0.0
+        ang = np.linspace(0.0, 2.0 * np.pi, 8, endpoint=False)
+        pts = np.vstack([uv, uv + r * np.stack([np.cos(ang), np.sin(ang)], axis=1)])
+        col, row = np.rint(pts[:, 0]).astype(int), np.rint(pts[:, 1]).astype(int)
+        h_img, w_img = fixed.fov.shape
+        ok = (col >= 0) & (col < w_img) & (row >= 0) & (row < h_img)
+        seen = np.zeros(len(pts), dtype=bool)
+        seen[ok] = fixed.fov[row[ok], col[ok]]
         # the same parabola's vertex: where the image alone puts depth, the other DoFs held (no prior)
         vertex = float(np.clip((fm - fp) / (4.0 * a * h), -2.0 * h, 2.0 * h)) if a > 1e-12 else float("nan")
         return {"score": round(score, 5), "start_score": round(start_score, 5), "metrics_agree": bool(agree),
                 "other_metrics": others, "depth_halfwidth_mm": round(halfwidth, 2),
-                "depth_vertex_mm": round(vertex, 3), "config": asdict(cfg)}
+                "depth_vertex_mm": round(vertex, 3), "knee_in_view": round(float(seen.mean()), 3),
+                "config": asdict(cfg)}

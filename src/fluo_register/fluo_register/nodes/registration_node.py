@@ -252,7 +252,9 @@ class RegistrationNode(Node):
             return
         if res.quality == "poor":
             self.status.warn(f"frame {job.index}: registration quality poor "
-                             f"(bounds hit {list(res.on_bound)}, depth +-{res.quality_basis['depth_halfwidth_mm']} mm)")
+                             f"({', '.join(res.quality_basis.get('issues', []))}; bounds hit {list(res.on_bound)}, "
+                             f"depth +-{res.quality_basis['depth_halfwidth_mm']} mm, knee in view "
+                             f"{res.quality_basis.get('knee_in_view')})")
         try:
             self._pose_pub.publish(transform_to_pose_msg(res.T_cam_from_bone, job.stamp_ns, index=job.index))
             if self.publish_overlay:
