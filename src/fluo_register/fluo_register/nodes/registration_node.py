@@ -65,9 +65,10 @@ class RegistrationNode(Node):
     ftol, max_evals_stage, curvature_rise, depth_halfwidth_ok_mm, ...
         The fields of :class:`fluo_register.optimise.RegisterConfig` (same names, types, defaults; every
         field is a parameter).
-    start, tracking_max_gap, tracking_depth, keep, exposure_ms, smear_wait_s
+    start, tracking_max_gap, tracking_window, tracking_depth, young_kick_deg, keep, exposure_ms, smear_wait_s
         The fields of :class:`fluo_register.stream.StreamConfig`; ``start:=tracking`` needs
-        ``worker_count:=1``. ``exposure_ms`` (default -1: the fluoroscopy's DICOM header, ExposureTimeInuS
+        ``worker_count:=1`` (it starts from the last frames' registered poses and kicks the first frames
+        of a track). ``exposure_ms`` (default -1: the fluoroscopy's DICOM header, ExposureTimeInuS
         or ExposureTime; none there: no smear, said on ``/fluo/status``; 0: no smear) smears every
         rendering by the bone's image motion during the exposure, which holds each frame until the next
         frame's initial pose has come (:mod:`fluo_register.stream`).
