@@ -666,8 +666,7 @@ class Registrar:
 
     # ------------------------------------------------------------------ helpers
     def _level(self, K: Intrinsics, T: RigidTransform) -> int:
-        depth = float((T.R @ self.model.centre_mm + T.t_mm)[1])
-        px_mm = depth / K.fx_px
+        px_mm = self._centre_depth(T) / K.fx_px
         return self.model.level_for_scale(1.0, pixel_mm_at_bone=px_mm, max_cell_px=self.config.max_cell_px)
 
     def _objective(self, T0, fixed, K, metric, counter, lo, hi, level, free, base=None):
