@@ -100,13 +100,13 @@ class _Killer:
         self._thread.join(10)
 
 
-def _run(walk, tmp_path, killer_args, *extra, registration=LIGHT_REGISTRATION):
+def _run(walk, tmp_path, killer_args, *extra, registration=LIGHT_REGISTRATION, speed=("--fast",)):
     from fluo_mocap_bringup.ros.runner import main
 
     dom = domain_id()
     killer = _Killer(dom, *killer_args)
     out = tmp_path / "summary.json"
-    rc = main([str(walk), "--quiet", "--processes", "--fast", "--domain-id", str(dom), "--summary-json", str(out),
+    rc = main([str(walk), "--quiet", "--processes", *speed, "--domain-id", str(dom), "--summary-json", str(out),
                "--timeout", "240", *registration, *extra])
     killer.join()
     assert killer.killed, "the fault was not injected (the node never published)"
@@ -121,20 +121,25 @@ def _run(walk, tmp_path, killer_args, *extra, registration=LIGHT_REGISTRATION):
 
 
 @pytest.mark.timeout(400)
-@pytest.mark.parametrize("role,module,topic,in_topic", [
-    ("segmentation", "fluo_segment.nodes.segmentation_node", "/segment/mask", "/sync/image"),
-    ("registration", "fluo_register.nodes.registration_node", "/register/pose", "/init/pose"),
+@pytest.mark.parametrize("role,module,topic,in_topic,speed", [
+    # --fast: the slow stages hold the replay back (backpressure), so frames are left for the successor
+    ("segmentation", "fluo_segment.nodes.segmentation_node", "/segment/mask", "/sync/image", ("--fast",)),
+    ("registration", "fluo_register.nodes.registration_node", "/register/pose", "/init/pose", ("--fast",)),
     # the successor says ready only once its reader of /sync/markers is matched (fluo_common.ros.ready): before,
-    # 1 run in 5 left 14 frames that the sync sent in the gap without a pose, a refusal or a loss
-    ("initializer", "fluo_init.nodes.initializer_node", "/init/pose", "/sync/markers"),
+    # 1 run in 5 left 14 frames that the sync sent in the gap without a pose, a refusal or a loss.
+    # In real time: the initializer finishes each frame on receipt, so nothing holds a --fast replay back for
+    # it; at the kill (on the 2nd pose) 30 to 44 frames of 60 had reached the initializer in 4 local runs, all
+    # 60 in one CI run (the successor then had nothing to serve). A real-time replay cannot run ahead of the
+    # kill (the sync's clock lock releases the first ~28 frames at once; the rest come after it).
+    ("initializer", "fluo_init.nodes.initializer_node", "/init/pose", "/sync/markers", ("--rate", "1.0")),
 ])
 def test_a_killed_consumer_is_restarted_and_its_lost_frames_are_exactly_those_without_output(
-        walk, tmp_path, role, module, topic, in_topic):
+        walk, tmp_path, role, module, topic, in_topic, speed):
     from geometry_msgs.msg import PoseStamped
     from sensor_msgs.msg import Image
 
     msg_type = Image if topic == "/segment/mask" else PoseStamped
-    rc, out = _run(walk, tmp_path, (module, topic, msg_type, 2))
+    rc, out = _run(walk, tmp_path, (module, topic, msg_type, 2), speed=speed)
     sup = out["supervision"]
     assert out["ended_early"] is None
     assert [e["role"] for e in sup["exits"]] == [role] and sup["exits"][0]["how"] == "killed by SIGKILL"
@@ -151,7 +156,9 @@ def test_a_killed_consumer_is_restarted_and_its_lost_frames_are_exactly_those_wi
         k: node.get(k) for k in ("counts", "pending", "camera", "frames_seen")})
     assert out["dropped_detail"].get(f"{role} (restart)", 0) == len(lost) and out["dropped"] == len(lost)
     assert rc == (1 if lost else 0)
-    # the restarted process served the rest of the stream
+    # the sync held its pairs while the role restarted (1.0 to 3.9 s measured; before 2026-12-25 the end of the
+    # streams released them to nobody), and the restarted process served the rest of the stream
+    assert out["nodes"]["sync"]["held_for_restart_s"] > 0
     served = node["published"] if "published" in node else node["counts"].get("published", 0)
     assert served > 0
 

@@ -97,7 +97,8 @@ class SyncNode(Node):
         While a node of the graph is being restarted (``restarting`` on ``/fluo/progress``, said by the
         ``--processes`` runner), pairs are held back, and for this long after its successor said ``ready``
         (its readers need that to match our writers): the successor gets them, not nobody. The end of the
-        streams releases everything.
+        streams does not release them: the sync says ``done`` once they are out (a successor that never comes
+        ends the run in the runner, which names the frames lost).
     summary_json : string, ""
     """
 
@@ -209,9 +210,7 @@ class SyncNode(Node):
 
     def _held(self) -> bool:
         """Pairs wait: a node is restarting, or its successor said ``ready`` less than ``restart_settle_s``
-        ago (the end of the streams releases everything)."""
-        if self._markers_ended:
-            return False
+        ago (also after the end of the streams: :meth:`finish` waits for them)."""
         held = bool(self._restarting) or (self._release_at is not None and time.monotonic() < self._release_at)
         now = time.monotonic()
         if held and self._held_since is None:
@@ -416,9 +415,15 @@ class SyncNode(Node):
         """End of the input streams: decide everything, publish what is paired, report done."""
         if self.finished:
             return
-        self._markers_ended = True
-        self._handle(self.core.finish())
+        if not self._markers_ended:
+            self._markers_ended = True
+            self._handle(self.core.finish())
         self._emit()
+        if self._pending:
+            # held for a node that is restarting (_held): called again by each tick until they are out. Before,
+            # the end released them at once, to nobody: a successor that was up after the walk's last frame got
+            # none of them (all 60 frames lost in one local run, the kill 2.1 s before the end of a 4 s walk)
+            return
         self.finished = True
         st = self.core.stats()
         if st["ambiguous"]:
