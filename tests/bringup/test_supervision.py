@@ -51,11 +51,14 @@ def _children(module: str) -> list[int]:
 
 class _Killer:
     """Kill the process of ``module`` once ``topic`` has carried ``after`` messages (or, with ``topic`` None,
-    ``delay_s`` after the process appeared)."""
+    ``delay_s`` after the process appeared), or once ``also`` = (topic, type, n) has carried n messages."""
 
-    def __init__(self, domain: int, module: str, topic: str | None, msg_type, after: int = 2, delay_s: float = 0.0):
+    def __init__(self, domain: int, module: str, topic: str | None, msg_type, after: int = 2, delay_s: float = 0.0,
+                 also: tuple | None = None):
         self.killed: list[int] = []
         self.seen = 0
+        self.seen_also = 0
+        self._also = also
         self._stop = threading.Event()
         self._args = (domain, module, topic, msg_type, after, delay_s)
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -77,6 +80,10 @@ class _Killer:
             def count(_msg):
                 self.seen += 1
             node.create_subscription(msg_type, topic, count, deep_qos(topic, 64), raw=True)
+        if self._also is not None:
+            def count_also(_msg):
+                self.seen_also += 1
+            node.create_subscription(self._also[1], self._also[0], count_also, deep_qos(self._also[0], 64), raw=True)
         t_seen = None
         deadline = time.monotonic() + 240
         try:
@@ -87,6 +94,7 @@ class _Killer:
                     continue
                 t_seen = t_seen or time.monotonic()
                 due = self.seen >= after if topic is not None else time.monotonic() - t_seen >= delay_s
+                due = due or (self._also is not None and self.seen_also >= self._also[2])
                 if due:
                     for pid in pids:
                         os.kill(pid, signal.SIGKILL)
@@ -100,11 +108,11 @@ class _Killer:
         self._thread.join(10)
 
 
-def _run(walk, tmp_path, killer_args, *extra, registration=LIGHT_REGISTRATION, speed=("--fast",)):
+def _run(walk, tmp_path, killer_args, *extra, registration=LIGHT_REGISTRATION, speed=("--fast",), also=None):
     from fluo_mocap_bringup.ros.runner import main
 
     dom = domain_id()
-    killer = _Killer(dom, *killer_args)
+    killer = _Killer(dom, *killer_args, also=also)
     out = tmp_path / "summary.json"
     rc = main([str(walk), "--quiet", "--processes", *speed, "--domain-id", str(dom), "--summary-json", str(out),
                "--timeout", "240", *registration, *extra])
@@ -121,25 +129,27 @@ def _run(walk, tmp_path, killer_args, *extra, registration=LIGHT_REGISTRATION, s
 
 
 @pytest.mark.timeout(400)
-@pytest.mark.parametrize("role,module,topic,in_topic,speed", [
-    # --fast: the slow stages hold the replay back (backpressure), so frames are left for the successor
-    ("segmentation", "fluo_segment.nodes.segmentation_node", "/segment/mask", "/sync/image", ("--fast",)),
-    ("registration", "fluo_register.nodes.registration_node", "/register/pose", "/init/pose", ("--fast",)),
+@pytest.mark.parametrize("role,module,topic,in_topic", [
+    ("segmentation", "fluo_segment.nodes.segmentation_node", "/segment/mask", "/sync/image"),
+    ("registration", "fluo_register.nodes.registration_node", "/register/pose", "/init/pose"),
     # the successor says ready only once its reader of /sync/markers is matched (fluo_common.ros.ready): before,
-    # 1 run in 5 left 14 frames that the sync sent in the gap without a pose, a refusal or a loss.
-    # In real time: the initializer finishes each frame on receipt, so nothing holds a --fast replay back for
-    # it; at the kill (on the 2nd pose) 30 to 44 frames of 60 had reached the initializer in 4 local runs, all
-    # 60 in one CI run (the successor then had nothing to serve). A real-time replay cannot run ahead of the
-    # kill (the sync's clock lock releases the first ~28 frames at once; the rest come after it).
-    ("initializer", "fluo_init.nodes.initializer_node", "/init/pose", "/sync/markers", ("--rate", "1.0")),
+    # 1 run in 5 left 14 frames that the sync sent in the gap without a pose, a refusal or a loss
+    ("initializer", "fluo_init.nodes.initializer_node", "/init/pose", "/sync/markers"),
 ])
 def test_a_killed_consumer_is_restarted_and_its_lost_frames_are_exactly_those_without_output(
-        walk, tmp_path, role, module, topic, in_topic, speed):
+        walk, tmp_path, role, module, topic, in_topic):
     from geometry_msgs.msg import PoseStamped
     from sensor_msgs.msg import Image
+    from visualization_msgs.msg import MarkerArray
 
     msg_type = Image if topic == "/segment/mask" else PoseStamped
-    rc, out = _run(walk, tmp_path, (module, topic, msg_type, 2), speed=speed)
+    in_type = {"/sync/image": Image, "/sync/markers": MarkerArray}.get(in_topic, PoseStamped)
+    # In real time, killed on its 2nd output or on the 30th of the 60 input frames, whichever comes first: so
+    # that the kill lands mid-stream whatever the consumer's pace. With --fast all 60 frames had reached the
+    # killed process in two runs (the initializer in a CI run: it finishes each frame on receipt, so nothing
+    # held the replay back; the segmentation in a local run beside other work: its backlog was reported too
+    # late), and the successor had nothing to serve.
+    rc, out = _run(walk, tmp_path, (module, topic, msg_type, 2), speed=("--rate", "1.0"), also=(in_topic, in_type, 30))
     sup = out["supervision"]
     assert out["ended_early"] is None
     assert [e["role"] for e in sup["exits"]] == [role] and sup["exits"][0]["how"] == "killed by SIGKILL"
@@ -156,7 +166,7 @@ def test_a_killed_consumer_is_restarted_and_its_lost_frames_are_exactly_those_wi
         k: node.get(k) for k in ("counts", "pending", "camera", "frames_seen")})
     assert out["dropped_detail"].get(f"{role} (restart)", 0) == len(lost) and out["dropped"] == len(lost)
     assert rc == (1 if lost else 0)
-    # the sync held its pairs while the role restarted (1.0 to 3.9 s measured; before 2026-12-25 the end of the
+    # the sync held its pairs while the role restarted (3.8 to 6.4 s in 6 runs; before 2026-12-25 the end of the
     # streams released them to nobody), and the restarted process served the rest of the stream
     assert out["nodes"]["sync"]["held_for_restart_s"] > 0
     served = node["published"] if "published" in node else node["counts"].get("published", 0)
