@@ -156,3 +156,26 @@ def test_tracking_kicks_the_young_frames_of_a_track_and_then_starts_from_the_win
         StreamConfig(young_kick_deg=45.0)
     with pytest.raises(ValueError, match="tracking_window"):
         StreamConfig(tracking_window=0)
+
+
+def test_the_metric_lengths_follow_the_frames_pixel_size(model):
+    from fluo_register.metrics import MetricConfig
+
+    # a full-size detector frame (0.32 mm pixels): 4x the defaults' pixel lengths (tuned on 1.28 mm)
+    s = RegisterStream(model, RegisterConfig(metric="ned"), StreamConfig(), pixel_mm=0.32)
+    s.set_intrinsics(K)
+    reg = s.registrar_for((96, 96))
+    assert reg.metric_config == MetricConfig.for_pixel_mm(0.32)
+    assert reg.metric_config.blur_sigma_px == pytest.approx(4.0 * MetricConfig().blur_sigma_px)
+    image = np.full((96, 96), 1000, np.uint16)
+    assert reg.prepare(image)["fine"].config == reg.metric_config  # what the frames are prepared with
+    # a frame at half the calibrated size has pixels twice as large; a young track's registrar keeps them
+    assert s.registrar_for((48, 48)).metric_config == MetricConfig.for_pixel_mm(0.64)
+    young = young_track_config(s.config, StreamConfig(start="tracking"), 0)
+    assert s.registrar_for((96, 96), young).metric_config == MetricConfig.for_pixel_mm(0.32)
+    # without a pixel size: the defaults; a pixel size that is not positive is refused
+    plain = RegisterStream(model, RegisterConfig(metric="ned"), StreamConfig())
+    plain.set_intrinsics(K)
+    assert plain.registrar_for((96, 96)).metric_config == MetricConfig()
+    with pytest.raises(ValueError, match="pixel_mm"):
+        RegisterStream(model, RegisterConfig(metric="ned"), StreamConfig(), pixel_mm=0.0)

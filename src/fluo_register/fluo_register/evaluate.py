@@ -60,7 +60,7 @@ import numpy as np
 from fluo_common.camera import Intrinsics
 from fluo_common.session import Session, load_session
 from fluo_common.transforms import Pose6, RigidTransform
-from fluo_register.metrics import METRICS, parse_metric
+from fluo_register.metrics import METRICS, MetricConfig, parse_metric
 from fluo_register.model import SessionModel, session_model
 from fluo_register.optimise import (
     RegisterConfig,
@@ -380,6 +380,9 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
     # errors and Reference starts about one centre for every metric: that of files.bone's model
     models: dict[str, SessionModel] = {}
     K, centre, points = _comparison_geometry(session, lab.intrinsics, series.frame(pos[usable[0][0]]).shape)
+    # the metric's lengths for the frames' pixels (as the registration node's: RegisterStream's pixel_mm)
+    metric_config = MetricConfig.for_pixel_mm(float(np.mean(session.pixel_spacing_mm))
+                                              * lab.intrinsics.width_px / K.width_px)
     # the answer key: compared with, and the centre of the Reference starts (module docstring)
     answer_key, camera_frame = _truth_for_comparison(session, [k for k, _ in usable], lab.T_cam_from_mocap,
                                                      K, points, centre)
@@ -416,7 +419,8 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
                     models[metric] = session_model(session, metric)
                 smodel = models[metric]
                 if key not in registrars:
-                    registrars[key] = Registrar(smodel.model, K, RegisterConfig(metric=metric, bounds=bounds))
+                    registrars[key] = Registrar(smodel.model, K, RegisterConfig(metric=metric, bounds=bounds),
+                                                metric_config=metric_config)
                 reg = registrars[key]
                 fixed = reg.prepare(image, mask=mask, smear_px=smear.get(k))
                 history = None
@@ -435,7 +439,7 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
                 if strategy == "tracking":  # the node's settings for a young track (young_track_config)
                     cfg = young_track_config(reg.config, TRACKING, len(history or []))
                     if cfg != reg.config:
-                        reg = Registrar(smodel.model, K, cfg)
+                        reg = Registrar(smodel.model, K, cfg, metric_config=metric_config)
                 prior_from = (smodel.to_model(est.T_cam_from_bone)
                               if strategy == "reference" and reference_depth == "mocap" else None)
                 for T0 in starts:

@@ -650,6 +650,10 @@ class Registrar:
     intrinsics : Intrinsics
         Calibrated intrinsics of the full-resolution image.
     config : RegisterConfig
+    metric_config : MetricConfig, optional
+        The metric's settings at scale 1 for the frames' pixel size (:meth:`MetricConfig.for_pixel_mm` of
+        the detector's pixel spacing, mm); default :class:`MetricConfig`, whose lengths are those of 1.28 mm
+        pixels (a 1296 x 1328 detector read at a quarter of its size).
 
     Notes
     -----
@@ -657,10 +661,14 @@ class Registrar:
     flags of the module docstring.
     """
 
-    def __init__(self, model: RenderModel, intrinsics: Intrinsics, config: RegisterConfig = RegisterConfig()):
+    def __init__(self, model: RenderModel, intrinsics: Intrinsics, config: RegisterConfig = RegisterConfig(), *,
+                 metric_config: MetricConfig | None = None):
         self.model = model
         self.intrinsics = intrinsics
         self.config = config
+        #: The fine scale's metric settings of the frames prepared here (:meth:`prepare`): lengths in pixels
+        #: of the frames' own size (:meth:`MetricConfig.for_pixel_mm`); default those of 1.28 mm pixels.
+        self.metric_config = metric_config or MetricConfig()
         self.bounds = BOUNDS[config.bounds].as_array()
         self._depth_target_mm: float | None = None  # the depth prior's target in hand (register()); None: T0's
 
@@ -997,15 +1005,15 @@ class Registrar:
         image : ndarray, shape (H, W)
         mask : ndarray, shape (H, W), optional
         metric_config : MetricConfig, optional
-            The fine scale's metric settings (default :class:`MetricConfig`; a real image's pixel size:
-            :meth:`MetricConfig.for_pixel_mm`). The coarse scale takes the same with NCC's high-pass
+            The fine scale's metric settings (default the registrar's :attr:`metric_config`; a real image's
+            pixel size: :meth:`MetricConfig.for_pixel_mm`). The coarse scale takes the same with NCC's high-pass
             widened by :attr:`RegisterConfig.coarse_highpass_factor` (:meth:`coarse_metric_config`).
         smear_px : (float, float), optional
             The bone's image motion during the exposure (px at scale 1, :func:`exposure_smear_px`): the
             renderings are smeared the same way (:meth:`FixedImage.from_image`).
         """
         cfg = self.config
-        fine = metric_config or MetricConfig()
+        fine = metric_config or self.metric_config
         return {"coarse": FixedImage.from_image(image, scale=cfg.coarse_scale, mask=mask,
                                                 config=self.coarse_metric_config(fine), smear_px=smear_px),
                 "fine": FixedImage.from_image(image, scale=cfg.fine_scale, mask=mask, config=fine,

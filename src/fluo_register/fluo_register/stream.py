@@ -33,7 +33,7 @@ import numpy as np
 
 from fluo_common.camera import Intrinsics, project_points
 from fluo_common.transforms import Pose6, RigidTransform
-from fluo_register.metrics import parse_metric
+from fluo_register.metrics import MetricConfig, parse_metric
 from fluo_register.optimise import (
     RegisterConfig,
     Registrar,
@@ -204,11 +204,18 @@ class RegisterStream:
         negative ("from the fluoroscopy"); None there: no smear.
     clock : callable, optional
         Seconds, monotonic (``time.monotonic``); for :attr:`StreamConfig.smear_wait_s`.
+    pixel_mm : float, optional
+        The frames' detector pixel size, mm, at the calibrated image size (the session's
+        ``pixel_spacing_mm``): the metric's lengths in pixels follow it (:meth:`MetricConfig.for_pixel_mm`;
+        a frame of another size than the calibration's scales it). None: the defaults (1.28 mm pixels).
     """
 
     def __init__(self, model: RenderModel, config: RegisterConfig, stream: StreamConfig = StreamConfig(), *,
                  T_bone_from_model: RigidTransform | None = None, exposure_ms: float | None = None,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic, pixel_mm: float | None = None):
+        if pixel_mm is not None and not (np.isfinite(pixel_mm) and pixel_mm > 0):
+            raise ValueError(f"pixel_mm must be a positive number of mm, got {pixel_mm!r}")
+        self.pixel_mm = pixel_mm
         self.model = model
         self.T_bone_from_model = T_bone_from_model or RigidTransform.identity("bone", "bone")
         self.config = config
@@ -354,10 +361,13 @@ class RegisterStream:
         K = self._intrinsics_for(shape)
         config = config or self.config
         if self._registrar is None or self._registrar.intrinsics != K:
-            self._registrar = Registrar(self.model, K, self.config)
+            mc = None
+            if self.pixel_mm is not None:  # the pixel of this frame: the calibrated one's, scaled with K
+                mc = MetricConfig.for_pixel_mm(self.pixel_mm * self.intrinsics.width_px / K.width_px)
+            self._registrar = Registrar(self.model, K, self.config, metric_config=mc)
         if config == self.config:
             return self._registrar
-        return Registrar(self.model, K, config)
+        return Registrar(self.model, K, config, metric_config=self._registrar.metric_config)
 
     def start_for(self, job: FrameJob) -> tuple[RigidTransform, str, int]:
         """The start pose of ``job``, which strategy gave it and how many registered frames it rests on."""

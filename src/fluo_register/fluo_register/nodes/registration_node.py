@@ -117,8 +117,10 @@ class RegistrationNode(Node):
                                         f"none: {where.name} has no ExposureTime (set exposure_ms)")
             except ValueError as exc:
                 self.exposure_source = f"none: {exc}"
+        # the metric's lengths for the session's detector pixels (a full-size 0.32 mm frame gets 4x the pixels of
+        # the defaults' 1.28 mm ones)
         self.stream = RegisterStream(sm.model, config, stream_config, T_bone_from_model=sm.T_bone_from_model,
-                                     exposure_ms=header_ms)
+                                     exposure_ms=header_ms, pixel_mm=float(np.mean(session.pixel_spacing_mm)))
         self.config = config
         self.tally = StreamTally()
         self.publish_overlay = bool(p("overlay"))
