@@ -48,6 +48,10 @@ def test_the_table_has_every_cell_with_its_counts(evaluated):
         assert all(r["success"] for r, st in zip(mine, strict, strict=True) if st)  # strict is inside success
         assert cell["strict_rate"] == pytest.approx(sum(strict) / len(mine), abs=1e-4)
         assert sum(cell["failure_cause"].values()) == len(misses)
+        for q in ("good", "check", "poor"):  # the successes among the results flagged q
+            flagged = [r for r in mine if r["quality"] == q]
+            assert cell["quality"][q] == len(flagged) and cell["success_by_quality"][q] == sum(
+                r["success"] for r in flagged)
     assert (out / "register_errors.png").stat().st_size > 0 and (out / "register_summary.png").stat().st_size > 0
 
 

@@ -37,6 +37,10 @@ Errors, per frame and DoF (signed; JSON reports mean absolute, SD, success rates
   frame) and the ZXY Euler angles (alpha, beta, gamma = the thesis's x_rt, y_rt, z_rt), for
   comparison with its figures.
 
+Each cell also counts the quality flags (``quality``) and, per flag, how many of those results succeeded
+(``success_by_quality``; the table's last columns): what "good", "check" and "poor" are worth to a lab,
+which sees the flag and not the truth.
+
 Examples::
 
     fluo eval register runs/walk --frames 10 --json
@@ -305,6 +309,9 @@ def _cell_summary(rows: list[dict]) -> dict:
         "s_per_registration": round(float(np.mean([r["time_s"] for r in rows])), 3),
         "evals_per_registration": round(float(np.mean([r["n_evals"] for r in rows])), 1),
         "quality": {q: int(sum(r["quality"] == q for r in rows)) for q in ("good", "check", "poor", "failed")},
+        # what each flag is worth: the successes among the results flagged so (a lab sees the flag, not the truth)
+        "success_by_quality": {q: int(sum(bool(r["success"]) for r in rows if r["quality"] == q))
+                               for q in ("good", "check", "poor")},
         "on_bound": int(sum(bool(r["on_bound"]) for r in rows)),
         # of the misses: the metric preferred the wrong pose, or the search stopped short of the truth
         "failure_cause": {c: int(sum(r.get("failure_cause") == c for r in rows)) for c in ("metric", "search")},
@@ -634,8 +641,9 @@ def write_plots(report: dict, rows: list[dict], out_dir: str | Path) -> list[Pat
 def _table(report: dict) -> str:
     lines = [f"session {report['session']}: {report['frames']} frames, camera from {report['camera']['file']}",
              f"{'strategy':<14}{'metric':<7}{'n':>4}{'x':>7}{'y':>7}{'z':>7}{'rx':>7}{'ry':>7}{'rz':>7}"
-             f"{'succ':>7}{'strict':>7}{'s/reg':>7}{'evals':>7}{'miss:metric/search':>20}   "
-             "(mean |error| at the knee: mm, deg)"]
+             f"{'succ':>7}{'strict':>7}{'s/reg':>7}{'evals':>7}{'miss:metric/search':>20}"
+             f"{'good':>9}{'check':>10}{'poor':>10}   (mean |error| at the knee: mm, deg; "
+             "per flag: succeeded/flagged)"]
     for s, by in report["table"].items():
         for m, c in by.items():
             if not c.get("registrations"):
@@ -645,7 +653,9 @@ def _table(report: dict) -> str:
             lines.append(f"{s:<14}{m:<7}{c['registrations']:>4}" + "".join(f"{e[k]:7.2f}" for k in _DOF)
                          + f"{c['success_rate']:7.2f}{c['strict_rate']:7.2f}{c['s_per_registration']:7.2f}"
                          + f"{c['evals_per_registration']:7.0f}"
-                         + f"{c['failure_cause']['metric']:>14}/{c['failure_cause']['search']}")
+                         + f"{c['failure_cause']['metric']:>14}/{c['failure_cause']['search']:<5}"
+                         + "".join(f"{c['success_by_quality'][q]:>6}/{c['quality'][q]:<3}"
+                                   for q in ("good", "check", "poor")))
     t = THESIS["tsai_2010_wems"]
     lines.append(f"Tsai 2010 (WEMS): in-plane {t['in_plane_mm']} mm, out-of-plane {t['out_of_plane_mm']} mm, "
                  f"{t['rotation_deg']} deg")
