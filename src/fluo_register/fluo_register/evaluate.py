@@ -64,7 +64,7 @@ import numpy as np
 from fluo_common.camera import Intrinsics
 from fluo_common.session import Session, load_session
 from fluo_common.transforms import Pose6, RigidTransform
-from fluo_register.metrics import METRICS, MetricConfig, parse_metric
+from fluo_register.metrics import METRICS, parse_metric
 from fluo_register.model import SessionModel, session_model
 from fluo_register.optimise import (
     RegisterConfig,
@@ -75,7 +75,7 @@ from fluo_register.optimise import (
     perturbation_of,
 )
 from fluo_register.render import RenderModel
-from fluo_register.stream import StreamConfig, tracking_history, young_track_config
+from fluo_register.stream import StreamConfig, frame_metric_config, tracking_history, young_track_config
 
 __all__ = ["ACCEPTANCE", "STRATEGIES", "SUCCESS", "THESIS", "evaluate_recording", "evaluate_session", "main",
            "write_plots"]
@@ -388,8 +388,7 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
     models: dict[str, SessionModel] = {}
     K, centre, points = _comparison_geometry(session, lab.intrinsics, series.frame(pos[usable[0][0]]).shape)
     # the metric's lengths for the frames' pixels (as the registration node's: RegisterStream's pixel_mm)
-    metric_config = MetricConfig.for_pixel_mm(float(np.mean(session.pixel_spacing_mm))
-                                              * lab.intrinsics.width_px / K.width_px)
+    metric_config = frame_metric_config(float(np.mean(session.pixel_spacing_mm)), lab.intrinsics, K)
     # the answer key: compared with, and the centre of the Reference starts (module docstring)
     answer_key, camera_frame = _truth_for_comparison(session, [k for k, _ in usable], lab.T_cam_from_mocap,
                                                      K, points, centre)

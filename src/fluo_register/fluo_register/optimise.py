@@ -1047,9 +1047,9 @@ class Registrar:
         halfwidth = float(np.sqrt(cfg.curvature_rise / a)) if a > 1e-12 else float("inf")
         # how much of the knee the image shows: the rotation centre and eight points about it in the image
         # plane, knee_view_radius_mm away at its depth, inside the detector's field of view
-        p = T.apply(self.model.centre_mm)
+        depth = self._centre_depth(T)
         uv = project_points(self.model.centre_mm[None], K, T)[0]
-        r = cfg.knee_view_radius_mm * K.fx_px / p[1] if p[1] > 0 else 0.0
+        r = cfg.knee_view_radius_mm * K.fx_px / depth if depth > 0 else 0.0
         ang = np.linspace(0.0, 2.0 * np.pi, 8, endpoint=False)
         pts = np.vstack([uv, uv + r * np.stack([np.cos(ang), np.sin(ang)], axis=1)])
         col, row = np.rint(pts[:, 0]).astype(int), np.rint(pts[:, 1]).astype(int)

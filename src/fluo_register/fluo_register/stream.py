@@ -43,8 +43,8 @@ from fluo_register.optimise import (
 )
 from fluo_register.render import RenderModel
 
-__all__ = ["STARTS", "TRACKING_DEPTHS", "FrameJob", "RegisterStream", "StreamConfig", "tracking_history",
-           "young_track_config"]
+__all__ = ["STARTS", "TRACKING_DEPTHS", "FrameJob", "RegisterStream", "StreamConfig", "frame_metric_config",
+           "tracking_history", "young_track_config"]
 
 #: Start-pose strategies.
 STARTS = ("init", "tracking")
@@ -112,6 +112,13 @@ class StreamConfig:
             raise ValueError(f"young_kick_deg must be in [0, 30] degrees, got {self.young_kick_deg}")
         if not np.isfinite(self.exposure_ms) or not self.smear_wait_s >= 0:
             raise ValueError("exposure_ms must be finite and smear_wait_s >= 0")
+
+
+def frame_metric_config(pixel_mm: float, calibrated: Intrinsics, frame: Intrinsics) -> MetricConfig:
+    """The metric's settings for a frame: :meth:`MetricConfig.for_pixel_mm` of the detector pixel
+    ``pixel_mm`` (mm, at the calibrated size ``calibrated``), scaled to the frame's size (``frame``, the
+    calibrated intrinsics scaled to it): a frame at half the size has pixels twice as large."""
+    return MetricConfig.for_pixel_mm(float(pixel_mm) * calibrated.width_px / frame.width_px)
 
 
 def young_track_config(config: RegisterConfig, stream: StreamConfig, n_history: int) -> RegisterConfig:
@@ -361,9 +368,7 @@ class RegisterStream:
         K = self._intrinsics_for(shape)
         config = config or self.config
         if self._registrar is None or self._registrar.intrinsics != K:
-            mc = None
-            if self.pixel_mm is not None:  # the pixel of this frame: the calibrated one's, scaled with K
-                mc = MetricConfig.for_pixel_mm(self.pixel_mm * self.intrinsics.width_px / K.width_px)
+            mc = None if self.pixel_mm is None else frame_metric_config(self.pixel_mm, self.intrinsics, K)
             self._registrar = Registrar(self.model, K, self.config, metric_config=mc)
         if config == self.config:
             return self._registrar
