@@ -241,3 +241,52 @@ def test_a_recording_is_scored_against_the_same_answer_key(walk, tmp_path):
     w.add_topic("/init/pose", t, msg_definition(t, share_dirs_from_env()))
     w.close()
     assert main([str(walk), "--bag", str(empty)]) == 2
+
+
+@pytest.mark.timeout(400)
+def test_the_depth_scan_starts_at_the_answer_key_and_reports_where_the_image_puts_depth(walk, tmp_path):
+    """``--depth-scan``: per frame, the metric along the viewing ray at the answer key with the other five
+    DoFs re-optimised; the minimum at offset 0 is at most the truth's own score (the search starts there),
+    the vertex is the least-squares parabola's through the five minima, and the summary counts the rows."""
+    from fluo_common.io.dicom import read_fluoro
+    from fluo_common.session import load_session
+    from fluo_init.evaluate import lab_initial_poses
+    from fluo_register.evaluate import (
+        DEPTH_SCAN_MM,
+        _comparison_geometry,
+        _truth_for_comparison,
+        main,
+        session_model,
+    )
+    from fluo_register.optimise import RegisterConfig, Registrar
+    from fluo_register.stream import frame_metric_config
+
+    out = tmp_path / "scan.json"
+    assert main([str(walk), "--depth-scan", "--frames", "2", "--metrics", "gc", "--json", "--out", str(out)]) == 0
+    report = json.loads(out.read_text())
+    rows = report["frames"]
+    assert report["metric"] == "gc" and report["offsets_mm"] == list(DEPTH_SCAN_MM) and len(rows) == 2
+    session = load_session(walk)
+    lab = lab_initial_poses(session)
+    series = read_fluoro(session.fluoro_path)
+    pos = {int(k): i for i, k in enumerate(series.acquisition_indices)}
+    acq = [r["index"] for r in rows]
+    K, centre, points = _comparison_geometry(session, lab.intrinsics, series.frame(pos[acq[0]]).shape)
+    key, _ = _truth_for_comparison(session, acq, lab.T_cam_from_mocap, K, points, centre)
+    sm = session_model(session, "gc")
+    reg = Registrar(sm.model, K, RegisterConfig(metric="gc"),
+                    metric_config=frame_metric_config(float(np.mean(session.pixel_spacing_mm)), lab.intrinsics, K))
+    for r in rows:
+        truth_score = reg.score(reg.prepare(series.frame(pos[r["index"]])), sm.to_model(key[r["index"]]))
+        assert r["costs"][2] <= truth_score + 1e-6, (r["costs"], truth_score)
+        assert len(r["costs"]) == 5 and len(r["others"]) == 5 and all(len(o) == 5 for o in r["others"])
+        a, b, _ = np.polyfit(DEPTH_SCAN_MM, r["costs"], 2)
+        assert (r["vertex_mm"] is None) == (a <= 0)
+        if a > 0:
+            assert r["vertex_mm"] == pytest.approx(-b / (2 * a), abs=2e-3)
+        assert not r["smeared"] and r["smear_px"] == [0.0, 0.0]
+        assert r["best_offset_mm"] == DEPTH_SCAN_MM[int(np.argmin(r["costs"]))]
+    s = report["summary"]
+    assert s["all"]["n"] == 2 and s["sharp"]["n"] == 2 and s["smeared"]["n"] == 0
+    assert s["all"]["no_minimum"] == sum(r["vertex_mm"] is None for r in rows)
+    assert main([str(walk), "--depth-scan", "--metrics", "sm", "--frames", "1"]) == 2

@@ -48,6 +48,7 @@ Examples::
     fluo eval register runs/walk --metrics sm,sm+ned,ncc --masks runs/latest/walk.mcap
     fluo eval register runs/walk --frames 20 --plots runs/walk/plots
     fluo eval register runs/walk --bag runs/walk.mcap         # score what `fluo run --record` published
+    fluo eval register runs/walk --depth-scan --frames 0 --exposure-ms 6   # where the image puts depth
 """
 
 from __future__ import annotations
@@ -77,8 +78,8 @@ from fluo_register.optimise import (
 from fluo_register.render import RenderModel
 from fluo_register.stream import StreamConfig, frame_metric_config, tracking_history, young_track_config
 
-__all__ = ["ACCEPTANCE", "STRATEGIES", "SUCCESS", "THESIS", "evaluate_recording", "evaluate_session", "main",
-           "write_plots"]
+__all__ = ["ACCEPTANCE", "DEPTH_SCAN_MM", "STRATEGIES", "SUCCESS", "THESIS", "depth_scan", "evaluate_recording",
+           "evaluate_session", "main", "write_plots"]
 
 #: The node's tracking settings, which the ``tracking`` strategy follows.
 TRACKING = StreamConfig(start="tracking")
@@ -318,6 +319,26 @@ def _cell_summary(rows: list[dict]) -> dict:
     }
 
 
+def _smear_by_index(lab, K: Intrinsics, centre: np.ndarray, exposure_ms: float | None) -> dict[int, np.ndarray]:
+    """Each frame's smear (px, :func:`exposure_smear_px`) from the MoCap initial poses of its neighbours and
+    their pulse times, by acquisition index; empty without an exposure time."""
+    from fluo_common.camera import project_points
+
+    if exposure_ms is None:
+        return {}
+    if not exposure_ms >= 0:
+        raise ValueError(f"--exposure-ms must be >= 0, got {exposure_ms}")
+    order = np.argsort(lab.acquisition_indices)
+    acq = np.asarray(lab.acquisition_indices)[order]
+    t_s = np.asarray(lab.pulse_times_ns, float)[order] * 1e-9
+    uv = np.full((len(acq), 2), np.nan)
+    for i, j in enumerate(order):
+        e = lab.estimates[j]
+        if e.ok:
+            uv[i] = project_points(centre[None], K, e.T_cam_from_bone)[0]
+    return {int(k): exposure_smear_px(t_s, uv, i, exposure_ms * 1e-3) for i, k in enumerate(acq)}
+
+
 def evaluate_session(session_path: str | Path, *, calibration: str | Path | None = None,
                      strategies: tuple[str, ...] = STRATEGIES,
                      metrics: tuple[str, ...] = ("wems", "ned", "ncc", "gc"),
@@ -353,7 +374,6 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
         during it (the rotation centre at the neighbouring frames' MoCap initial poses,
         :func:`fluo_register.optimise.exposure_smear_px`); None: no smear.
     """
-    from fluo_common.camera import project_points
     from fluo_common.io.dicom import read_fluoro
     from fluo_init.evaluate import lab_initial_poses
 
@@ -392,19 +412,7 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
     # the answer key: compared with, and the centre of the Reference starts (module docstring)
     answer_key, camera_frame = _truth_for_comparison(session, [k for k, _ in usable], lab.T_cam_from_mocap,
                                                      K, points, centre)
-    smear = {}
-    if exposure_ms is not None:
-        if not exposure_ms >= 0:
-            raise ValueError(f"--exposure-ms must be >= 0, got {exposure_ms}")
-        order = np.argsort(lab.acquisition_indices)
-        acq = np.asarray(lab.acquisition_indices)[order]
-        t_s = np.asarray(lab.pulse_times_ns, float)[order] * 1e-9
-        uv = np.full((len(acq), 2), np.nan)
-        for i, j in enumerate(order):
-            e = lab.estimates[j]
-            if e.ok:
-                uv[i] = project_points(centre[None], K, e.T_cam_from_bone)[0]
-        smear = {int(k): exposure_smear_px(t_s, uv, i, exposure_ms * 1e-3) for i, k in enumerate(acq)}
+    smear = _smear_by_index(lab, K, centre, exposure_ms)
     rng = np.random.default_rng(seed)
     registrars = {}
     rows: list[dict] = []
@@ -493,6 +501,112 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
         "models": {m: sm.source for m, sm in models.items()}, "exposure_ms": exposure_ms,
     }
     return report, rows
+
+
+#: Depth offsets of ``--depth-scan`` along the viewing ray, mm.
+DEPTH_SCAN_MM = (-6.0, -3.0, 0.0, 3.0, 6.0)
+
+
+def depth_scan(session_path: str | Path, *, calibration: str | Path | None = None, metric: str = "gc",
+               frames: int | None = 10, exposure_ms: float | None = None,
+               offsets_mm: tuple[float, ...] = DEPTH_SCAN_MM, progress: bool = True) -> dict:
+    """Where each frame's image alone puts depth, with every other DoF right: the metric along the viewing
+    ray through the rotation centre at the answer key, the other five DoFs re-optimised at each depth
+    (:meth:`fluo_register.optimise.Registrar.depth_profile`; no depth prior).
+
+    A diagnostic of the image signal, not a registration: it starts at the truth, so it tells a depth that
+    the image does not determine (or determines with a bias: the bone model's error, the motion smear, a
+    rendering blur) from one the search fails to find. ``vertex_mm`` is the depth error a free depth would
+    end with; frames are split by whether a smear was applied (``smeared``: at least
+    :attr:`fluo_register.metrics.MetricConfig.smear_min_px`).
+
+    Parameters
+    ----------
+    session_path : path
+        A phantom walk session with a calibration.
+    calibration : path, optional
+        Instead of the session's ``calibration.file``.
+    metric : str
+        One of :data:`fluo_register.metrics.METRICS` but ``sm`` (default ``gc``, the registration's).
+    frames : int or None
+        The first N frames with an initial pose; None = all.
+    exposure_ms : float, optional
+        Smear the renderings as :func:`evaluate_session` does.
+    offsets_mm : tuple of float
+        Depth offsets along the ray (mm; positive away from the source).
+
+    Returns
+    -------
+    dict
+        ``frames`` (per frame: ``index``, ``smear_px``, ``smeared``, the profile's ``offsets_mm``,
+        ``costs``, ``others``, ``vertex_mm``, ``best_offset_mm``) and ``summary`` per group (``all``,
+        ``sharp``, ``smeared``): ``n``, ``vertex_mean_mm``, ``vertex_sd_mm``, ``within_3mm`` (vertices
+        within the strict band's 3 mm), ``no_minimum`` (profiles without a depth minimum in the range).
+    """
+    from fluo_common.io.dicom import read_fluoro
+    from fluo_init.evaluate import lab_initial_poses
+
+    if "sm" in parse_metric(metric):
+        raise ValueError(f"--depth-scan needs an image metric, not {metric!r} (sm needs masks)")
+    session = load_session(session_path)
+    if session.kind != "walk":
+        raise ValueError(f"{session.root / 'session.yaml'}: field 'kind' is {session.kind!r}; "
+                         "`fluo eval register --depth-scan` needs a walk session")
+    lab = lab_initial_poses(session, calibration=calibration)
+    series = read_fluoro(session.fluoro_path)
+    pos = {int(k): i for i, k in enumerate(series.acquisition_indices)}
+    usable = [int(k) for k, e in zip(lab.acquisition_indices, lab.estimates, strict=True) if e.ok]
+    if frames is not None:
+        usable = usable[: int(frames)]
+    if not usable:
+        raise ValueError(f"{session.root}: no frame has an initial pose")
+    K, centre, points = _comparison_geometry(session, lab.intrinsics, series.frame(pos[usable[0]]).shape)
+    metric_config = frame_metric_config(float(np.mean(session.pixel_spacing_mm)), lab.intrinsics, K)
+    answer_key, _ = _truth_for_comparison(session, usable, lab.T_cam_from_mocap, K, points, centre)
+    smear = _smear_by_index(lab, K, centre, exposure_ms)
+    smodel = session_model(session, metric)
+    reg = Registrar(smodel.model, K, RegisterConfig(metric=metric), metric_config=metric_config)
+    rows = []
+    for i, k in enumerate(usable):
+        fixed = reg.prepare(series.frame(pos[k]), smear_px=smear.get(k))
+        prof = reg.depth_profile(fixed, smodel.to_model(answer_key[k]), offsets_mm)
+        applied = fixed["fine"].smear_px
+        rows.append({"index": k, "smear_px": [round(float(v), 3) for v in applied],
+                     "smeared": bool(np.hypot(*applied) > 0)} | prof)
+        if progress:
+            v = prof["vertex_mm"]
+            print(f"\r[{i + 1}/{len(usable)}] frame {k}: vertex {'none' if v is None else f'{v:+.2f} mm'}",
+                  end="", file=sys.stderr, flush=True)
+    if progress:
+        print(file=sys.stderr)
+
+    def group(rs):
+        v = np.array([r["vertex_mm"] for r in rs if r["vertex_mm"] is not None], float)
+        return {"n": len(rs), "vertex_mean_mm": round(float(v.mean()), 3) if v.size else None,
+                "vertex_sd_mm": round(float(v.std()), 3) if v.size else None,
+                "within_3mm": int(np.sum(np.abs(v) <= ACCEPTANCE["out_of_plane_mm"])),
+                "no_minimum": len(rs) - int(v.size)}
+
+    return {"session": str(session.root), "metric": metric, "exposure_ms": exposure_ms,
+            "offsets_mm": list(offsets_mm), "frames": rows,
+            "summary": {"all": group(rows), "sharp": group([r for r in rows if not r["smeared"]]),
+                        "smeared": group([r for r in rows if r["smeared"]])}}
+
+
+def _depth_scan_table(report: dict) -> str:
+    lines = [f"depth scan at the answer key, {report['metric']} (vertex: where the image alone puts depth, mm, "
+             "positive away from the source)", "frame  smear px  vertex mm  costs at " +
+             " ".join(f"{d:+.0f}" for d in report["offsets_mm"])]
+    for r in report["frames"]:
+        v = "   none" if r["vertex_mm"] is None else f"{r['vertex_mm']:+7.2f}"
+        lines.append(f"{r['index']:5d}  {np.hypot(*r['smear_px']):8.2f}  {v:>9s}  "
+                     + " ".join(f"{c:.4f}" for c in r["costs"]))
+    for name, g in report["summary"].items():
+        if g["n"]:
+            mean = "-" if g["vertex_mean_mm"] is None else f"{g['vertex_mean_mm']:+.2f} +- {g['vertex_sd_mm']:.2f}"
+            lines.append(f"{name:8s} n={g['n']:3d}  vertex {mean} mm  within 3 mm {g['within_3mm']} of {g['n']}"
+                         + (f"  no minimum {g['no_minimum']}" if g["no_minimum"] else ""))
+    return "\n".join(lines)
 
 
 def evaluate_recording(session_path: str | Path, bag: str | Path, *, calibration: str | Path | None = None
@@ -698,6 +812,11 @@ def main(argv: list[str] | None = None) -> int:
                    help="score the graph instead: the /register/pose (and /init/pose) a `fluo run --record` "
                         "recorded, against the same truth and bands; registers nothing (--strategies, "
                         "--metrics, --frames, --exposure-ms, --plots do not apply)")
+    p.add_argument("--depth-scan", action="store_true",
+                   help="a diagnostic instead of registrations: at each frame's answer key, the first metric along "
+                        "the viewing ray with the other five DoFs re-optimised (depths -6..+6 mm), and where the "
+                        "image alone puts depth (the parabola's vertex), sharp and smeared frames apart "
+                        "(--metrics' first, --frames, --exposure-ms apply)")
     p.add_argument("--json", action="store_true", help="print the JSON report instead of the table")
     p.add_argument("--out", help="also write the JSON report (with every registration) to this file")
     p.add_argument("--plots", help="write register_errors.png and register_summary.png to this folder")
@@ -711,6 +830,17 @@ def main(argv: list[str] | None = None) -> int:
         if a.out:
             Path(a.out).write_text(json.dumps(report | {"frames": rows}, indent=2, default=float))
         print(json.dumps(report, indent=2, default=float) if a.json else _recording_table(report))
+        return 0
+    if a.depth_scan:
+        try:
+            report = depth_scan(a.session, calibration=a.calibration, metric=a.metrics.split(",")[0],
+                                frames=a.frames or None, exposure_ms=a.exposure_ms, progress=not a.json)
+        except ValueError as exc:
+            print(f"fluo eval register: error: {exc}", file=sys.stderr)
+            return 2
+        if a.out:
+            Path(a.out).write_text(json.dumps(report, indent=2, default=float))
+        print(json.dumps(report, indent=2, default=float) if a.json else _depth_scan_table(report))
         return 0
     try:
         report, rows = evaluate_session(

@@ -994,6 +994,58 @@ class Registrar:
         K = self.intrinsics.scaled(cfg.fine_scale)
         return self._cost_at(T, fixed["fine"], K, cfg.metric, self._level(K, T))
 
+    def depth_profile(self, fixed: dict[float, FixedImage], T: RigidTransform,
+                      offsets_mm: tuple[float, ...] = (-6.0, -3.0, 0.0, 3.0, 6.0), *,
+                      max_evals: int = 400) -> dict:
+        """Where the image alone puts depth near pose ``T``: the configured metric at the fine scale along
+        the rotation centre's viewing ray, the other five DoFs re-optimised at each depth, no depth prior.
+
+        At each offset ``d`` (mm along the ray, :meth:`_pose`; positive away from the source) the five
+        other DoFs start at ``T`` and are searched by Powell's method (tolerances 0.01 mm / deg, at most
+        ``max_evals`` evaluations); the vertex of the least-squares parabola through the minima is the
+        image's depth about ``T``. Held at the truth (``fluo eval register --depth-scan``) it measures the
+        image's depth bias, what a free depth would converge to with the other DoFs right; the prior of
+        :meth:`register` does not enter.
+
+        Parameters
+        ----------
+        fixed : dict
+            :meth:`prepare`'s fixed images of the frame (only ``"fine"`` is used).
+        T : RigidTransform
+            ``T_cam_from_bone`` in this registrar's model frame.
+        offsets_mm : tuple of float
+            Depth offsets along the ray, mm; at least three.
+
+        Returns
+        -------
+        dict
+            ``offsets_mm``, ``costs`` (the minimum at each offset), ``others`` (the five re-optimised DoFs
+            there, mm and degrees, in :data:`DOF` order without ``ty``), ``vertex_mm`` (None when the
+            parabola opens downwards: no depth minimum in the range), ``best_offset_mm`` and ``n_evals``.
+        """
+        d = np.asarray(offsets_mm, float)
+        if d.size < 3:
+            raise ValueError(f"depth_profile needs at least three offsets, got {offsets_mm!r}")
+        K = self.intrinsics.scaled(self.config.fine_scale)
+        level = self._level(K, T)
+        metric = self.config.metric
+        n = 0
+        costs, others = [], []
+        for off in d:
+            def f(z, off=off):
+                nonlocal n
+                n += 1
+                return self._cost_at(self._pose(T, np.array([z[0], off, z[1], z[2], z[3], z[4]])),
+                                     fixed["fine"], K, metric, level)
+            r = minimize(f, np.zeros(5), method="Powell", options={"xtol": 1e-2, "ftol": 1e-5, "maxfev": max_evals})
+            costs.append(float(r.fun))
+            others.append([round(float(v), 3) for v in r.x])
+        a, b, _ = np.polyfit(d, np.asarray(costs), 2)
+        vertex = float(-b / (2.0 * a)) if a > 0 else None
+        return {"offsets_mm": d.tolist(), "costs": [round(c, 6) for c in costs], "others": others,
+                "vertex_mm": None if vertex is None else round(vertex, 3),
+                "best_offset_mm": float(d[int(np.argmin(costs))]), "n_evals": n}
+
     def prepare(self, image: np.ndarray, *, mask: np.ndarray | None = None,
                 metric_config: MetricConfig | None = None,
                 smear_px: tuple[float, float] | None = None) -> dict[float, FixedImage]:
