@@ -262,7 +262,7 @@ def test_the_depth_scan_starts_at_the_answer_key_and_reports_where_the_image_put
     from fluo_register.stream import frame_metric_config
 
     out = tmp_path / "scan.json"
-    assert main([str(walk), "--depth-scan", "--frames", "2", "--metrics", "gc", "--json", "--out", str(out)]) == 0
+    assert main([str(walk), "--depth-scan", "--frames", "2", "--json", "--out", str(out)]) == 0  # gc, the default
     report = json.loads(out.read_text())
     rows = report["frames"]
     assert report["metric"] == "gc" and report["offsets_mm"] == list(DEPTH_SCAN_MM) and len(rows) == 2
@@ -289,4 +289,8 @@ def test_the_depth_scan_starts_at_the_answer_key_and_reports_where_the_image_put
     s = report["summary"]
     assert s["all"]["n"] == 2 and s["sharp"]["n"] == 2 and s["smeared"]["n"] == 0
     assert s["all"]["no_minimum"] == sum(r["vertex_mm"] is None for r in rows)
+    v = [r["vertex_mm"] for r in rows if r["vertex_mm"] is not None]
+    if v:
+        assert s["all"]["vertex_median_mm"] == pytest.approx(float(np.median(v)), abs=1e-3)
+        assert s["all"]["within_3mm"] == sum(abs(x) <= 3.0 for x in v)
     assert main([str(walk), "--depth-scan", "--metrics", "sm", "--frames", "1"]) == 2

@@ -78,8 +78,8 @@ from fluo_register.optimise import (
 from fluo_register.render import RenderModel
 from fluo_register.stream import StreamConfig, frame_metric_config, tracking_history, young_track_config
 
-__all__ = ["ACCEPTANCE", "DEPTH_SCAN_MM", "STRATEGIES", "SUCCESS", "THESIS", "depth_scan", "evaluate_recording",
-           "evaluate_session", "main", "write_plots"]
+__all__ = ["ACCEPTANCE", "DEFAULT_METRICS", "DEPTH_SCAN_MM", "STRATEGIES", "SUCCESS", "THESIS", "depth_scan",
+           "evaluate_recording", "evaluate_session", "main", "write_plots"]
 
 #: The node's tracking settings, which the ``tracking`` strategy follows.
 TRACKING = StreamConfig(start="tracking")
@@ -102,6 +102,8 @@ THESIS = {
     "tsai_2010_wems": {"in_plane_mm": 0.77, "out_of_plane_mm": 3.06, "rotation_deg": 1.13},
 }
 _DOF = ("x", "y", "z", "rx", "ry", "rz")
+#: The metrics an evaluation compares unless told (``--metrics``).
+DEFAULT_METRICS = ("wems", "ned", "ncc", "gc")
 
 
 def _masks_from_bag(path: Path) -> dict[int, np.ndarray]:
@@ -341,7 +343,7 @@ def _smear_by_index(lab, K: Intrinsics, centre: np.ndarray, exposure_ms: float |
 
 def evaluate_session(session_path: str | Path, *, calibration: str | Path | None = None,
                      strategies: tuple[str, ...] = STRATEGIES,
-                     metrics: tuple[str, ...] = ("wems", "ned", "ncc", "gc"),
+                     metrics: tuple[str, ...] = DEFAULT_METRICS,
                      frames: int | None = 10, masks: str | Path | None = None, reference_starts: int = 10,
                      seed: int = 0, progress: bool = True,
                      exposure_ms: float | None = None,
@@ -540,7 +542,8 @@ def depth_scan(session_path: str | Path, *, calibration: str | Path | None = Non
     dict
         ``frames`` (per frame: ``index``, ``smear_px``, ``smeared``, the profile's ``offsets_mm``,
         ``costs``, ``others``, ``vertex_mm``, ``best_offset_mm``) and ``summary`` per group (``all``,
-        ``sharp``, ``smeared``): ``n``, ``vertex_mean_mm``, ``vertex_sd_mm``, ``within_3mm`` (vertices
+        ``sharp``, ``smeared``): ``n``, ``vertex_mean_mm``, ``vertex_sd_mm``, ``vertex_median_mm`` (a flat
+        profile's vertex lies far out: the median is the robust summary), ``within_3mm`` (vertices
         within the strict band's 3 mm), ``no_minimum`` (profiles without a depth minimum in the range).
     """
     from fluo_common.io.dicom import read_fluoro
@@ -584,6 +587,7 @@ def depth_scan(session_path: str | Path, *, calibration: str | Path | None = Non
         v = np.array([r["vertex_mm"] for r in rs if r["vertex_mm"] is not None], float)
         return {"n": len(rs), "vertex_mean_mm": round(float(v.mean()), 3) if v.size else None,
                 "vertex_sd_mm": round(float(v.std()), 3) if v.size else None,
+                "vertex_median_mm": round(float(np.median(v)), 3) if v.size else None,
                 "within_3mm": int(np.sum(np.abs(v) <= ACCEPTANCE["out_of_plane_mm"])),
                 "no_minimum": len(rs) - int(v.size)}
 
@@ -603,7 +607,8 @@ def _depth_scan_table(report: dict) -> str:
                      + " ".join(f"{c:.4f}" for c in r["costs"]))
     for name, g in report["summary"].items():
         if g["n"]:
-            mean = "-" if g["vertex_mean_mm"] is None else f"{g['vertex_mean_mm']:+.2f} +- {g['vertex_sd_mm']:.2f}"
+            mean = "-" if g["vertex_mean_mm"] is None else (f"{g['vertex_mean_mm']:+.2f} +- {g['vertex_sd_mm']:.2f} "
+                                                            f"(median {g['vertex_median_mm']:+.2f})")
             lines.append(f"{name:8s} n={g['n']:3d}  vertex {mean} mm  within 3 mm {g['within_3mm']} of {g['n']}"
                          + (f"  no minimum {g['no_minimum']}" if g["no_minimum"] else ""))
     return "\n".join(lines)
@@ -792,8 +797,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--calibration", help="calibration file instead of the session's calibration.file")
     p.add_argument("--strategies", default=",".join(STRATEGIES),
                    help=f"comma-separated, of {', '.join(STRATEGIES)} (default all)")
-    p.add_argument("--metrics", default="wems,ned,ncc,gc",
-                   help=f"comma-separated, of {', '.join(METRICS)} (default wems,ned,ncc,gc; sm needs --masks)")
+    p.add_argument("--metrics", default=None,
+                   help=f"comma-separated, of {', '.join(METRICS)} (default {','.join(DEFAULT_METRICS)}; sm needs "
+                        f"--masks; --depth-scan takes the first, default {RegisterConfig.metric}, the registration's)")
     p.add_argument("--frames", type=int, default=10,
                    help="the first N frames with an initial pose (default 10; 0 = all)")
     p.add_argument("--masks", help="segmentation masks for sm: a bag of `fluo run --record` (its /segment/mask) "
@@ -833,7 +839,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if a.depth_scan:
         try:
-            report = depth_scan(a.session, calibration=a.calibration, metric=a.metrics.split(",")[0],
+            metric = a.metrics.split(",")[0] if a.metrics else RegisterConfig.metric
+            report = depth_scan(a.session, calibration=a.calibration, metric=metric,
                                 frames=a.frames or None, exposure_ms=a.exposure_ms, progress=not a.json)
         except ValueError as exc:
             print(f"fluo eval register: error: {exc}", file=sys.stderr)
@@ -845,7 +852,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         report, rows = evaluate_session(
             a.session, calibration=a.calibration, strategies=tuple(s for s in a.strategies.split(",") if s),
-            metrics=tuple(m for m in a.metrics.split(",") if m), frames=a.frames or None, masks=a.masks,
+            metrics=tuple(m for m in a.metrics.split(",") if m) if a.metrics else DEFAULT_METRICS,
+            frames=a.frames or None, masks=a.masks,
             reference_starts=a.reference_starts, seed=a.seed, progress=not a.json,
             exposure_ms=a.exposure_ms, reference_depth=a.reference_depth)
     except ValueError as exc:
