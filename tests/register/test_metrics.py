@@ -270,6 +270,27 @@ def test_motion_smear_spreads_the_rendering_along_the_motion_and_keeps_its_sum()
     assert cols.min() == 7 and cols.max() == 13
 
 
+def test_a_smear_in_transmitted_intensity_keeps_the_bone_and_thins_its_smeared_edge():
+    """``smear_mu_per_mm``: the copies' exp(-mu L) are averaged, as the detector integrates them. Inside a
+    bone that every copy covers the path is kept; at its moving edge, covered by some copies only, the
+    mean intensity's path is below the mean path (Jensen), by the known amount."""
+    from fluo_register.metrics import _smear
+
+    P = np.zeros((5, 40))
+    P[:, 10:30] = 60.0  # 60 mm of water-equivalent path, mu L = 1.2
+    lin = _smear(P, (4.0, 0.0))
+    log = _smear(P, (4.0, 0.0), 0.02)
+    assert log[2, 20] == pytest.approx(60.0) and lin[2, 20] == pytest.approx(60.0)
+    # column 8: 1 of the 5 copies (shifts -2..+2 px) covers it, column 9: 2
+    assert lin[2, 8] == pytest.approx(12.0) and lin[2, 9] == pytest.approx(24.0)
+    assert log[2, 8] == pytest.approx(-np.log((np.exp(-1.2) + 4.0) / 5.0) / 0.02)
+    assert log[2, 9] == pytest.approx(-np.log((2.0 * np.exp(-1.2) + 3.0) / 5.0) / 0.02)
+    assert log[2, 8] < 0.75 * lin[2, 8]
+    assert np.all(log <= lin + 1e-9)
+    with pytest.raises(ValueError, match="smear_mu_per_mm"):
+        MetricConfig(smear_mu_per_mm=-0.1)
+
+
 def test_a_smear_below_its_minimum_is_not_applied_and_one_above_changes_the_cost(phantom):
     image, T = phantom["image"], phantom["T"]
     short = FixedImage.from_image(image, scale=SCALE, smear_px=(1.5, 1.5))  # 2.1 px < smear_min_px 2.5

@@ -242,6 +242,11 @@ class MetricConfig:
         A motion smear (:meth:`FixedImage.from_image`, ``smear_px``) shorter than this (px at scale 1) is not
         applied. Measured on seed 5's walk (docs/registration.md, "motion blur"): smearing every frame gave
         MoCap-Normal 13 of 20, smearing from 2.5 px 15 of 20 (tracking 19 of 20 both).
+    smear_mu_per_mm : float
+        Attenuation per mm of the rendering's path (1/mm) with which a smear averages what the detector
+        integrates, the transmitted intensity ``exp(-mu L)``, instead of the path ``L`` itself: the smeared path
+        is ``-ln(mean(exp(-mu L_shifted))) / mu``. A CT model's path is in mm of water-equivalent attenuation,
+        so water's ~0.02 /mm at fluoroscopy energies (about 60 keV); 0 averages the path (a linear smear).
     """
 
     blur_sigma_px: float = 1.5
@@ -266,6 +271,7 @@ class MetricConfig:
     silhouette_scale_exponent: float = 0.32
     min_edge_weight: float = 5.0
     smear_min_px: float = 2.5
+    smear_mu_per_mm: float = 0.0
 
     def __post_init__(self) -> None:
         positive = ("blur_sigma_px", "min_sigma_px", "chain_full_px", "wems_tolerance_px", "ncc_highpass_px",
@@ -274,7 +280,7 @@ class MetricConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"MetricConfig.{name} must be a positive number, got {v!r}")
-        for name in ("min_chain_px", "pad_px", "fov_margin_px", "smear_min_px"):
+        for name in ("min_chain_px", "pad_px", "fov_margin_px", "smear_min_px", "smear_mu_per_mm"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"MetricConfig.{name} must be >= 0, got {v!r}")
@@ -661,17 +667,20 @@ class _Prepared:
     edge_in_fov: np.ndarray   # (n,) bool
 
 
-def _smear(path: np.ndarray, smear_px: tuple[float, float]) -> np.ndarray:
+def _smear(path: np.ndarray, smear_px: tuple[float, float], mu_per_mm: float = 0.0) -> np.ndarray:
     """``path`` (h, w) averaged over shifts along ``smear_px = (d_col, d_row)``, centred: the mean of ``n``
     copies shifted by ``s d`` for ``s`` evenly in [-1/2, 1/2], ``n = max(3, ceil(|d|) + 1)`` (bilinear
     shifts, zero outside), so a point becomes a line of the smear's length and its sum is kept away from
-    the border."""
+    the border. With ``mu_per_mm > 0`` the copies' transmitted intensities ``exp(-mu L)`` are averaged, as
+    the detector integrates them over the exposure, and the result is that mean's path
+    (:attr:`MetricConfig.smear_mu_per_mm`)."""
     du, dv = smear_px
     n = max(3, math.ceil(math.hypot(du, dv)) + 1)
     out = np.zeros_like(path)
     for s in np.linspace(-0.5, 0.5, n):
-        out += ndimage.shift(path, (s * dv, s * du), order=1, mode="constant", cval=0.0)
-    return out / n
+        shifted = ndimage.shift(path, (s * dv, s * du), order=1, mode="constant", cval=0.0)
+        out += shifted if mu_per_mm <= 0 else np.exp(-mu_per_mm * shifted)
+    return out / n if mu_per_mm <= 0 else -np.log(out / n) / mu_per_mm
 
 
 def _check(rendering: Rendering | None, fixed: FixedImage, explainable: np.ndarray | None) -> None:
@@ -714,7 +723,7 @@ def _prepare(rendering: Rendering | None, fixed: FixedImage, explainable: np.nda
     E = np.pad(expl[br0 - r0:br1 - r0, bc0 - c0:bc1 - c0],
                ((br0 - R0, R1 - br1), (bc0 - C0, C1 - bc1)), mode="edge")
     if fixed.smear_px != (0.0, 0.0):
-        P = _smear(P, fixed.smear_px)
+        P = _smear(P, fixed.smear_px, fixed.config.smear_mu_per_mm)
     rows, cols = slice(R0, R1), slice(C0, C1)
     empty = np.zeros(0)
     if not edges:
