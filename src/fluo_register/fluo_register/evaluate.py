@@ -524,10 +524,8 @@ def depth_scan(session_path: str | Path, *, calibration: str | Path | None = Non
 
     Parameters
     ----------
-    session_path : path
-        A phantom walk session with a calibration.
-    calibration : path, optional
-        Instead of the session's ``calibration.file``.
+    session_path, calibration
+        As :func:`evaluate_session`'s.
     metric : str
         One of :data:`fluo_register.metrics.METRICS` but ``sm`` (default ``gc``, the registration's).
     frames : int or None
