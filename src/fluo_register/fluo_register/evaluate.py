@@ -509,7 +509,8 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
 DEPTH_SCAN_MM = (-6.0, -3.0, 0.0, 3.0, 6.0)
 
 
-def depth_scan(session_path: str | Path, *, calibration: str | Path | None = None, metric: str = "gc",
+def depth_scan(session_path: str | Path, *, calibration: str | Path | None = None,
+               metric: str = RegisterConfig.metric,
                frames: int | None = 10, exposure_ms: float | None = None,
                offsets_mm: tuple[float, ...] = DEPTH_SCAN_MM, progress: bool = True) -> dict:
     """Where each frame's image alone puts depth, with every other DoF right: the metric along the viewing
