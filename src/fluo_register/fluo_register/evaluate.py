@@ -22,8 +22,9 @@ Strategies (thesis 2.2.5; ``tracking`` is ours):
 What it reads from truth/, and only in ``_truth_for_comparison``: the true ``T_cam_from_bone`` of each
 frame (matched by acquisition index) and the true camera's ``T_cam_from_mocap``, which carries the true
 pose into the calibrated camera through the lab frame (the registration's frame; the calibration's own
-error is reported beside it as ``camera_frame``), (1) to compare and (2) as the centre of the Reference
-starts (that strategy is *defined* by the truth; the others never see it).
+error is reported beside it as ``camera_frame``), (1) to compare, (2) as the centre of the Reference
+starts (that strategy is *defined* by the truth; the others never see it) and (3) as the pose
+``--depth-scan`` scans about (:func:`depth_scan`, a diagnostic of the image signal, not an estimate).
 
 Errors, per frame and DoF (signed; JSON reports mean absolute, SD, success rates):
 
