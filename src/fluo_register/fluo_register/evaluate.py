@@ -69,6 +69,7 @@ from fluo_common.transforms import Pose6, RigidTransform
 from fluo_register.metrics import METRICS, parse_metric
 from fluo_register.model import SessionModel, session_model
 from fluo_register.optimise import (
+    DEPTH_PROFILE_MM,
     RegisterConfig,
     Registrar,
     consensus_tracking_start,
@@ -506,8 +507,8 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
     return report, rows
 
 
-#: Depth offsets of ``--depth-scan`` along the viewing ray, mm.
-DEPTH_SCAN_MM = (-6.0, -3.0, 0.0, 3.0, 6.0)
+#: Depth offsets of ``--depth-scan`` along the viewing ray, mm (the depth profile's).
+DEPTH_SCAN_MM = DEPTH_PROFILE_MM
 
 
 def depth_scan(session_path: str | Path, *, calibration: str | Path | None = None,

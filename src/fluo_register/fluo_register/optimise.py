@@ -144,6 +144,7 @@ from fluo_register.render import RenderModel, explainable_mask, project_bounds, 
 
 __all__ = [
     "BOUNDS",
+    "DEPTH_PROFILE_MM",
     "DOF",
     "Bounds",
     "RegisterConfig",
@@ -161,6 +162,8 @@ KICK_SEARCHES = ("whole", "coarse")
 
 #: Names of the search parameters, in order.
 DOF = ("tx", "ty", "tz", "rx", "ry", "rz")
+#: Depth offsets along the viewing ray of :meth:`Registrar.depth_profile` (mm; ``fluo eval register --depth-scan``).
+DEPTH_PROFILE_MM = (-6.0, -3.0, 0.0, 3.0, 6.0)
 
 
 def _dof_names(text: str) -> list[str]:
@@ -995,7 +998,7 @@ class Registrar:
         return self._cost_at(T, fixed["fine"], K, cfg.metric, self._level(K, T))
 
     def depth_profile(self, fixed: dict[float, FixedImage], T: RigidTransform,
-                      offsets_mm: tuple[float, ...] = (-6.0, -3.0, 0.0, 3.0, 6.0), *,
+                      offsets_mm: tuple[float, ...] = DEPTH_PROFILE_MM, *,
                       max_evals: int = 400) -> dict:
         """Where the image alone puts depth near pose ``T``: the configured metric at the fine scale along
         the rotation centre's viewing ray, the other five DoFs re-optimised at each depth, no depth prior.
