@@ -187,6 +187,29 @@ def test_camera_bias_at_the_knee_is_not_the_rotation_error_times_the_lever_arm()
     np.testing.assert_allclose(depth.apply(shifted[0]).t_mm - shifted[0].t_mm, [0.0, d[1], 0.0], atol=1e-12)
 
 
+def test_median_rigid_bias_ignores_a_few_wrong_registrations():
+    """Three of twelve "registered" poses are wrong (15 mm, 7 deg off, as a registration in a false
+    minimum): the median offset stays within 0.1 mm / 0.1 deg of the true bone-frame offset, the mean
+    does not (fluo_init.bias, "Averaging")."""
+    truth = [lateral_pose(a) for a in np.linspace(-20, 40, 12)]
+    C = RigidTransform.from_rotvec(np.radians([-7.0, -4.0, 0.5]), [12.0, -3.0, 4.0], to_frame=BONE,
+                                   from_frame=BONE)
+    init = [T @ C.inverse() for T in truth]
+    wrong = RigidTransform.from_rotvec(np.radians([7.0, 0.0, 0.0]), [0.0, 15.0, 0.0], to_frame=BONE,
+                                       from_frame=BONE)
+    registered = [T @ wrong if k in (2, 5, 9) else T for k, T in enumerate(truth)]
+    med = estimate_bias(init, registered, mode="rigid", average="median")
+    mean = estimate_bias(init, registered, mode="rigid")
+    for est, worst in ((med, 0.1), (mean, 1.0)):
+        dt, dr = est.correction.distance_to(C)
+        assert (dt < worst and dr < worst) is (est is med), (est.mode, dt, dr)
+    for i, t in zip(init, truth, strict=True):
+        dt, dr = med.apply(i).distance_to(t)
+        assert dt < 0.1 and dr < 0.1
+    with pytest.raises(ValueError, match="mean, median"):
+        estimate_bias(init, truth, average="trimmed")
+
+
 def test_depth_bias_corrector_keeps_first_or_last():
     truth = [lateral_pose(0.0, (0, 0, 0))] * 4
     init = [RigidTransform(truth[0].R, truth[0].t_mm - [0, d, 0], CAM, BONE) for d in (30, 40, 50, 60)]

@@ -182,6 +182,54 @@ def test_reference_depth_from_the_mocap_pose_is_an_option_and_is_reported(walk, 
         evaluate_session(walk, reference_depth="truth", **common)
 
 
+def test_the_corrected_start_leaves_its_own_frame_out_and_learns_from_good_results_only():
+    """``mocap_corrected`` (evaluate.corrected_start): frame k's start is its initial pose corrected by the
+    median rigid offset of the OTHER frames' first-pass results flagged good; with fewer than
+    CORRECTION["min_pairs"] of them it is the initial pose itself."""
+    from fluo_common.frames import BONE, CAM
+    from fluo_common.transforms import RigidTransform
+    from fluo_register.evaluate import CORRECTION, corrected_start
+
+    C = RigidTransform.from_rotvec(np.radians([-7.0, -4.0, 0.0]), [9.0, 0.0, -2.0], to_frame=BONE, from_frame=BONE)
+    truth = {k: RigidTransform.from_rotvec([0.0, 0.0, 1.5 + 0.02 * k], [5.0 * k, 1050.0, -30.0], to_frame=CAM,
+                                           from_frame=BONE) for k in range(6)}
+    init = {k: T @ C.inverse() for k, T in truth.items()}
+    bad = RigidTransform.from_rotvec([0.0, 0.0, 0.0], [0.0, 40.0, 0.0], to_frame=BONE, from_frame=BONE)
+    # frame 0's own result is far off, and so is frame 5's, flagged "check": neither may move the correction
+    first = {k: (init[k], truth[k] @ bad if k in (0, 5) else truth[k], "check" if k == 5 else "good")
+             for k in truth}
+    T0, n = corrected_start(first, 0, init[0])
+    assert n == 4  # frames 1-4: frame 0 is its own, frame 5 not good
+    dt, dr = T0.distance_to(truth[0])
+    assert dt < 1e-6 and dr < 1e-4  # arccos near a trace of 3 resolves about 1e-6 deg
+    _, n1 = corrected_start(first, 1, init[1])
+    assert n1 == 4  # frames 0, 2, 3, 4: frame 0's wrong result is one of four, and the median holds
+    assert corrected_start(first, 1, init[1])[0].distance_to(truth[1])[0] < 1e-6
+    few = {k: v for k, v in first.items() if k < CORRECTION["min_pairs"]}
+    T_few, n_few = corrected_start(few, 0, init[0])
+    assert n_few == CORRECTION["min_pairs"] - 1 and T_few is init[0]
+
+
+@pytest.mark.timeout(400)
+def test_mocap_corrected_runs_its_first_pass_and_reports_its_pairs(walk):
+    """The second pass's rows carry how many first-pass results corrected each start; the first pass
+    (MoCap-Normal) runs, and is noted, when it was not asked for."""
+    from fluo_register.evaluate import CORRECTION, evaluate_session
+
+    report, rows = evaluate_session(walk, strategies=("mocap_corrected",), metrics=("ncc",), frames=4,
+                                    progress=False)
+    assert "mocap_normal run as the first pass of mocap_corrected" in report["notes"]
+    first = {r["index"]: r for r in rows if r["strategy"] == "mocap_normal"}
+    second = [r for r in rows if r["strategy"] == "mocap_corrected"]
+    assert len(first) == 4 and [r["index"] for r in second] == sorted(first)
+    for r in second:
+        good_others = sum(q["quality"] in CORRECTION["quality"] for j, q in first.items() if j != r["index"])
+        assert r["correction_pairs"] == good_others
+        same = r["start_error_knee"] == first[r["index"]]["start_error_knee"]
+        assert same is (good_others < CORRECTION["min_pairs"])
+    assert report["table"]["mocap_corrected"]["ncc"]["registrations"] == 4
+
+
 def test_a_recording_is_scored_against_the_same_answer_key(walk, tmp_path):
     """``--bag``: the graph's /register/pose scored with the evaluation's answer key and bands, the /init/pose
     it started from beside it; a frame with an initial pose and no registered pose is named. Here the bag

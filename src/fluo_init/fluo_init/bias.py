@@ -31,6 +31,11 @@ Models
     construction errors (a constant misplacement of the anatomical frame on the bone) whatever the
     bone does; also removes constant rotation errors.
 
+Averaging: the mean (default), or the component-wise median (``average="median"``: of the offsets, and
+for ``rigid`` of the correction's rotation vector and translation), which a few wrong registrations
+among the pairs do not move; the offline second pass of ``fluo eval register``'s ``mocap_corrected``
+strategy uses it (:mod:`fluo_register.evaluate`).
+
 Which pairs: all pairs seen so far (``max_pairs=None``), the first ``max_pairs`` (a reference set that
 is then frozen, ``keep="first"``; ``max_pairs=1`` is the one-reference-frame case), or the last
 ``max_pairs`` (a running window, ``keep="last"``, for slow drift such as soft-tissue artefact).
@@ -46,9 +51,10 @@ from scipy.spatial.transform import Rotation
 
 from fluo_common.transforms import RigidTransform
 
-__all__ = ["BIAS_MODES", "BiasEstimate", "DepthBiasCorrector", "estimate_bias"]
+__all__ = ["BIAS_AVERAGES", "BIAS_MODES", "BiasEstimate", "DepthBiasCorrector", "estimate_bias"]
 
 BIAS_MODES = ("camera", "rigid", "depth")
+BIAS_AVERAGES = ("mean", "median")
 _KEEP = ("first", "last")
 
 
@@ -62,7 +68,8 @@ class BiasEstimate:
     n_pairs : int
         Pairs it was estimated from.
     offset_cam_mm : ndarray, shape (3,)
-        Mean camera-frame translation offset ``t_reg - t_init`` (both modes report it).
+        Mean (or median, :func:`estimate_bias`'s ``average``) camera-frame translation offset
+        ``t_reg - t_init`` (every mode reports it), mm.
     correction : RigidTransform or None
         ``rigid`` mode: the bone-frame correction ``C`` (frames ``bone`` -> ``bone``).
     spread_cam_mm : ndarray, shape (3,)
@@ -87,7 +94,7 @@ class BiasEstimate:
 
 def estimate_bias(
     initial: list[RigidTransform], registered: list[RigidTransform], *, mode: str = "camera",
-    pivot_mm: np.ndarray | None = None,
+    pivot_mm: np.ndarray | None = None, average: str = "mean",
 ) -> BiasEstimate:
     """Offset between paired initial and registered ``T_cam_from_bone`` (module docstring).
 
@@ -98,14 +105,19 @@ def estimate_bias(
     mode : {"camera", "rigid", "depth"}
     pivot_mm : ndarray, shape (3,), optional
         The bone point (bone frame, mm) the camera-frame offset is measured at; None: the bone origin.
+    average : {"mean", "median"}
+        How the pairs are averaged (module docstring): ``median`` is component-wise, of the camera-frame
+        offsets and, for ``rigid``, of the corrections' rotation vectors (deg) and translations (mm).
 
     Raises
     ------
     ValueError
-        No pairs, unequal lengths, a bad mode.
+        No pairs, unequal lengths, a bad mode or average.
     """
     if mode not in BIAS_MODES:
         raise ValueError(f"bias mode must be one of {', '.join(BIAS_MODES)}; got {mode!r}")
+    if average not in BIAS_AVERAGES:
+        raise ValueError(f"bias average must be one of {', '.join(BIAS_AVERAGES)}; got {average!r}")
     if len(initial) != len(registered) or not initial:
         raise ValueError(f"need equal, non-zero numbers of initial and registered poses, got "
                          f"{len(initial)} and {len(registered)}")
@@ -114,10 +126,16 @@ def estimate_bias(
     correction = None
     if mode == "rigid":
         Cs = [(i.inverse() @ r) for i, r in zip(initial, registered, strict=True)]
-        R = Rotation.from_matrix(np.stack([C.R for C in Cs])).mean().as_matrix()
-        t = np.mean([C.t_mm for C in Cs], axis=0)
+        rots = Rotation.from_matrix(np.stack([C.R for C in Cs]))
+        if average == "median":
+            R = Rotation.from_rotvec(np.median(rots.as_rotvec(), axis=0)).as_matrix()
+            t = np.median([C.t_mm for C in Cs], axis=0)
+        else:
+            R = rots.mean().as_matrix()
+            t = np.mean([C.t_mm for C in Cs], axis=0)
         correction = RigidTransform(R, t, Cs[0].to_frame, Cs[0].from_frame)
-    return BiasEstimate(mode, len(initial), d.mean(axis=0), correction, d.std(axis=0))
+    centre = np.median(d, axis=0) if average == "median" else d.mean(axis=0)
+    return BiasEstimate(mode, len(initial), centre, correction, d.std(axis=0))
 
 
 class DepthBiasCorrector:

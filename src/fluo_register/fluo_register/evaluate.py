@@ -17,7 +17,17 @@ Strategies (thesis 2.2.5; ``tracking`` is ours):
   last frames moved by the MoCap motion between the exposures, their medoid
   (:func:`fluo_register.optimise.consensus_tracking_start`), with the current initial pose's depth
   (:attr:`fluo_register.stream.StreamConfig.tracking_depth`); the frames, their gap and the fall-back to the
-  initial pose are the node's (:func:`fluo_register.stream.tracking_history`); Normal bounds.
+  initial pose are the node's (:func:`fluo_register.stream.tracking_history`); Normal bounds;
+* ``mocap_corrected`` (ours, offline): a second pass of MoCap-Normal, each frame's initial pose corrected
+  by the systematic offset between the OTHER frames' initial poses and their first-pass (MoCap-Normal)
+  registrations flagged "good": the rigid bone-frame offset of :mod:`fluo_init.bias`, its component-wise
+  median so that a few good-looking wrong results do not move it (:data:`CORRECTION`,
+  :func:`corrected_start`). Leave-one-out, so no frame starts from its own result. What a lab would do
+  with a recorded session: the realistic phantom's initial poses are off by a near-constant 5-9 deg about
+  the bone's x axis and 2-8 deg about y (the anatomical frame's construction from the thigh markers),
+  which a per-frame search from the raw pose has to undo each time (docs/registration.md, "Bias-corrected
+  MoCap starts"). Uses only the lab's poses and flags, never the truth. The first pass runs (and is
+  reported) also when ``mocap_normal`` was not asked for.
 
 What it reads from truth/, and only in ``_truth_for_comparison``: the true ``T_cam_from_bone`` of each
 frame (matched by acquisition index) and the true camera's ``T_cam_from_mocap``, which carries the true
@@ -80,15 +90,19 @@ from fluo_register.optimise import (
 from fluo_register.render import RenderModel
 from fluo_register.stream import StreamConfig, frame_metric_config, tracking_history, young_track_config
 
-__all__ = ["ACCEPTANCE", "DEFAULT_METRICS", "DEPTH_SCAN_MM", "STRATEGIES", "SUCCESS", "THESIS", "depth_scan",
-           "evaluate_recording", "evaluate_session", "main", "write_plots"]
+__all__ = ["ACCEPTANCE", "CORRECTION", "DEFAULT_METRICS", "DEPTH_SCAN_MM", "STRATEGIES", "SUCCESS", "THESIS",
+           "corrected_start", "depth_scan", "evaluate_recording", "evaluate_session", "main", "write_plots"]
 
 #: The node's tracking settings, which the ``tracking`` strategy follows.
 TRACKING = StreamConfig(start="tracking")
 #: What a Reference registration's depth prior pulls toward (``--reference-depth``).
 REFERENCE_DEPTHS = ("start", "mocap")
 #: Start strategies.
-STRATEGIES = ("reference", "mocap_normal", "mocap_large", "tracking")
+STRATEGIES = ("reference", "mocap_normal", "mocap_large", "tracking", "mocap_corrected")
+#: The ``mocap_corrected`` strategy's correction of the initial poses (:mod:`fluo_init.bias`): its model
+#: and average, the first-pass quality flags it learns from, and the fewest pairs it corrects with (fewer:
+#: the frame starts from its initial pose as it is).
+CORRECTION = {"mode": "rigid", "average": "median", "quality": ("good",), "min_pairs": 3}
 #: Success thresholds (issue 14): in-plane mm, out-of-plane mm, rotation deg.
 SUCCESS = {"in_plane_mm": 1.0, "out_of_plane_mm": 5.0, "rotation_deg": 2.0}
 #: The stricter band of issue 14's acceptance for Reference starts (the "strict" rate): in-plane mm,
@@ -290,6 +304,37 @@ def _failure_cause(reg: Registrar, fixed: dict, T_result: RigidTransform, T_true
             "failure_cause": "metric" if result_score <= truth_score else "search"}
 
 
+def corrected_start(first_pass: dict[int, tuple], index: int, T_init: RigidTransform
+                    ) -> tuple[RigidTransform, int]:
+    """The ``mocap_corrected`` start of frame ``index``: its initial pose corrected by the systematic offset
+    between the other frames' initial and first-pass registered poses (leave-one-out, :data:`CORRECTION`).
+
+    Parameters
+    ----------
+    first_pass : dict
+        ``{acquisition index: (T_init, T_registered, quality)}`` of the first pass (MoCap-Normal), every
+        ``T_cam_from_bone`` in the same frames.
+    index : int
+        The frame to start; its own registration is left out.
+    T_init : RigidTransform
+        Its initial pose.
+
+    Returns
+    -------
+    (RigidTransform, int)
+        The start, and how many pairs gave the correction (below ``min_pairs``: ``T_init`` unchanged).
+    """
+    from fluo_init.bias import estimate_bias
+
+    pairs = [(ini, reg) for j, (ini, reg, q) in sorted(first_pass.items())
+             if j != index and q in CORRECTION["quality"]]
+    if len(pairs) < CORRECTION["min_pairs"]:
+        return T_init, len(pairs)
+    est = estimate_bias([p[0] for p in pairs], [p[1] for p in pairs], mode=CORRECTION["mode"],
+                        average=CORRECTION["average"])
+    return est.apply(T_init), len(pairs)
+
+
 def _cell_summary(rows: list[dict]) -> dict:
     if not rows:
         return {"registrations": 0}
@@ -424,22 +469,60 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
     total = len(usable) * sum(reference_starts if s == "reference" else 1 for s in strategies) * len(metrics)
     done = 0
     prev: dict[str, dict[int, tuple]] = {}
+    #: the first pass's MoCap-Normal results, (initial, registered, quality) by metric and frame
+    first_pass: dict[str, dict[int, tuple]] = {}
+
+    def registrar(metric: str, bounds: str) -> tuple[Registrar, SessionModel]:
+        if metric not in models:
+            models[metric] = session_model(session, metric)
+        if (metric, bounds) not in registrars:
+            registrars[(metric, bounds)] = Registrar(models[metric].model, K,
+                                                     RegisterConfig(metric=metric, bounds=bounds),
+                                                     metric_config=metric_config)
+        return registrars[(metric, bounds)], models[metric]
+
+    def register_one(k, metric, strategy, reg, smodel, image, mask, fixed, T0, prior_from, extra=None):
+        nonlocal done
+        res = reg.register(image, smodel.to_model(T0), mask=mask, fixed=fixed, depth_prior_from=prior_from)
+        if res.ok:  # back to files.bone's frame
+            res = replace(res, T_cam_from_bone=smodel.to_bone(res.T_cam_from_bone), T_start=T0)
+        done += 1
+        row = {"index": k, "strategy": strategy, "metric": metric, "ok": res.ok,
+               "quality": res.quality, "time_s": res.time_s, "n_evals": res.n_evals,
+               "on_bound": list(res.on_bound), "score": res.score,
+               "depth_halfwidth_mm": res.quality_basis.get("depth_halfwidth_mm"),
+               "depth_vertex_mm": res.quality_basis.get("depth_vertex_mm"),
+               "knee_in_view": res.quality_basis.get("knee_in_view"),
+               "smear_px": fixed["fine"].smear_px} | (extra or {})
+        start_err = _errors(T0, answer_key[k], centre)["knee"]
+        row["start_error_knee"] = start_err.round(3).tolist()
+        if res.ok:
+            e = _errors(res.T_cam_from_bone, answer_key[k], centre)
+            row |= {"error_knee": e["knee"].round(4).tolist(), "error_pose6": e["pose6"].round(4).tolist(),
+                    "success": _success(e["knee"]), "strict": _success(e["knee"], ACCEPTANCE)}
+            if not row["success"]:
+                row |= _failure_cause(reg, fixed, smodel.to_model(res.T_cam_from_bone),
+                                      smodel.to_model(answer_key[k]))
+        rows.append(row)
+        if progress:
+            print(f"\r[{done}/{total}] frame {k} {metric} {strategy}: "
+                  f"{'ok' if row.get('success') else 'miss'} {res.time_s:.2f} s",
+                  end="", file=sys.stderr, flush=True)
+        return res
+
+    first = [s for s in strategies if s != "mocap_corrected"]
+    if "mocap_corrected" in strategies and "mocap_normal" not in first:
+        first.append("mocap_normal")  # the second pass learns from the first (module docstring)
+        notes.append("mocap_normal run as the first pass of mocap_corrected")
+        total += len(usable) * len(metrics)
     for k, est in usable:
         image = series.frame(pos[k])
         mask = mask_by_index.get(k)
         for metric in metrics:
             if "sm" in parse_metric(metric) and mask is None:
                 continue
-            for strategy in strategies:
-                bounds = "large" if strategy == "mocap_large" else "normal"
-                key = (metric, bounds)
-                if metric not in models:
-                    models[metric] = session_model(session, metric)
-                smodel = models[metric]
-                if key not in registrars:
-                    registrars[key] = Registrar(smodel.model, K, RegisterConfig(metric=metric, bounds=bounds),
-                                                metric_config=metric_config)
-                reg = registrars[key]
+            for strategy in first:
+                reg, smodel = registrar(metric, "large" if strategy == "mocap_large" else "normal")
                 fixed = reg.prepare(image, mask=mask, smear_px=smear.get(k))
                 history = None
                 if strategy == "reference":
@@ -461,36 +544,29 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
                 prior_from = (smodel.to_model(est.T_cam_from_bone)
                               if strategy == "reference" and reference_depth == "mocap" else None)
                 for T0 in starts:
-                    res = reg.register(image, smodel.to_model(T0), mask=mask, fixed=fixed,
-                                       depth_prior_from=prior_from)
-                    if res.ok:  # back to files.bone's frame
-                        res = replace(res, T_cam_from_bone=smodel.to_bone(res.T_cam_from_bone), T_start=T0)
-                    done += 1
-                    row = {"index": k, "strategy": strategy, "metric": metric, "ok": res.ok,
-                           "quality": res.quality, "time_s": res.time_s, "n_evals": res.n_evals,
-                           "on_bound": list(res.on_bound), "score": res.score,
-                           "depth_halfwidth_mm": res.quality_basis.get("depth_halfwidth_mm"),
-                           "depth_vertex_mm": res.quality_basis.get("depth_vertex_mm"),
-                           "knee_in_view": res.quality_basis.get("knee_in_view"),
-                           "smear_px": fixed["fine"].smear_px}
-                    start_err = _errors(T0, answer_key[k], centre)["knee"]
-                    row["start_error_knee"] = start_err.round(3).tolist()
-                    if res.ok:
-                        e = _errors(res.T_cam_from_bone, answer_key[k], centre)
-                        row |= {"error_knee": e["knee"].round(4).tolist(), "error_pose6": e["pose6"].round(4).tolist(),
-                                "success": _success(e["knee"]), "strict": _success(e["knee"], ACCEPTANCE)}
-                        if not row["success"]:
-                            row |= _failure_cause(reg, fixed, smodel.to_model(res.T_cam_from_bone),
-                                                  smodel.to_model(answer_key[k]))
-                    rows.append(row)
+                    res = register_one(k, metric, strategy, reg, smodel, image, mask, fixed, T0, prior_from)
                     if strategy == "tracking":
                         prev.setdefault(metric, {})[k] = (est.T_cam_from_bone, res)
-                    if progress:
-                        print(f"\r[{done}/{total}] frame {k} {metric} {strategy}: "
-                              f"{'ok' if row.get('success') else 'miss'} {res.time_s:.2f} s",
-                              end="", file=sys.stderr, flush=True)
+                    if strategy == "mocap_normal" and res.ok:
+                        first_pass.setdefault(metric, {})[k] = (est.T_cam_from_bone, res.T_cam_from_bone,
+                                                                res.quality)
+    if "mocap_corrected" in strategies:
+        # the second pass: each frame's initial pose corrected by the offset the OTHER frames' first-pass
+        # registrations flagged good show (leave-one-out, a robust rigid offset; module docstring)
+        for k, est in usable:
+            image = series.frame(pos[k])
+            mask = mask_by_index.get(k)
+            for metric in metrics:
+                if "sm" in parse_metric(metric) and mask is None:
+                    continue
+                reg, smodel = registrar(metric, "normal")
+                fixed = reg.prepare(image, mask=mask, smear_px=smear.get(k))
+                T0, n_pairs = corrected_start(first_pass.get(metric, {}), k, est.T_cam_from_bone)
+                register_one(k, metric, "mocap_corrected", reg, smodel, image, mask, fixed, T0, None,
+                             {"correction_pairs": n_pairs})
     if progress:
         print(file=sys.stderr)
+    strategies = tuple(first) + (("mocap_corrected",) if "mocap_corrected" in strategies else ())
     cells = {s: {m: _cell_summary([r for r in rows if r["strategy"] == s and r["metric"] == m and r["ok"]])
                  for m in metrics} for s in strategies}
     failed = [r for r in rows if not r["ok"]]
@@ -759,17 +835,17 @@ def write_plots(report: dict, rows: list[dict], out_dir: str | Path) -> list[Pat
 
 def _table(report: dict) -> str:
     lines = [f"session {report['session']}: {report['frames']} frames, camera from {report['camera']['file']}",
-             f"{'strategy':<14}{'metric':<7}{'n':>4}{'x':>7}{'y':>7}{'z':>7}{'rx':>7}{'ry':>7}{'rz':>7}"
+             f"{'strategy':<16}{'metric':<7}{'n':>4}{'x':>7}{'y':>7}{'z':>7}{'rx':>7}{'ry':>7}{'rz':>7}"
              f"{'succ':>7}{'strict':>7}{'s/reg':>7}{'evals':>7}{'miss:metric/search':>20}"
              f"{'good':>9}{'check':>10}{'poor':>10}   (mean |error| at the knee: mm, deg; "
              "per flag: succeeded/flagged)"]
     for s, by in report["table"].items():
         for m, c in by.items():
             if not c.get("registrations"):
-                lines.append(f"{s:<14}{m:<7}   0")
+                lines.append(f"{s:<16}{m:<7}   0")
                 continue
             e = c["mean_abs_error_knee"]
-            lines.append(f"{s:<14}{m:<7}{c['registrations']:>4}" + "".join(f"{e[k]:7.2f}" for k in _DOF)
+            lines.append(f"{s:<16}{m:<7}{c['registrations']:>4}" + "".join(f"{e[k]:7.2f}" for k in _DOF)
                          + f"{c['success_rate']:7.2f}{c['strict_rate']:7.2f}{c['s_per_registration']:7.2f}"
                          + f"{c['evals_per_registration']:7.0f}"
                          + f"{c['failure_cause']['metric']:>14}/{c['failure_cause']['search']:<5}"

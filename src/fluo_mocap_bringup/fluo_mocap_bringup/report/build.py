@@ -119,6 +119,7 @@ GOALS: dict[tuple[str, str], Goal] = {
     ("register", "mocap_normal"): Goal(">=", 0.90, "issue 14: success rate from the MoCap pose, Normal"),
     ("register", "mocap_large"): Goal(">=", 0.90, "issue 14: success rate from the MoCap pose (as Normal)"),
     ("register", "tracking"): Goal(">=", 0.90, "project: tracking no worse than MoCap-Normal"),
+    ("register", "mocap_corrected"): Goal(">=", 0.90, "issue 14: MoCap-Normal, the initial poses bias-corrected"),
     ("run", "dropped"): Goal("==", 0, "DESIGN.md: no frame silently dropped"),
     ("run", "unpaired_images"): Goal("==", 0, "DESIGN.md: every frame paired (gaps reported)"),
     ("run", "wall_s"): Goal("<=", WALL_GOAL_S, "issue 16: make run under 15 minutes"),
