@@ -183,12 +183,12 @@ def test_reference_depth_from_the_mocap_pose_is_an_option_and_is_reported(walk, 
 
 
 def test_the_corrected_start_leaves_its_own_frame_out_and_learns_from_good_results_only():
-    """``mocap_corrected`` (evaluate.corrected_start): frame k's start is its initial pose corrected by the
+    """``mocap_corrected`` (stream.corrected_start): frame k's start is its initial pose corrected by the
     median rigid offset of the OTHER frames' first-pass results flagged good; with fewer than
     CORRECTION["min_pairs"] of them it is the initial pose itself."""
     from fluo_common.frames import BONE, CAM
     from fluo_common.transforms import RigidTransform
-    from fluo_register.evaluate import CORRECTION, corrected_start
+    from fluo_register.stream import CORRECTION, corrected_start
 
     C = RigidTransform.from_rotvec(np.radians([-7.0, -4.0, 0.0]), [9.0, 0.0, -2.0], to_frame=BONE, from_frame=BONE)
     truth = {k: RigidTransform.from_rotvec([0.0, 0.0, 1.5 + 0.02 * k], [5.0 * k, 1050.0, -30.0], to_frame=CAM,
@@ -214,7 +214,8 @@ def test_the_corrected_start_leaves_its_own_frame_out_and_learns_from_good_resul
 def test_mocap_corrected_runs_its_first_pass_and_reports_its_pairs(walk):
     """The second pass's rows carry how many first-pass results corrected each start; the first pass
     (MoCap-Normal) runs, and is noted, when it was not asked for."""
-    from fluo_register.evaluate import CORRECTION, evaluate_session
+    from fluo_register.evaluate import evaluate_session
+    from fluo_register.stream import CORRECTION
 
     report, rows = evaluate_session(walk, strategies=("mocap_corrected",), metrics=("ncc",), frames=4,
                                     progress=False)

@@ -129,13 +129,15 @@ def test_registration_node_registers_each_frame_with_an_initial_pose(ctx, sessio
     assert [f["index"] for f in s["frames"]] == [3, 5] and all(f["start"] == "init" for f in s["frames"])
 
 
-def test_tracking_needs_one_worker(ctx, session):
+@pytest.mark.parametrize("start", ["tracking", "corrected"])
+def test_tracking_needs_one_worker(ctx, session, start):
+    """Both starts use the earlier frames' results, which another worker would register."""
     from fluo_register.nodes.registration_node import RegistrationNode
 
     root, _ = session
-    with pytest.raises(ValueError, match="start:=tracking needs worker_count:=1"):
+    with pytest.raises(ValueError, match=f"start:={start} needs worker_count:=1"):
         RegistrationNode(context=ctx, parameter_overrides=[
-            Parameter("session", value=str(root)), Parameter("start", value="tracking"),
+            Parameter("session", value=str(root)), Parameter("start", value=start),
             Parameter("worker_count", value=2)])
 
 

@@ -179,3 +179,39 @@ def test_the_metric_lengths_follow_the_frames_pixel_size(model):
     assert plain.registrar_for((96, 96)).metric_config == MetricConfig()
     with pytest.raises(ValueError, match="pixel_mm"):
         RegisterStream(model, RegisterConfig(metric="ned"), StreamConfig(), pixel_mm=0.0)
+
+
+def test_corrected_starts_remove_the_offset_the_earlier_good_frames_show(model):
+    """``start="corrected"``: once CORRECTION["min_pairs"] earlier frames registered "good", each start is
+    the initial pose corrected by their median rigid offset (stream.corrected_start), nearer the truth than
+    the initial pose; before that, the initial pose itself."""
+    from fluo_common.transforms import RigidTransform as RT
+    from fluo_register.stream import CORRECTION, corrected_start
+
+    cfg = RegisterConfig(metric="ned", max_evals_stage=30)
+    s = RegisterStream(model, cfg, StreamConfig(exposure_ms=0.0, start="corrected"), clock=Clock())
+    s.set_intrinsics(K)
+    # the MoCap poses share a constant bone-frame offset: 4 deg about the bone's x axis and 2 mm
+    C = RT.from_rotvec(np.radians([4.0, 0.0, 0.0]), [0.0, 2.0, 0.0], to_frame="bone", from_frame="bone")
+    good, hows = {}, []
+    for k in range(CORRECTION["min_pairs"] + 2):
+        truth = RigidTransform(R, np.array([3.0 * k, 1100.0, 30.0]), CAM, "bone")
+        image = np.clip(3700 - 40 * render(model, truth, K).full(), 0, 4095).astype(np.uint16)
+        s.add_image(k, k * PERIOD_NS, image)
+        init = truth @ C.inverse()
+        (job,) = s.add_init(k, init, k * PERIOD_NS)
+        T0, how, n = s.start_for(job)
+        expected, n_expected = corrected_start(good, k, init)
+        assert n == (n_expected if how == "corrected" else 0) and (how == "corrected") is (
+            n_expected >= CORRECTION["min_pairs"])
+        assert T0.distance_to(expected) == pytest.approx((0.0, 0.0), abs=1e-4)
+        if how == "corrected":  # nearer the truth than the initial pose
+            assert T0.distance_to(truth)[1] < 0.5 * init.distance_to(truth)[1]
+        res, how = s.run(job)
+        assert res.ok
+        hows.append(how)
+        if res.quality == "good":
+            good[k] = (init, res.T_cam_from_bone, res.quality)
+    assert hows.count("corrected") >= 1, hows
+    with pytest.raises(ValueError, match="init, tracking, corrected"):
+        StreamConfig(start="truth")

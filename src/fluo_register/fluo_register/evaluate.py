@@ -21,13 +21,15 @@ Strategies (thesis 2.2.5; ``tracking`` is ours):
 * ``mocap_corrected`` (ours, offline): a second pass of MoCap-Normal, each frame's initial pose corrected
   by the systematic offset between the OTHER frames' initial poses and their first-pass (MoCap-Normal)
   registrations flagged "good": the rigid bone-frame offset of :mod:`fluo_init.bias`, its component-wise
-  median so that a few good-looking wrong results do not move it (:data:`CORRECTION`,
-  :func:`corrected_start`). Leave-one-out, so no frame starts from its own result. What a lab would do
-  with a recorded session: the realistic phantom's initial poses are off by a near-constant 5-9 deg about
-  the bone's x axis and 2-8 deg about y (the anatomical frame's construction from the thigh markers),
-  which a per-frame search from the raw pose has to undo each time (docs/registration.md, "Bias-corrected
-  MoCap starts"). Uses only the lab's poses and flags, never the truth. The first pass runs (and is
-  reported) also when ``mocap_normal`` was not asked for.
+  median so that a few good-looking wrong results do not move it (:data:`fluo_register.stream.CORRECTION`,
+  :func:`fluo_register.stream.corrected_start`). Leave-one-out, so no frame starts from its own result.
+  What a lab would do with a recorded session: the realistic phantom's initial poses are off by a
+  near-constant 5-9 deg about the bone's x axis and 2-8 deg about y (the anatomical frame's construction
+  from the thigh markers), which a per-frame search from the raw pose has to undo each time
+  (docs/registration.md, "Bias-corrected MoCap starts"). Uses only the lab's poses and flags, never the
+  truth. The first pass runs (and is reported) also when ``mocap_normal`` was not asked for;
+* ``mocap_online``: the registration node's ``start:=corrected``, the same correction learnt online from
+  the frames before (this strategy's own results flagged "good"; the first frames start uncorrected).
 
 What it reads from truth/, and only in ``_truth_for_comparison``: the true ``T_cam_from_bone`` of each
 frame (matched by acquisition index) and the true camera's ``T_cam_from_mocap``, which carries the true
@@ -88,21 +90,23 @@ from fluo_register.optimise import (
     perturbation_of,
 )
 from fluo_register.render import RenderModel
-from fluo_register.stream import StreamConfig, frame_metric_config, tracking_history, young_track_config
+from fluo_register.stream import (
+    StreamConfig,
+    corrected_start,
+    frame_metric_config,
+    tracking_history,
+    young_track_config,
+)
 
-__all__ = ["ACCEPTANCE", "CORRECTION", "DEFAULT_METRICS", "DEPTH_SCAN_MM", "STRATEGIES", "SUCCESS", "THESIS",
-           "corrected_start", "depth_scan", "evaluate_recording", "evaluate_session", "main", "write_plots"]
+__all__ = ["ACCEPTANCE", "DEFAULT_METRICS", "DEPTH_SCAN_MM", "STRATEGIES", "SUCCESS", "THESIS", "depth_scan",
+           "evaluate_recording", "evaluate_session", "main", "write_plots"]
 
 #: The node's tracking settings, which the ``tracking`` strategy follows.
 TRACKING = StreamConfig(start="tracking")
 #: What a Reference registration's depth prior pulls toward (``--reference-depth``).
 REFERENCE_DEPTHS = ("start", "mocap")
 #: Start strategies.
-STRATEGIES = ("reference", "mocap_normal", "mocap_large", "tracking", "mocap_corrected")
-#: The ``mocap_corrected`` strategy's correction of the initial poses (:mod:`fluo_init.bias`): its model
-#: and average, the first-pass quality flags it learns from, and the fewest pairs it corrects with (fewer:
-#: the frame starts from its initial pose as it is).
-CORRECTION = {"mode": "rigid", "average": "median", "quality": ("good",), "min_pairs": 3}
+STRATEGIES = ("reference", "mocap_normal", "mocap_large", "tracking", "mocap_online", "mocap_corrected")
 #: Success thresholds (issue 14): in-plane mm, out-of-plane mm, rotation deg.
 SUCCESS = {"in_plane_mm": 1.0, "out_of_plane_mm": 5.0, "rotation_deg": 2.0}
 #: The stricter band of issue 14's acceptance for Reference starts (the "strict" rate): in-plane mm,
@@ -304,37 +308,6 @@ def _failure_cause(reg: Registrar, fixed: dict, T_result: RigidTransform, T_true
             "failure_cause": "metric" if result_score <= truth_score else "search"}
 
 
-def corrected_start(first_pass: dict[int, tuple], index: int, T_init: RigidTransform
-                    ) -> tuple[RigidTransform, int]:
-    """The ``mocap_corrected`` start of frame ``index``: its initial pose corrected by the systematic offset
-    between the other frames' initial and first-pass registered poses (leave-one-out, :data:`CORRECTION`).
-
-    Parameters
-    ----------
-    first_pass : dict
-        ``{acquisition index: (T_init, T_registered, quality)}`` of the first pass (MoCap-Normal), every
-        ``T_cam_from_bone`` in the same frames.
-    index : int
-        The frame to start; its own registration is left out.
-    T_init : RigidTransform
-        Its initial pose.
-
-    Returns
-    -------
-    (RigidTransform, int)
-        The start, and how many pairs gave the correction (below ``min_pairs``: ``T_init`` unchanged).
-    """
-    from fluo_init.bias import estimate_bias
-
-    pairs = [(ini, reg) for j, (ini, reg, q) in sorted(first_pass.items())
-             if j != index and q in CORRECTION["quality"]]
-    if len(pairs) < CORRECTION["min_pairs"]:
-        return T_init, len(pairs)
-    est = estimate_bias([p[0] for p in pairs], [p[1] for p in pairs], mode=CORRECTION["mode"],
-                        average=CORRECTION["average"])
-    return est.apply(T_init), len(pairs)
-
-
 def _cell_summary(rows: list[dict]) -> dict:
     if not rows:
         return {"registrations": 0}
@@ -471,6 +444,7 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
     prev: dict[str, dict[int, tuple]] = {}
     #: the first pass's MoCap-Normal results, (initial, registered, quality) by metric and frame
     first_pass: dict[str, dict[int, tuple]] = {}
+    online: dict[str, dict[int, tuple]] = {}  # mocap_online's own results so far
 
     def registrar(metric: str, bounds: str) -> tuple[Registrar, SessionModel]:
         if metric not in models:
@@ -535,6 +509,8 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
                         prev.get(metric, {}), k, TRACKING.tracking_max_gap, TRACKING.tracking_window)):
                     starts = [consensus_tracking_start(history, est.T_cam_from_bone, centre_mm=centre,
                                                        depth_from_init=TRACKING.tracking_depth == "init")]
+                elif strategy == "mocap_online":  # the node's start:=corrected, from the frames before
+                    starts = [corrected_start(online.get(metric, {}), k, est.T_cam_from_bone)[0]]
                 else:
                     starts = [est.T_cam_from_bone]
                 if strategy == "tracking":  # the node's settings for a young track (young_track_config)
@@ -547,6 +523,8 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
                     res = register_one(k, metric, strategy, reg, smodel, image, mask, fixed, T0, prior_from)
                     if strategy == "tracking":
                         prev.setdefault(metric, {})[k] = (est.T_cam_from_bone, res)
+                    if strategy == "mocap_online" and res.ok:
+                        online.setdefault(metric, {})[k] = (est.T_cam_from_bone, res.T_cam_from_bone, res.quality)
                     if strategy == "mocap_normal" and res.ok:
                         first_pass.setdefault(metric, {})[k] = (est.T_cam_from_bone, res.T_cam_from_bone,
                                                                 res.quality)

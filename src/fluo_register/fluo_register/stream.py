@@ -8,7 +8,12 @@ moved by the MoCap motion between the two exposures (:func:`fluo_register.optimi
 of the last ``tracking_window`` frames that registered with quality "good" or "check", the newest at
 most ``tracking_max_gap`` indices back, the medoid of their starts
 (:func:`fluo_register.optimise.consensus_tracking_start`, :func:`tracking_history`); with none, the
-initial pose.
+initial pose. With ``start="corrected"`` the start is the initial pose corrected by the systematic offset
+between the earlier frames' initial poses and their registrations flagged "good" (:func:`corrected_start`,
+:data:`CORRECTION`: the rigid bone-frame offset of :mod:`fluo_init.bias`, its component-wise median), once
+at least ``CORRECTION["min_pairs"]`` of them are in; the realistic phantom's initial poses share a 5-9 deg
+rotation error that a search from the raw pose has to undo every frame (docs/registration.md,
+"Bias-corrected MoCap starts").
 
 Motion smear (docs/registration.md, "Motion smear"). With an exposure time (``exposure_ms`` > 0), a
 complete frame k is held until frame k+1's initial pose arrives, so that the bone's image velocity is
@@ -33,6 +38,7 @@ import numpy as np
 
 from fluo_common.camera import Intrinsics, project_points
 from fluo_common.transforms import Pose6, RigidTransform
+from fluo_init.bias import estimate_bias
 from fluo_register.metrics import MetricConfig, parse_metric
 from fluo_register.optimise import (
     RegisterConfig,
@@ -43,11 +49,15 @@ from fluo_register.optimise import (
 )
 from fluo_register.render import RenderModel
 
-__all__ = ["STARTS", "TRACKING_DEPTHS", "FrameJob", "RegisterStream", "StreamConfig", "frame_metric_config",
-           "tracking_history", "young_track_config"]
+__all__ = ["CORRECTION", "STARTS", "TRACKING_DEPTHS", "FrameJob", "RegisterStream", "StreamConfig",
+           "corrected_start", "frame_metric_config", "tracking_history", "young_track_config"]
 
 #: Start-pose strategies.
-STARTS = ("init", "tracking")
+STARTS = ("init", "tracking", "corrected")
+#: The correction of initial poses by registered ones (``start="corrected"``, and ``fluo eval register``'s
+#: ``mocap_corrected`` / ``mocap_online``; :mod:`fluo_init.bias`): its model and average, the quality flags
+#: of the results it learns from, and the fewest of them it corrects with (fewer: the initial pose as is).
+CORRECTION = {"mode": "rigid", "average": "median", "quality": ("good",), "min_pairs": 3}
 #: Where a tracking start takes its depth from (:attr:`StreamConfig.tracking_depth`).
 TRACKING_DEPTHS = ("init", "registered")
 
@@ -58,9 +68,9 @@ class StreamConfig:
 
     Attributes
     ----------
-    start : {"init", "tracking"}
-        ``tracking`` needs one worker (the previous frame's result): with several workers sharing a
-        stream each must start from the initial pose, so the split does not change results.
+    start : {"init", "tracking", "corrected"}
+        ``tracking`` and ``corrected`` need one worker (the earlier frames' results): with several workers
+        sharing a stream each must start from the initial pose, so the split does not change results.
     tracking_max_gap : int
         Largest index gap bridged by tracking.
     tracking_window : int
@@ -119,6 +129,35 @@ def frame_metric_config(pixel_mm: float, calibrated: Intrinsics, frame: Intrinsi
     ``pixel_mm`` (mm, at the calibrated size ``calibrated``), scaled to the frame's size (``frame``, the
     calibrated intrinsics scaled to it): a frame at half the size has pixels twice as large."""
     return MetricConfig.for_pixel_mm(float(pixel_mm) * calibrated.width_px / frame.width_px)
+
+
+def corrected_start(pairs: dict[int, tuple], index: int, T_init: RigidTransform) -> tuple[RigidTransform, int]:
+    """Frame ``index``'s initial pose corrected by the systematic offset between other frames' initial and
+    registered poses (:data:`CORRECTION`; module docstring).
+
+    Parameters
+    ----------
+    pairs : dict
+        ``{acquisition index: (T_init, T_registered, quality)}`` of frames registered so far (the stream:
+        earlier frames; ``fluo eval register``'s ``mocap_corrected``: a first pass over every frame), every
+        ``T_cam_from_bone`` in the same frames.
+    index : int
+        The frame to start; its own pair, if any, is left out.
+    T_init : RigidTransform
+        Its initial pose.
+
+    Returns
+    -------
+    (RigidTransform, int)
+        The start, and how many pairs gave the correction (below ``min_pairs``: ``T_init`` unchanged).
+    """
+    pairs_used = [(ini, reg) for j, (ini, reg, q) in sorted(pairs.items())
+                  if j != index and q in CORRECTION["quality"]]
+    if len(pairs_used) < CORRECTION["min_pairs"]:
+        return T_init, len(pairs_used)
+    est = estimate_bias([p[0] for p in pairs_used], [p[1] for p in pairs_used], mode=CORRECTION["mode"],
+                        average=CORRECTION["average"])
+    return est.apply(T_init), len(pairs_used)
 
 
 def young_track_config(config: RegisterConfig, stream: StreamConfig, n_history: int) -> RegisterConfig:
@@ -231,6 +270,8 @@ class RegisterStream:
         self._registrar: Registrar | None = None
         self._jobs: dict[int, FrameJob] = {}
         self._done: dict[int, _Done] = {}
+        #: (initial, registered, quality) of the frames registered so far, for ``start="corrected"``
+        self._pairs: dict[int, tuple[RigidTransform, RigidTransform, str]] = {}
         self.never_ready: list[dict] = []
         self.need_mask = "sm" in parse_metric(config.metric)
         given = stream.exposure_ms if stream.exposure_ms >= 0 else exposure_ms
@@ -384,6 +425,10 @@ class RegisterStream:
                                                 centre_mm=self.T_bone_from_model.apply(self.model.centre_mm),
                                                 depth_from_init=self.stream.tracking_depth == "init"), \
                     "tracking", len(history)
+        if self.stream.start == "corrected":
+            T0, n = corrected_start(self._pairs, job.index, job.T_init)
+            if n >= CORRECTION["min_pairs"]:
+                return T0, "corrected", n
         return job.T_init, "init", 0
 
     def run(self, job: FrameJob) -> tuple[RegistrationResult, str]:
@@ -397,6 +442,10 @@ class RegisterStream:
             T = res.T_cam_from_bone @ self.T_bone_from_model.inverse()
             res = replace(res, T_cam_from_bone=T, pose6=Pose6.from_T_cam_from_bone(T), T_start=T0)
         self._done[job.index] = _Done(job.index, res, job.T_init, how)
+        if res.ok and res.quality in CORRECTION["quality"]:
+            self._pairs[job.index] = (job.T_init, res.T_cam_from_bone, res.quality)
+            while len(self._pairs) > self.stream.keep:  # the newest ``keep`` good frames
+                self._pairs.pop(min(self._pairs))
         while len(self._done) > 8:  # tracking needs only the last few
             self._done.pop(min(self._done))
         return res, how

@@ -66,9 +66,10 @@ class RegistrationNode(Node):
         The fields of :class:`fluo_register.optimise.RegisterConfig` (same names, types, defaults; every
         field is a parameter).
     start, tracking_max_gap, tracking_window, tracking_depth, young_kick_deg, keep, exposure_ms, smear_wait_s
-        The fields of :class:`fluo_register.stream.StreamConfig`; ``start:=tracking`` needs
-        ``worker_count:=1`` (it starts from the last frames' registered poses and kicks the first frames
-        of a track). ``exposure_ms`` (default -1: the fluoroscopy's DICOM header, ExposureTimeInuS
+        The fields of :class:`fluo_register.stream.StreamConfig`; ``start:=tracking`` and
+        ``start:=corrected`` need ``worker_count:=1`` (tracking starts from the last frames' registered
+        poses and kicks the first frames of a track; corrected corrects each initial pose by the offset
+        of the earlier frames' good results). ``exposure_ms`` (default -1: the fluoroscopy's DICOM header, ExposureTimeInuS
         or ExposureTime; none there: no smear, said on ``/fluo/status``; 0: no smear) smears every
         rendering by the bone's image motion during the exposure, which holds each frame until the next
         frame's initial pose has come (:mod:`fluo_register.stream`).
@@ -101,9 +102,9 @@ class RegistrationNode(Node):
         self.worker_index, self.worker_count = int(p("worker_index")), max(1, int(p("worker_count")))
         if not 0 <= self.worker_index < self.worker_count:
             raise ValueError(f"worker_index must be in 0..{self.worker_count - 1}, got {self.worker_index}")
-        if stream_config.start == "tracking" and self.worker_count > 1:
-            raise ValueError("start:=tracking needs worker_count:=1 (tracking uses the previous frame, which "
-                             "another worker registers); use start:=init with several workers")
+        if stream_config.start in ("tracking", "corrected") and self.worker_count > 1:
+            raise ValueError(f"start:={stream_config.start} needs worker_count:=1 (it uses the earlier frames' "
+                             "results, which another worker registers); use start:=init with several workers")
         t0 = time.perf_counter()
         sm = session_model(session, config.metric)  # once: the CT for the image metrics when there is one
         self.get_logger().info(f"bone model {sm.source}: {sm.model.n_voxels} voxels in "
