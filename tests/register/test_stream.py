@@ -185,14 +185,13 @@ def test_corrected_starts_remove_the_offset_the_earlier_good_frames_show(model):
     """``start="corrected"``: once CORRECTION["min_pairs"] earlier frames registered "good", each start is
     the initial pose corrected by their median rigid offset (stream.corrected_start), nearer the truth than
     the initial pose; before that, the initial pose itself."""
-    from fluo_common.transforms import RigidTransform as RT
     from fluo_register.stream import CORRECTION, corrected_start
 
     cfg = RegisterConfig(metric="ned", max_evals_stage=30)
     s = RegisterStream(model, cfg, StreamConfig(exposure_ms=0.0, start="corrected"), clock=Clock())
     s.set_intrinsics(K)
     # the MoCap poses share a constant bone-frame offset: 4 deg about the bone's x axis and 2 mm
-    C = RT.from_rotvec(np.radians([4.0, 0.0, 0.0]), [0.0, 2.0, 0.0], to_frame="bone", from_frame="bone")
+    C = RigidTransform.from_rotvec(np.radians([4.0, 0.0, 0.0]), [0.0, 2.0, 0.0], to_frame="bone", from_frame="bone")
     good, hows = {}, []
     for k in range(CORRECTION["min_pairs"] + 2):
         truth = RigidTransform(R, np.array([3.0 * k, 1100.0, 30.0]), CAM, "bone")

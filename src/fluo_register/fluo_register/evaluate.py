@@ -489,59 +489,58 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
         first.append("mocap_normal")  # the second pass learns from the first (module docstring)
         notes.append("mocap_normal run as the first pass of mocap_corrected")
         total += len(usable) * len(metrics)
-    for k, est in usable:
-        image = series.frame(pos[k])
-        mask = mask_by_index.get(k)
-        for metric in metrics:
-            if "sm" in parse_metric(metric) and mask is None:
-                continue
-            for strategy in first:
-                reg, smodel = registrar(metric, "large" if strategy == "mocap_large" else "normal")
-                fixed = reg.prepare(image, mask=mask, smear_px=smear.get(k))
-                history = None
-                if strategy == "reference":
-                    starts = []
-                    for _ in range(reference_starts):
-                        x0 = np.concatenate([rng.uniform(-1, 1, 3) * REFERENCE_RANGE["translation_mm"],
-                                             rng.uniform(-1, 1, 3) * REFERENCE_RANGE["rotation_deg"]])
-                        starts.append(perturb(answer_key[k], x0, centre))
-                elif strategy == "tracking" and (history := tracking_history(
-                        prev.get(metric, {}), k, TRACKING.tracking_max_gap, TRACKING.tracking_window)):
-                    starts = [consensus_tracking_start(history, est.T_cam_from_bone, centre_mm=centre,
-                                                       depth_from_init=TRACKING.tracking_depth == "init")]
-                elif strategy == "mocap_online":  # the node's start:=corrected, from the frames before
-                    starts = [corrected_start(online.get(metric, {}), k, est.T_cam_from_bone)[0]]
-                else:
-                    starts = [est.T_cam_from_bone]
-                if strategy == "tracking":  # the node's settings for a young track (young_track_config)
-                    cfg = young_track_config(reg.config, TRACKING, len(history or []))
-                    if cfg != reg.config:
-                        reg = Registrar(smodel.model, K, cfg, metric_config=metric_config)
-                prior_from = (smodel.to_model(est.T_cam_from_bone)
-                              if strategy == "reference" and reference_depth == "mocap" else None)
-                for T0 in starts:
-                    res = register_one(k, metric, strategy, reg, smodel, image, mask, fixed, T0, prior_from)
-                    if strategy == "tracking":
-                        prev.setdefault(metric, {})[k] = (est.T_cam_from_bone, res)
-                    if strategy == "mocap_online" and res.ok:
-                        online.setdefault(metric, {})[k] = (est.T_cam_from_bone, res.T_cam_from_bone, res.quality)
-                    if strategy == "mocap_normal" and res.ok:
-                        first_pass.setdefault(metric, {})[k] = (est.T_cam_from_bone, res.T_cam_from_bone,
-                                                                res.quality)
-    if "mocap_corrected" in strategies:
-        # the second pass: each frame's initial pose corrected by the offset the OTHER frames' first-pass
-        # registrations flagged good show (leave-one-out, a robust rigid offset; module docstring)
+    def frames_and_metrics():
+        """(index, initial estimate, image, mask, metric) of every frame and metric to register."""
         for k, est in usable:
             image = series.frame(pos[k])
             mask = mask_by_index.get(k)
             for metric in metrics:
-                if "sm" in parse_metric(metric) and mask is None:
-                    continue
-                reg, smodel = registrar(metric, "normal")
-                fixed = reg.prepare(image, mask=mask, smear_px=smear.get(k))
-                T0, n_pairs = corrected_start(first_pass.get(metric, {}), k, est.T_cam_from_bone)
-                register_one(k, metric, "mocap_corrected", reg, smodel, image, mask, fixed, T0, None,
-                             {"correction_pairs": n_pairs})
+                if "sm" not in parse_metric(metric) or mask is not None:
+                    yield k, est, image, mask, metric
+
+    for k, est, image, mask, metric in frames_and_metrics():
+        for strategy in first:
+            reg, smodel = registrar(metric, "large" if strategy == "mocap_large" else "normal")
+            fixed = reg.prepare(image, mask=mask, smear_px=smear.get(k))
+            history = None
+            if strategy == "reference":
+                starts = []
+                for _ in range(reference_starts):
+                    x0 = np.concatenate([rng.uniform(-1, 1, 3) * REFERENCE_RANGE["translation_mm"],
+                                         rng.uniform(-1, 1, 3) * REFERENCE_RANGE["rotation_deg"]])
+                    starts.append(perturb(answer_key[k], x0, centre))
+            elif strategy == "tracking" and (history := tracking_history(
+                    prev.get(metric, {}), k, TRACKING.tracking_max_gap, TRACKING.tracking_window)):
+                starts = [consensus_tracking_start(history, est.T_cam_from_bone, centre_mm=centre,
+                                                   depth_from_init=TRACKING.tracking_depth == "init")]
+            elif strategy == "mocap_online":  # the node's start:=corrected, from the frames before
+                starts = [corrected_start(online.get(metric, {}), k, est.T_cam_from_bone)[0]]
+            else:
+                starts = [est.T_cam_from_bone]
+            if strategy == "tracking":  # the node's settings for a young track (young_track_config)
+                cfg = young_track_config(reg.config, TRACKING, len(history or []))
+                if cfg != reg.config:
+                    reg = Registrar(smodel.model, K, cfg, metric_config=metric_config)
+            prior_from = (smodel.to_model(est.T_cam_from_bone)
+                          if strategy == "reference" and reference_depth == "mocap" else None)
+            for T0 in starts:
+                res = register_one(k, metric, strategy, reg, smodel, image, mask, fixed, T0, prior_from)
+                if strategy == "tracking":
+                    prev.setdefault(metric, {})[k] = (est.T_cam_from_bone, res)
+                if strategy == "mocap_online" and res.ok:
+                    online.setdefault(metric, {})[k] = (est.T_cam_from_bone, res.T_cam_from_bone, res.quality)
+                if strategy == "mocap_normal" and res.ok:
+                    first_pass.setdefault(metric, {})[k] = (est.T_cam_from_bone, res.T_cam_from_bone,
+                                                            res.quality)
+    if "mocap_corrected" in strategies:
+        # the second pass: each frame's initial pose corrected by the offset the OTHER frames' first-pass
+        # registrations flagged good show (leave-one-out, a robust rigid offset; module docstring)
+        for k, est, image, mask, metric in frames_and_metrics():
+            reg, smodel = registrar(metric, "normal")
+            fixed = reg.prepare(image, mask=mask, smear_px=smear.get(k))
+            T0, n_pairs = corrected_start(first_pass.get(metric, {}), k, est.T_cam_from_bone)
+            register_one(k, metric, "mocap_corrected", reg, smodel, image, mask, fixed, T0, None,
+                         {"correction_pairs": n_pairs})
     if progress:
         print(file=sys.stderr)
     strategies = tuple(first) + (("mocap_corrected",) if "mocap_corrected" in strategies else ())

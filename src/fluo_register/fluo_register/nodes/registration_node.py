@@ -69,8 +69,8 @@ class RegistrationNode(Node):
         The fields of :class:`fluo_register.stream.StreamConfig`; ``start:=tracking`` and
         ``start:=corrected`` need ``worker_count:=1`` (tracking starts from the last frames' registered
         poses and kicks the first frames of a track; corrected corrects each initial pose by the offset
-        of the earlier frames' good results). ``exposure_ms`` (default -1: the fluoroscopy's DICOM header, ExposureTimeInuS
-        or ExposureTime; none there: no smear, said on ``/fluo/status``; 0: no smear) smears every
+        of the earlier frames' good results). ``exposure_ms`` (default -1: the fluoroscopy's DICOM header,
+        ExposureTimeInuS or ExposureTime; none there: no smear, said on ``/fluo/status``; 0: no smear) smears every
         rendering by the bone's image motion during the exposure, which holds each frame until the next
         frame's initial pose has come (:mod:`fluo_register.stream`).
     queue_size : int, 64
