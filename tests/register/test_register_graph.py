@@ -51,3 +51,22 @@ def test_every_frame_with_an_initial_pose_is_registered_and_recorded(walk, tmp_p
             ids[conn.topic].append(reader.deserialize(raw, conn.msgtype).header.frame_id)
     assert sorted(ids["/register/pose"]) == sorted(ids["/init/pose"]) and len(ids["/init/pose"]) > 0
     assert all(f.startswith("cam#") for f in ids["/register/pose"])
+
+
+@pytest.mark.timeout(600)
+def test_corrected_starts_in_the_graph_follow_the_earlier_good_frames(walk, tmp_path):
+    """``--param registration.start=corrected``: a frame starts corrected once CORRECTION["min_pairs"] earlier
+    frames registered "good" (stream.corrected_start), from its initial pose before; every initial pose is
+    still registered and published."""
+    from fluo_register.stream import CORRECTION
+
+    out = run(walk, tmp_path, "--fast", "--nodes", "mocap_replay,fluoro_replay,sync,calibration,initializer,"
+              "registration", "--param", "registration.start=corrected", "--timeout", "500")
+    reg = out["nodes"]["registration"]
+    assert reg["start"] == "corrected"
+    assert reg["registered"] == reg["published"] == out["topics"]["/init/pose"] > 0 and reg["dropped"] == 0
+    good = 0
+    for f in sorted(reg["frames"], key=lambda f: f["index"]):
+        assert f["start"] == ("corrected" if good >= CORRECTION["min_pairs"] else "init"), (f, good)
+        good += f["ok"] and f["quality"] in CORRECTION["quality"]
+    assert sum(f["start"] == "corrected" for f in reg["frames"]) > 0, reg["frames"]
