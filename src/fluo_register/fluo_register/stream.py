@@ -133,7 +133,8 @@ def frame_metric_config(pixel_mm: float, calibrated: Intrinsics, frame: Intrinsi
 
 def corrected_start(pairs: dict[int, tuple], index: int, T_init: RigidTransform) -> tuple[RigidTransform, int]:
     """Frame ``index``'s initial pose corrected by the systematic offset between other frames' initial and
-    registered poses (:data:`CORRECTION`; module docstring).
+    registered poses (:data:`CORRECTION`; module docstring). Beyond the thesis, whose MoCap-based poses
+    were off by a systematic offset too (3.2.2): here it is measured from the registrations themselves.
 
     Parameters
     ----------
