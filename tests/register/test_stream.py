@@ -214,3 +214,39 @@ def test_corrected_starts_remove_the_offset_the_earlier_good_frames_show(model):
     assert hows.count("corrected") >= 1, hows
     with pytest.raises(ValueError, match="init, tracking, corrected"):
         StreamConfig(start="truth")
+
+
+@pytest.mark.parametrize("fallback", ["corrected", "init"])
+def test_a_track_that_breaks_falls_back_to_the_corrected_initial_pose(model, fallback):
+    """``start="tracking"``: a frame with no usable history starts from its initial pose corrected by the
+    earlier good results (``tracking_fallback="corrected"``, the default), or from the initial pose as it is
+    (``"init"``); here every frame, three after the one before."""
+    from fluo_register.stream import CORRECTION, corrected_start
+
+    assert StreamConfig().tracking_fallback == "corrected"
+    cfg = RegisterConfig(metric="ned", max_evals_stage=30)
+    s = RegisterStream(model, cfg, StreamConfig(exposure_ms=0.0, start="tracking", tracking_fallback=fallback,
+                                                young_kick_deg=0.0), clock=Clock())
+    s.set_intrinsics(K)
+    C = RigidTransform.from_rotvec(np.radians([4.0, 0.0, 0.0]), [0.0, 2.0, 0.0], to_frame="bone", from_frame="bone")
+    good, hows = {}, []
+    for k in (0, 3, 6, 9):  # every frame 3 after the last, beyond tracking_max_gap (2): no history
+        truth = RigidTransform(R, np.array([k, 1100.0, 30.0]), CAM, "bone")
+        image = np.clip(3700 - 40 * render(model, truth, K).full(), 0, 4095).astype(np.uint16)
+        s.add_image(k, k * PERIOD_NS, image)
+        init = truth @ C.inverse()
+        (job,) = s.add_init(k, init, k * PERIOD_NS)
+        T0, how, _ = s.start_for(job)
+        hows.append(how)
+        if k == 9:
+            expected, n_good = corrected_start(good, k, init)
+            corrected = fallback == "corrected" and n_good >= CORRECTION["min_pairs"]
+            assert how == ("corrected" if corrected else "init"), (how, n_good)
+            assert T0.distance_to(expected if corrected else init) == pytest.approx((0.0, 0.0), abs=1e-4)
+            assert n_good >= CORRECTION["min_pairs"], good  # the test means something only with enough
+        res, _ = s.run(job)
+        if res.ok and res.quality == "good":
+            good[k] = (init, res.T_cam_from_bone, res.quality)
+    assert hows[:3] == ["init"] * 3, hows  # fewer than three good results before them
+    with pytest.raises(ValueError, match="tracking_fallback"):
+        StreamConfig(tracking_fallback="truth")

@@ -17,7 +17,9 @@ Strategies (thesis 2.2.5; ``tracking`` is ours):
   last frames moved by the MoCap motion between the exposures, their medoid
   (:func:`fluo_register.optimise.consensus_tracking_start`), with the current initial pose's depth
   (:attr:`fluo_register.stream.StreamConfig.tracking_depth`); the frames, their gap and the fall-back to the
-  initial pose are the node's (:func:`fluo_register.stream.tracking_history`); Normal bounds;
+  initial pose are the node's (:func:`fluo_register.stream.tracking_history`), and so is the fall-back's
+  correction of that pose (:attr:`fluo_register.stream.StreamConfig.tracking_fallback`, from this
+  strategy's own earlier results, as ``mocap_online`` below); Normal bounds;
 * ``mocap_corrected`` (ours, offline): a second pass of MoCap-Normal, each frame's initial pose corrected
   by the systematic offset between the OTHER frames' initial poses and their first-pass (MoCap-Normal)
   registrations flagged "good": the rigid bone-frame offset of :mod:`fluo_init.bias`, its component-wise
@@ -444,7 +446,7 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
     prev: dict[str, dict[int, tuple]] = {}
     #: the first pass's MoCap-Normal results, (initial, registered, quality) by metric and frame
     first_pass: dict[str, dict[int, tuple]] = {}
-    online: dict[str, dict[int, tuple]] = {}  # mocap_online's own results so far
+    online: dict[tuple, dict[int, tuple]] = {}  # mocap_online's and tracking's own results so far
 
     def registrar(metric: str, bounds: str) -> tuple[Registrar, SessionModel]:
         if metric not in models:
@@ -513,8 +515,9 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
                     prev.get(metric, {}), k, TRACKING.tracking_max_gap, TRACKING.tracking_window)):
                 starts = [consensus_tracking_start(history, est.T_cam_from_bone, centre_mm=centre,
                                                    depth_from_init=TRACKING.tracking_depth == "init")]
-            elif strategy == "mocap_online":  # the node's start:=corrected, from the frames before
-                starts = [corrected_start(online.get(metric, {}), k, est.T_cam_from_bone)[0]]
+            elif strategy == "mocap_online" or (strategy == "tracking" and TRACKING.tracking_fallback == "corrected"):
+                # the node's start:=corrected (and tracking's fallback), from the frames before
+                starts = [corrected_start(online.get((strategy, metric), {}), k, est.T_cam_from_bone)[0]]
             else:
                 starts = [est.T_cam_from_bone]
             if strategy == "tracking":  # the node's settings for a young track (young_track_config)
@@ -527,8 +530,9 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
                 res = register_one(k, metric, strategy, reg, smodel, image, mask, fixed, T0, prior_from)
                 if strategy == "tracking":
                     prev.setdefault(metric, {})[k] = (est.T_cam_from_bone, res)
-                if strategy == "mocap_online" and res.ok:
-                    online.setdefault(metric, {})[k] = (est.T_cam_from_bone, res.T_cam_from_bone, res.quality)
+                if strategy in ("mocap_online", "tracking") and res.ok:
+                    online.setdefault((strategy, metric), {})[k] = (est.T_cam_from_bone, res.T_cam_from_bone,
+                                                                    res.quality)
                 if strategy == "mocap_normal" and res.ok:
                     first_pass.setdefault(metric, {})[k] = (est.T_cam_from_bone, res.T_cam_from_bone,
                                                             res.quality)

@@ -7,9 +7,12 @@ pose is the initial pose (``start="init"``) or, with ``start="tracking"``, a reg
 moved by the MoCap motion between the two exposures (:func:`fluo_register.optimise.tracking_start`):
 of the last ``tracking_window`` frames that registered with quality "good" or "check", the newest at
 most ``tracking_max_gap`` indices back, the medoid of their starts
-(:func:`fluo_register.optimise.consensus_tracking_start`, :func:`tracking_history`); with none, the
-initial pose. With ``start="corrected"`` the start is the initial pose corrected by the systematic offset
-between the earlier frames' initial poses and their registrations flagged "good" (:func:`corrected_start`,
+(:func:`fluo_register.optimise.consensus_tracking_start`, :func:`tracking_history`); with none (the
+first frames, and after a gap or a run of poor results), the initial pose, corrected as below once it
+can be (``tracking_fallback="corrected"``, the default) or as it is (``"init"``).
+
+With ``start="corrected"`` the start is the initial pose corrected by the systematic offset between the
+earlier frames' initial poses and their registrations flagged "good" (:func:`corrected_start`,
 :data:`CORRECTION`: the rigid bone-frame offset of :mod:`fluo_init.bias`, its component-wise median), once
 at least ``CORRECTION["min_pairs"]`` of them are in; the realistic phantom's initial poses share a 5-9 deg
 rotation error that a search from the raw pose has to undo every frame (docs/registration.md,
@@ -49,8 +52,8 @@ from fluo_register.optimise import (
 )
 from fluo_register.render import RenderModel
 
-__all__ = ["CORRECTION", "STARTS", "TRACKING_DEPTHS", "FrameJob", "RegisterStream", "StreamConfig",
-           "corrected_start", "frame_metric_config", "tracking_history", "young_track_config"]
+__all__ = ["CORRECTION", "STARTS", "TRACKING_DEPTHS", "TRACKING_FALLBACKS", "FrameJob", "RegisterStream",
+           "StreamConfig", "corrected_start", "frame_metric_config", "tracking_history", "young_track_config"]
 
 #: Start-pose strategies.
 STARTS = ("init", "tracking", "corrected")
@@ -60,6 +63,8 @@ STARTS = ("init", "tracking", "corrected")
 CORRECTION = {"mode": "rigid", "average": "median", "quality": ("good",), "min_pairs": 3}
 #: Where a tracking start takes its depth from (:attr:`StreamConfig.tracking_depth`).
 TRACKING_DEPTHS = ("init", "registered")
+#: What a tracking frame without a usable history starts from (:attr:`StreamConfig.tracking_fallback`).
+TRACKING_FALLBACKS = ("corrected", "init")
 
 
 @dataclass(frozen=True)
@@ -82,6 +87,11 @@ class StreamConfig:
         Where a tracking start takes its depth from: the current initial pose (along the viewing ray of
         the model's rotation centre, :func:`fluo_register.optimise.tracking_start`) or the previous
         registered pose, as the rest of the start.
+    tracking_fallback : {"corrected", "init"}
+        What a tracking frame without a usable history starts from: its initial pose corrected by the
+        earlier frames' good results (:func:`corrected_start`, once there are enough; the default), or its
+        initial pose as it is. Measured (every frame of seeds 5, 8, 11, 12, GC, 6 ms exposure, one run each):
+        74 of 95 frames with the correction, 68 without (docs/registration.md, "Bias-corrected MoCap starts").
     young_kick_deg : float
         With ``start="tracking"``: a frame whose start rests on fewer than ``tracking_window`` registered
         frames (the first of a track, and the next ones until the window is full) is registered with tilt
@@ -106,6 +116,7 @@ class StreamConfig:
     tracking_max_gap: int = 2
     tracking_window: int = 3
     tracking_depth: str = "init"
+    tracking_fallback: str = "corrected"
     young_kick_deg: float = 5.0
     keep: int = 256
     exposure_ms: float = -1.0
@@ -114,6 +125,9 @@ class StreamConfig:
     def __post_init__(self) -> None:
         if self.start not in STARTS:
             raise ValueError(f"start must be one of {', '.join(STARTS)}; got {self.start!r}")
+        if self.tracking_fallback not in TRACKING_FALLBACKS:
+            raise ValueError(f"tracking_fallback must be one of {', '.join(TRACKING_FALLBACKS)}; "
+                             f"got {self.tracking_fallback!r}")
         if self.tracking_depth not in TRACKING_DEPTHS:
             raise ValueError(f"tracking_depth must be one of {', '.join(TRACKING_DEPTHS)}; got {self.tracking_depth!r}")
         if self.tracking_max_gap < 1 or self.keep < 1 or self.tracking_window < 1:
@@ -426,7 +440,8 @@ class RegisterStream:
                                                 centre_mm=self.T_bone_from_model.apply(self.model.centre_mm),
                                                 depth_from_init=self.stream.tracking_depth == "init"), \
                     "tracking", len(history)
-        if self.stream.start == "corrected":
+        if self.stream.start == "corrected" or (self.stream.start == "tracking"
+                                                and self.stream.tracking_fallback == "corrected"):
             T0, n = corrected_start(self._pairs, job.index, job.T_init)
             if n >= CORRECTION["min_pairs"]:
                 return T0, "corrected", n

@@ -65,7 +65,8 @@ class RegistrationNode(Node):
     ftol, max_evals_stage, curvature_rise, depth_halfwidth_ok_mm, ...
         The fields of :class:`fluo_register.optimise.RegisterConfig` (same names, types, defaults; every
         field is a parameter).
-    start, tracking_max_gap, tracking_window, tracking_depth, young_kick_deg, keep, exposure_ms, smear_wait_s
+    start, tracking_max_gap, tracking_window, tracking_depth, tracking_fallback, young_kick_deg, keep, exposure_ms,
+    smear_wait_s
         The fields of :class:`fluo_register.stream.StreamConfig`; ``start:=tracking`` and
         ``start:=corrected`` need ``worker_count:=1`` (tracking starts from the last frames' registered
         poses and kicks the first frames of a track; corrected corrects each initial pose by the offset
