@@ -33,8 +33,9 @@ Models
 
 Averaging: the mean (default), or the component-wise median (``average="median"``: of the offsets, and
 for ``rigid`` of the correction's rotation vector and translation), which a few wrong registrations
-among the pairs do not move; the offline second pass of ``fluo eval register``'s ``mocap_corrected``
-strategy uses it (:mod:`fluo_register.evaluate`).
+among the pairs do not move; the registration's corrected starts use it
+(:func:`fluo_register.stream.corrected_start`: the node's ``start:=corrected`` and tracking's fall-back,
+``fluo eval register``'s ``mocap_corrected`` and ``mocap_online``).
 
 Which pairs: all pairs seen so far (``max_pairs=None``), the first ``max_pairs`` (a reference set that
 is then frozen, ``keep="first"``; ``max_pairs=1`` is the one-reference-frame case), or the last

@@ -444,9 +444,9 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
     total = len(usable) * sum(reference_starts if s == "reference" else 1 for s in strategies) * len(metrics)
     done = 0
     prev: dict[str, dict[int, tuple]] = {}
-    #: the first pass's MoCap-Normal results, (initial, registered, quality) by metric and frame
-    first_pass: dict[str, dict[int, tuple]] = {}
-    online: dict[tuple, dict[int, tuple]] = {}  # mocap_online's and tracking's own results so far
+    #: (initial, registered, quality) by (strategy, metric) and frame: what corrected starts learn from
+    #: (mocap_corrected from mocap_normal's first pass; mocap_online and tracking from their own results)
+    pairs: dict[tuple[str, str], dict[int, tuple]] = {}
 
     def registrar(metric: str, bounds: str) -> tuple[Registrar, SessionModel]:
         if metric not in models:
@@ -491,6 +491,7 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
         first.append("mocap_normal")  # the second pass learns from the first (module docstring)
         notes.append("mocap_normal run as the first pass of mocap_corrected")
         total += len(usable) * len(metrics)
+
     def frames_and_metrics():
         """(index, initial estimate, image, mask, metric) of every frame and metric to register."""
         for k, est in usable:
@@ -517,7 +518,7 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
                                                    depth_from_init=TRACKING.tracking_depth == "init")]
             elif strategy == "mocap_online" or (strategy == "tracking" and TRACKING.tracking_fallback == "corrected"):
                 # the node's start:=corrected (and tracking's fallback), from the frames before
-                starts = [corrected_start(online.get((strategy, metric), {}), k, est.T_cam_from_bone)[0]]
+                starts = [corrected_start(pairs.get((strategy, metric), {}), k, est.T_cam_from_bone)[0]]
             else:
                 starts = [est.T_cam_from_bone]
             if strategy == "tracking":  # the node's settings for a young track (young_track_config)
@@ -530,19 +531,16 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
                 res = register_one(k, metric, strategy, reg, smodel, image, mask, fixed, T0, prior_from)
                 if strategy == "tracking":
                     prev.setdefault(metric, {})[k] = (est.T_cam_from_bone, res)
-                if strategy in ("mocap_online", "tracking") and res.ok:
-                    online.setdefault((strategy, metric), {})[k] = (est.T_cam_from_bone, res.T_cam_from_bone,
-                                                                    res.quality)
-                if strategy == "mocap_normal" and res.ok:
-                    first_pass.setdefault(metric, {})[k] = (est.T_cam_from_bone, res.T_cam_from_bone,
-                                                            res.quality)
+                if res.ok and strategy != "reference":  # Reference starts come from the answer key
+                    pairs.setdefault((strategy, metric), {})[k] = (est.T_cam_from_bone, res.T_cam_from_bone,
+                                                                   res.quality)
     if "mocap_corrected" in strategies:
         # the second pass: each frame's initial pose corrected by the offset the OTHER frames' first-pass
         # registrations flagged good show (leave-one-out, a robust rigid offset; module docstring)
         for k, est, image, mask, metric in frames_and_metrics():
             reg, smodel = registrar(metric, "normal")
             fixed = reg.prepare(image, mask=mask, smear_px=smear.get(k))
-            T0, n_pairs = corrected_start(first_pass.get(metric, {}), k, est.T_cam_from_bone)
+            T0, n_pairs = corrected_start(pairs.get(("mocap_normal", metric), {}), k, est.T_cam_from_bone)
             register_one(k, metric, "mocap_corrected", reg, smodel, image, mask, fixed, T0, None,
                          {"correction_pairs": n_pairs})
     if progress:
