@@ -121,6 +121,57 @@ def test_the_answer_key_is_the_truth_in_the_lab_frame_and_the_calibration_floor_
     floor, read_as_is = camera_frame["floor_knee"], camera_frame["as_is_knee"]
     assert set(floor) == set(read_as_is) == {"x", "y", "z", "rx", "ry", "rz"}
     assert np.hypot(read_as_is["x"], read_as_is["z"]) > 3 * np.hypot(floor["x"], floor["z"]), camera_frame
+    assert abs(camera_frame["focal_error_percent"]) < 0.01  # no SID error on this phantom
+
+
+#: A perfect registration's depth error from the kept nominal SID, at most over the test walk's frames:
+#: 1.362 mm measured (mean -0.49), in-plane at most 0.10 mm.
+FLOOR_DEPTH_MM = 1.5
+
+
+@pytest.fixture(scope="module")
+def sid_error_walk(tmp_path_factory):
+    """A realistic phantom whose true SID is 3 % longer than the nominal one its DICOM gives; its shallow
+    calibration box does not estimate the focal length, so the lab's camera keeps the nominal SID."""
+    root = tmp_path_factory.mktemp("reg_eval_sid")
+    (s,) = make_calibrated_phantoms([(root / "walk", ["--difficulty", "realistic", "--seed", "5", "--scale", "0.25",
+                                                      "--seconds", "0.5", "--one-leg", "--sid-error-pct", "3"])])
+    return s
+
+
+@pytest.mark.timeout(400)
+def test_a_focal_error_is_scored_in_the_lab_frame_and_its_depth_share_reported_apart(sid_error_walk):
+    """Issue 14: with ``--sid-error-pct`` the evaluation scores against the truth honestly and reports
+    the depth error the focal error causes on its own. The box calibration keeps the nominal SID (focal
+    -2.91 %) and its PnP moves the camera ~31 mm along the beam to fit the box; read in that camera the
+    true pose would be ~32 mm off in depth, while a perfect registration's pose (the floor) is within
+    tenths of a millimetre of the lab-frame truth near the box's depth. Measured (seed 5, 2 s walk, 20
+    frames): floor depth -0.20 mm mean, 1.36 mm at most, as-is +31.85 mm; the registrations from MoCap
+    starts 19 of 20, as without the error; this test's 0.5 s walk: floor depth -0.49 mm mean, 1.36 at most
+    (docs/registration.md, "A focal-length error")."""
+    from fluo_common.io.volume import read_volume
+    from fluo_common.session import load_session
+    from fluo_common.truth import load_truth
+    from fluo_init.evaluate import lab_initial_poses
+    from fluo_register.evaluate import _truth_for_comparison
+    from fluo_register.render import RenderModel
+
+    session = load_session(sid_error_walk)
+    lab = lab_initial_poses(session)
+    truth = load_truth(sid_error_walk)
+    acq = [int(k) for k in truth.frame_indices]
+    K = lab.intrinsics
+    if K.width_px != truth.intrinsics.width_px:
+        K = K.scaled(truth.intrinsics.width_px / K.width_px)
+    vol = read_volume(session.bone_path)
+    pts = vol.voxel_to_bone(np.argwhere(vol.data > 0.5)[::50].astype(float))
+    _, camera_frame = _truth_for_comparison(session, acq, lab.T_cam_from_mocap, K, pts,
+                                            RenderModel.from_volume(vol).centre_mm)
+    assert camera_frame["focal_error_percent"] == pytest.approx(-100 * 0.03 / 1.03, abs=0.05), camera_frame
+    assert camera_frame["error_vs_truth_mm"] > 20.0  # the camera moved to absorb the focal error
+    assert camera_frame["as_is_knee"]["y"] > 20.0, camera_frame
+    floor = camera_frame["floor_knee_max_abs"]
+    assert floor["y"] < FLOOR_DEPTH_MM and max(floor["x"], floor["z"]) < 0.15, camera_frame
 
 
 @pytest.fixture(scope="module")

@@ -226,7 +226,9 @@ def _truth_for_comparison(session: Session, acq: list[int], T_cam_from_mocap: Ri
     poses : dict
         ``T_cam_from_bone`` (calibrated camera) by acquisition index.
     camera_frame : dict
-        ``error_vs_truth_mm`` / ``error_vs_truth_deg`` of the calibrated camera; ``floor_knee`` (mean over
+        ``error_vs_truth_mm`` / ``error_vs_truth_deg`` of the calibrated camera; ``focal_error_percent``, its
+        focal length (the SID over the pixel spacing) against the true one, in percent (a phantom's
+        ``--sid-error-pct`` kept by a calibration that does not estimate the focal length); ``floor_knee`` (mean over
         the frames, signed) and ``floor_knee_max_abs``: the perfect registration's error at the knee (x, y,
         z mm along the camera axes, rotations deg about the bone axes); ``as_is_knee``: the true pose read
         as is minus the answer key (the error the comparison in the true camera put on every frame).
@@ -257,7 +259,9 @@ def _truth_for_comparison(session: Session, acq: list[int], T_cam_from_mocap: Ri
         as_is.append(perturbation_of(raw, key[k], centre_mm))
     dt, dr = T_cam_from_mocap.distance_to(truth.T_cam_from_mocap)
     floor, as_is = np.array(floor), np.array(as_is)
+    focal_pct = 100.0 * (intrinsics.fx_px - K_true.fx_px) / K_true.fx_px
     return key, {"error_vs_truth_mm": round(float(dt), 4), "error_vs_truth_deg": round(float(dr), 5),
+                 "focal_error_percent": round(float(focal_pct), 3),
                  "floor_knee": dict(zip(_DOF, np.round(floor.mean(0), 3).tolist(), strict=True)),
                  "floor_knee_max_abs": dict(zip(_DOF, np.round(np.abs(floor).max(0), 3).tolist(), strict=True)),
                  "as_is_knee": dict(zip(_DOF, np.round(as_is.mean(0), 3).tolist(), strict=True))}
@@ -837,7 +841,8 @@ def _table(report: dict) -> str:
     if cf:
         f, o = cf["floor_knee"], cf["as_is_knee"]
         lines.append(f"errors in the lab frame; calibrated camera vs true: {cf['error_vs_truth_mm']:.2f} mm, "
-                     f"{cf['error_vs_truth_deg']:.3f} deg; a perfect registration's error (calibration floor): "
+                     f"{cf['error_vs_truth_deg']:.3f} deg, focal length {cf.get('focal_error_percent', 0.0):+.2f} %; "
+                     "a perfect registration's error (calibration floor): "
                      f"x {f['x']:+.2f}, y {f['y']:+.2f}, z {f['z']:+.2f} mm; the truth read as is in the "
                      f"calibrated camera: x {o['x']:+.2f}, y {o['y']:+.2f}, z {o['z']:+.2f} mm")
     lines += report["notes"]
