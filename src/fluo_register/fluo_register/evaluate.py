@@ -780,7 +780,8 @@ def write_plots(report: dict, rows: list[dict], out_dir: str | Path) -> list[Pat
     for d, ax in enumerate(axes.ravel()):
         for c, (s, m) in enumerate(conds):
             v = [r["error_knee"][d] for r in rows if r["ok"] and r["strategy"] == s and r["metric"] == m]
-            ax.scatter(np.full(len(v), c) + np.random.default_rng(c).uniform(-0.2, 0.2, len(v)), v, s=6)
+            ax.scatter(np.full(len(v), c) + np.random.default_rng(c).uniform(-0.2, 0.2, len(v)), v, s=6,
+                       color=plt.get_cmap("tab10")(report["metrics"].index(m) % 10))
         lim = SUCCESS["out_of_plane_mm"] if d == 1 else SUCCESS["in_plane_mm"] if d < 3 else SUCCESS["rotation_deg"]
         ax.axhspan(-lim, lim, color="g", alpha=0.1)
         ax.set_xticks(range(len(conds)), [f"{s}\n{m}" for s, m in conds], fontsize=6, rotation=90)
@@ -791,25 +792,38 @@ def write_plots(report: dict, rows: list[dict], out_dir: str | Path) -> list[Pat
     p1 = out / "register_errors.png"
     fig.savefig(p1, dpi=100)
     plt.close(fig)
-    fig, ax = plt.subplots(figsize=(14, 5))
-    width = 0.8 / max(len(conds), 1)
-    for c, (s, m) in enumerate(conds):
-        cell = report["table"][s][m]
-        if not cell.get("registrations"):
-            continue
-        mean = [cell["mean_abs_error_knee"][k] for k in _DOF]
-        sd = [cell["sd_error_knee"][k] for k in _DOF]
-        ax.bar(np.arange(6) + c * width, mean, width, yerr=sd, label=f"{s} / {m}", capsize=2)
+    # Figure 3.7 analogue: one panel per DoF, the strategies along x, one bar per metric in the metric's
+    # colour (the same colour in every panel and in the per-frame figure), the success band dashed.
+    metrics = list(report["metrics"])
+    colour = {m: plt.get_cmap("tab10")(i % 10) for i, m in enumerate(metrics)}
+    strategies = list(report["strategies"])
+    width = 0.8 / max(len(metrics), 1)
     t = THESIS["tsai_2010_wems"]
-    centres = np.arange(6) + 0.4 - width / 2
-    ax.plot(centres, [t["in_plane_mm"], t["out_of_plane_mm"], t["in_plane_mm"], *[t["rotation_deg"]] * 3],
-            "k*", ms=10, label="Tsai 2010 (WEMS, cadaver): 0.77 mm, 3.06 mm, 1.13 deg")
-    ax.set_xticks(centres, [f"{n} ({u})" for n, u in zip(names, units, strict=True)])
-    ax.set_ylabel("mean |error| +- SD")
-    ax.legend(fontsize=7, ncol=3)
-    ax.set_title("Registration errors by condition (cf. thesis Fig. 3.7, whose bars are given only graphically)")
-    ax.grid(alpha=0.3, axis="y")
-    fig.tight_layout()
+    tsai = [t["in_plane_mm"], t["out_of_plane_mm"], t["in_plane_mm"], *[t["rotation_deg"]] * 3]
+    fig, axes = plt.subplots(2, 3, figsize=(16, 8.5))
+    for d, ax in enumerate(axes.ravel()):
+        for i, m in enumerate(metrics):
+            xs, mean, sd = [], [], []
+            for j, s in enumerate(strategies):
+                cell = report["table"][s][m]
+                if cell.get("registrations"):
+                    xs.append(j + (i - (len(metrics) - 1) / 2) * width)
+                    mean.append(cell["mean_abs_error_knee"][_DOF[d]])
+                    sd.append(cell["sd_error_knee"][_DOF[d]])
+            ax.bar(xs, mean, width, yerr=sd, capsize=2, color=colour[m], label=m if d == 0 else None)
+        lim = SUCCESS["out_of_plane_mm"] if d == 1 else SUCCESS["in_plane_mm"] if d < 3 else SUCCESS["rotation_deg"]
+        ax.axhline(lim, color="g", ls="--", lw=1, label="success band" if d == 0 else None)
+        ax.axhline(tsai[d], color="k", ls=":", lw=1,
+                   label="Tsai 2010 (WEMS, cadaver): 0.77 mm, 3.06 mm, 1.13 deg" if d == 0 else None)
+        ax.set_xticks(range(len(strategies)), [s.replace("_", "\n") for s in strategies], fontsize=8)
+        ax.set_title(f"{names[d]} ({units[d]})")
+        ax.set_ylabel("mean |error| +- SD")
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3, axis="y")
+    fig.suptitle("Registration errors by condition (cf. thesis Fig. 3.7, whose bars are given only graphically)",
+                 y=0.995)
+    fig.legend(loc="upper center", bbox_to_anchor=(0.5, 0.965), fontsize=8, ncol=len(metrics) + 2)
+    fig.tight_layout(rect=(0, 0, 1, 0.925))
     p2 = out / "register_summary.png"
     fig.savefig(p2, dpi=100)
     plt.close(fig)
