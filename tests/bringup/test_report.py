@@ -326,3 +326,12 @@ def test_the_demo_graph_gets_a_domain_of_its_own(monkeypatch):
     assert demo.demo_domain_id() == picked
     # the demo's domains and the tests' are apart: make run beside make test never mixes graphs
     assert not set(DEMO_DOMAINS) & set(TEST_DOMAINS)
+
+
+def test_the_reports_registration_taste_uses_the_registrations_default_metric():
+    """``make run``'s report registers a few frames with one metric; it is the search's default
+    (the report's taste had stayed on NCC after GC became the default)."""
+    from fluo_mocap_bringup.cli import demo
+    from fluo_register.optimise import RegisterConfig
+
+    assert demo.REGISTER_TASTE_METRIC == RegisterConfig().metric

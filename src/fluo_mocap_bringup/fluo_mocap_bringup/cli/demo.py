@@ -45,6 +45,11 @@ from pathlib import Path
 
 from fluo_common.plugins import eval_stages, verbs
 
+#: The metric of the report's registration taste: the registration's own default
+#: (``fluo_register.optimise.RegisterConfig.metric``; a test keeps the two equal, this package does not
+#: import fluo_register).
+REGISTER_TASTE_METRIC = "gc"
+
 __all__ = ["main"]
 
 #: Replay speed of the demo graph (see step 4).
@@ -321,7 +326,8 @@ def _pipeline(args, out: Path, log, model: Path | None) -> list[Step]:
     if _has(stages, "register"):
         # a taste (~30 s): the full table is `fluo eval register` with its defaults (docs/registration.md)
         steps.append(_run(Step("eval register", ["eval", "register", str(walk), "--frames", "3", "--strategies",
-                                                 "mocap_normal,tracking", "--metrics", "ncc", "--json",
+                                                 "mocap_normal,tracking", "--metrics", REGISTER_TASTE_METRIC,
+                                                 "--json",
                                                  "--plots", str(plots / "register")],
                                stage="register", plots=plots / "register"), log))
     return steps
