@@ -520,7 +520,7 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
                     prev.get(metric, {}), k, TRACKING.tracking_max_gap, TRACKING.tracking_window)):
                 starts = [consensus_tracking_start(history, est.T_cam_from_bone, centre_mm=centre,
                                                    depth_from_init=TRACKING.tracking_depth == "init")]
-            elif strategy == "mocap_online" or (strategy == "tracking" and TRACKING.tracking_fallback == "corrected"):
+            elif strategy == "mocap_online" or (strategy == "tracking" and TRACKING.corrects_initial_pose):
                 # the node's start:=corrected (and tracking's fallback), from the frames before
                 starts = [corrected_start(pairs.get((strategy, metric), {}), k, est.T_cam_from_bone)[0]]
             else:
@@ -774,6 +774,9 @@ def write_plots(report: dict, rows: list[dict], out_dir: str | Path) -> list[Pat
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     conds = [(s, m) for s in report["strategies"] for m in report["metrics"]]
+    metrics = list(report["metrics"])
+    colour = {m: plt.get_cmap("tab10")(i % 10) for i, m in enumerate(metrics)}  # the same in both figures
+    band = [SUCCESS["in_plane_mm"], SUCCESS["out_of_plane_mm"], SUCCESS["in_plane_mm"], *[SUCCESS["rotation_deg"]] * 3]
     units = ["mm"] * 3 + ["deg"] * 3
     names = ["x in-plane", "y out-of-plane", "z in-plane", "rot x (bone)", "rot y (bone)", "rot z (bone)"]
     fig, axes = plt.subplots(2, 3, figsize=(15, 8))
@@ -781,9 +784,8 @@ def write_plots(report: dict, rows: list[dict], out_dir: str | Path) -> list[Pat
         for c, (s, m) in enumerate(conds):
             v = [r["error_knee"][d] for r in rows if r["ok"] and r["strategy"] == s and r["metric"] == m]
             ax.scatter(np.full(len(v), c) + np.random.default_rng(c).uniform(-0.2, 0.2, len(v)), v, s=6,
-                       color=plt.get_cmap("tab10")(report["metrics"].index(m) % 10))
-        lim = SUCCESS["out_of_plane_mm"] if d == 1 else SUCCESS["in_plane_mm"] if d < 3 else SUCCESS["rotation_deg"]
-        ax.axhspan(-lim, lim, color="g", alpha=0.1)
+                       color=colour[m])
+        ax.axhspan(-band[d], band[d], color="g", alpha=0.1)
         ax.set_xticks(range(len(conds)), [f"{s}\n{m}" for s, m in conds], fontsize=6, rotation=90)
         ax.set_title(f"{names[d]} ({units[d]})")
         ax.grid(alpha=0.3)
@@ -794,8 +796,6 @@ def write_plots(report: dict, rows: list[dict], out_dir: str | Path) -> list[Pat
     plt.close(fig)
     # Figure 3.7 analogue: one panel per DoF, the strategies along x, one bar per metric in the metric's
     # colour (the same colour in every panel and in the per-frame figure), the success band dashed.
-    metrics = list(report["metrics"])
-    colour = {m: plt.get_cmap("tab10")(i % 10) for i, m in enumerate(metrics)}
     strategies = list(report["strategies"])
     width = 0.8 / max(len(metrics), 1)
     t = THESIS["tsai_2010_wems"]
@@ -811,8 +811,7 @@ def write_plots(report: dict, rows: list[dict], out_dir: str | Path) -> list[Pat
                     mean.append(cell["mean_abs_error_knee"][_DOF[d]])
                     sd.append(cell["sd_error_knee"][_DOF[d]])
             ax.bar(xs, mean, width, yerr=sd, capsize=2, color=colour[m], label=m if d == 0 else None)
-        lim = SUCCESS["out_of_plane_mm"] if d == 1 else SUCCESS["in_plane_mm"] if d < 3 else SUCCESS["rotation_deg"]
-        ax.axhline(lim, color="g", ls="--", lw=1, label="success band" if d == 0 else None)
+        ax.axhline(band[d], color="g", ls="--", lw=1, label="success band" if d == 0 else None)
         ax.axhline(tsai[d], color="k", ls=":", lw=1,
                    label="Tsai 2010 (WEMS, cadaver): 0.77 mm, 3.06 mm, 1.13 deg" if d == 0 else None)
         ax.set_xticks(range(len(strategies)), [s.replace("_", "\n") for s in strategies], fontsize=8)
@@ -855,7 +854,7 @@ def _table(report: dict) -> str:
     if cf:
         f, o = cf["floor_knee"], cf["as_is_knee"]
         lines.append(f"errors in the lab frame; calibrated camera vs true: {cf['error_vs_truth_mm']:.2f} mm, "
-                     f"{cf['error_vs_truth_deg']:.3f} deg, focal length {cf.get('focal_error_percent', 0.0):+.2f} %; "
+                     f"{cf['error_vs_truth_deg']:.3f} deg, focal length {cf['focal_error_percent']:+.2f} %; "
                      "a perfect registration's error (calibration floor): "
                      f"x {f['x']:+.2f}, y {f['y']:+.2f}, z {f['z']:+.2f} mm; the truth read as is in the "
                      f"calibrated camera: x {o['x']:+.2f}, y {o['y']:+.2f}, z {o['z']:+.2f} mm")

@@ -137,6 +137,13 @@ class StreamConfig:
         if not np.isfinite(self.exposure_ms) or not self.smear_wait_s >= 0:
             raise ValueError("exposure_ms must be finite and smear_wait_s >= 0")
 
+    @property
+    def corrects_initial_pose(self) -> bool:
+        """Whether a frame may start from its corrected initial pose (:func:`corrected_start`): always with
+        ``start="corrected"``, and tracking's frames without a usable history with
+        ``tracking_fallback="corrected"``."""
+        return self.start == "corrected" or (self.start == "tracking" and self.tracking_fallback == "corrected")
+
 
 def frame_metric_config(pixel_mm: float, calibrated: Intrinsics, frame: Intrinsics) -> MetricConfig:
     """The metric's settings for a frame: :meth:`MetricConfig.for_pixel_mm` of the detector pixel
@@ -440,8 +447,7 @@ class RegisterStream:
                                                 centre_mm=self.T_bone_from_model.apply(self.model.centre_mm),
                                                 depth_from_init=self.stream.tracking_depth == "init"), \
                     "tracking", len(history)
-        if self.stream.start == "corrected" or (self.stream.start == "tracking"
-                                                and self.stream.tracking_fallback == "corrected"):
+        if self.stream.corrects_initial_pose:
             T0, n = corrected_start(self._pairs, job.index, job.T_init)
             if n >= CORRECTION["min_pairs"]:
                 return T0, "corrected", n
