@@ -286,6 +286,26 @@ def test_the_depth_prior_pulls_toward_the_pose_it_is_given(scene):
     assert res.score == pytest.approx(reg.score(reg.prepare(image), res.T_cam_from_bone), abs=1e-12)
 
 
+@pytest.mark.parametrize("factor", [0.99, 1.005])
+def test_a_model_one_factor_larger_scores_the_same_one_factor_deeper(scene, factor):
+    """One view fixes depth only up to the bone model's scale (docs/registration.md, "The bone model's scale
+    is the depth"): every image metric scores the model ``factor`` times as large, its rotation centre
+    ``factor`` times as far along the ray, as it scores the model at the true pose. Measured: WEMS, NED, NCC
+    and GC equal to 4e-16; SM within 4.2e-4 (its silhouette level is a path length, 4 mm, that does not
+    scale). At the true depth the scaled model scores 0.0018-0.013 differently, so the test can fail."""
+    model, T_true, image, mask = scene
+    big = model.scaled(factor)
+    c = T_true.R @ model.centre_mm + T_true.t_mm
+    T_far = RigidTransform(T_true.R, factor * c - T_true.R @ model.centre_mm, "cam", "bone")
+    for metric in ("wems", "ned", "sm", "ncc", "gc"):
+        a, b = Registrar(model, K, RegisterConfig(metric=metric)), Registrar(big, K, RegisterConfig(metric=metric))
+        fa, fb = a.prepare(image, mask=mask), b.prepare(image, mask=mask)
+        truth, far = a.score(fa, T_true), b.score(fb, T_far)
+        assert abs(far - truth) <= (1e-3 if metric == "sm" else 1e-9), (metric, far, truth)
+        if metric != "sm":
+            assert abs(b.score(fb, T_true) - truth) > 1e-3, metric
+
+
 def test_depth_along_the_ray_keeps_the_centre_on_its_image_point():
     """The search's depth DoF slides the rotation centre along its viewing ray (``depth_along_ray``):
     its image position stays and its camera y changes by the offset; along the camera's y axis the

@@ -394,3 +394,25 @@ def test_the_depth_scan_starts_at_the_answer_key_and_reports_where_the_image_put
         assert s["all"]["vertex_median_mm"] == pytest.approx(float(np.median(v)), abs=1e-3)
         assert s["all"]["within_3mm"] == sum(abs(x) <= 3.0 for x in v)
     assert main([str(walk), "--depth-scan", "--metrics", "sm", "--frames", "1"]) == 2
+
+
+@pytest.mark.timeout(400)
+def test_model_scale_scans_a_scaled_model_against_the_unscaled_answer_key(walk, tmp_path, capsys):
+    """``--model-scale``: the depth scan (and the registrations) use the bone model that many times as large;
+    the report and the table say so, and the vertex moves away from the source (a larger model looks
+    nearer). Measured on this walk's first frame: -6.20 mm at 1, -0.96 mm at 1.005 (0.005 of the ~1,100 mm
+    depth is 5.5 mm); a scale that is not positive is refused."""
+    from fluo_register.evaluate import main
+
+    vertex = {}
+    for s in (1.0, 1.005):
+        out = tmp_path / f"scan_{s}.json"
+        assert main([str(walk), "--depth-scan", "--frames", "1", "--model-scale", str(s), "--out", str(out)]) == 0
+        table = capsys.readouterr().out
+        report = json.loads(out.read_text())
+        assert report["model_scale"] == s
+        assert ("scaled x1.005 (--model-scale)" in table) == (s != 1.0)
+        vertex[s] = report["frames"][0]["vertex_mm"]
+    assert vertex[1.005] - vertex[1.0] > 4.5, vertex  # measured 5.24
+    assert main([str(walk), "--depth-scan", "--frames", "1", "--model-scale", "0"]) == 2
+    assert "model scale must be a positive number" in capsys.readouterr().err

@@ -276,6 +276,34 @@ def test_explainable_mask_keeps_the_knee_side_of_a_cut_model():
     assert explainable_mask(whole, T, K, box).all()
 
 
+@pytest.mark.parametrize("factor", [0.995, 1.005])
+def test_a_scaled_model_one_factor_deeper_casts_the_same_image(factor):
+    """One view fixes depth only up to the model's scale (docs/registration.md, "The bone model's scale is
+    the depth"): the model ``factor`` times as large, its rotation centre ``factor`` times as far along
+    its viewing ray, renders the same box with every path ``factor`` times as long, at every level; its
+    explainable part is the same but for the cut's margin, 5 mm at any scale. Measured: the paths equal to
+    rounding; 0-2 of 3,762-8,932 explainable pixels differ."""
+    model = RenderModel.from_volume(_rod_and_knob(True))
+    big = model.scaled(factor)
+    assert big.n_voxels == model.n_voxels and big.source.endswith(f"scaled x{factor:g}")
+    np.testing.assert_allclose(big.levels[0].weights_mm3.sum(), factor**3 * model.levels[0].weights_mm3.sum())
+    np.testing.assert_array_equal(big.centre_mm, model.centre_mm)
+    K = _camera(161, 161)
+    for T in _random_poses(K, 4, seed=640, spread_px=10.0):
+        c_cam = T.R @ model.centre_mm + T.t_mm
+        T_far = RigidTransform(T.R, factor * c_cam - T.R @ model.centre_mm, "cam", "bone")
+        assert project_bounds(big, T_far, K) == project_bounds(model, T, K)
+        for level in range(len(model.levels)):
+            a, b = render(model, T, K, level=level), render(big, T_far, K, level=level)
+            assert (a.row0, a.col0, a.path_mm.shape) == (b.row0, b.col0, b.path_mm.shape)
+            np.testing.assert_allclose(b.path_mm, factor * a.path_mm, rtol=1e-9, atol=1e-12 * a.path_mm.max())
+        box = project_bounds(model, T, K)
+        assert np.sum(explainable_mask(big, T_far, K, box) != explainable_mask(model, T, K, box)) <= 3
+    with pytest.raises(ValueError, match="model scale"):
+        model.scaled(0.0)
+    assert model.scaled(1.0).source == model.source
+
+
 def test_a_ct_renders_its_attenuation_above_the_threshold():
     """A 10 mm ball of 1150 HU in 40 HU soft tissue: ``kind="ct"`` keeps (HU - 150) / 1000 = 1 per mm inside
     and nothing of the soft tissue, i.e. the ball's chord as for its bone fraction."""

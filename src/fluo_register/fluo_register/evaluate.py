@@ -64,6 +64,7 @@ Examples::
     fluo eval register runs/walk --frames 20 --plots runs/walk/plots
     fluo eval register runs/walk --bag runs/walk.mcap         # score what `fluo run --record` published
     fluo eval register runs/walk --depth-scan --frames 0 --exposure-ms 6   # where the image puts depth
+    fluo eval register runs/walk --depth-scan --model-scale 1.005   # the depth a 0.5 % larger model costs
 """
 
 from __future__ import annotations
@@ -373,7 +374,7 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
                      frames: int | None = 10, masks: str | Path | None = None, reference_starts: int = 10,
                      seed: int = 0, progress: bool = True,
                      exposure_ms: float | None = None,
-                     reference_depth: str = "start") -> tuple[dict, list[dict]]:
+                     reference_depth: str = "start", model_scale: float = 1.0) -> tuple[dict, list[dict]]:
     """Run the evaluation; returns ``(report, rows)`` (rows: one per registration, for the plots).
 
     Parameters
@@ -401,6 +402,11 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
         The fluoroscope's exposure time: each frame's renderings are smeared by the bone's image motion
         during it (the rotation centre at the neighbouring frames' MoCap initial poses,
         :func:`fluo_register.optimise.exposure_smear_px`); None: no smear.
+    model_scale : float
+        Register a bone model this many times as large about its rotation centre
+        (:meth:`fluo_register.render.RenderModel.scaled`; 1, the default: as given): how far the results'
+        depth follows a segmentation's scale error (docs/registration.md, "The bone model's scale is the
+        depth"). The answer key is the truth, unscaled.
     """
     from fluo_common.io.dicom import read_fluoro
     from fluo_init.evaluate import lab_initial_poses
@@ -454,7 +460,7 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
 
     def registrar(metric: str, bounds: str) -> tuple[Registrar, SessionModel]:
         if metric not in models:
-            models[metric] = session_model(session, metric)
+            models[metric] = scaled_session_model(session_model(session, metric), model_scale)
         if (metric, bounds) not in registrars:
             registrars[(metric, bounds)] = Registrar(models[metric].model, K,
                                                      RegisterConfig(metric=metric, bounds=bounds),
@@ -557,13 +563,21 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
         "session": str(session.root), "frames": len(usable), "frame_indices": [k for k, _ in usable],
         "unused_frames": unused, "camera": lab.camera, "strategies": list(strategies), "metrics": list(metrics),
         "success_thresholds": SUCCESS, "strict_thresholds": ACCEPTANCE, "reference_range": REFERENCE_RANGE,
-        "reference_depth": reference_depth,
+        "reference_depth": reference_depth, "model_scale": float(model_scale),
         "table": cells,
         "failed_registrations": len(failed), "notes": notes, "thesis": THESIS, "camera_frame": camera_frame,
         "wall_s": round(time.perf_counter() - t_start, 1), "euler_order": "ZXY",
         "models": {m: sm.source for m, sm in models.items()}, "exposure_ms": exposure_ms,
     }
     return report, rows
+
+
+def scaled_session_model(smodel: SessionModel, factor: float) -> SessionModel:
+    """``smodel`` with its bone ``factor`` times as large about the rotation centre
+    (:meth:`fluo_register.render.RenderModel.scaled`); itself for 1."""
+    if float(factor) == 1.0:
+        return smodel
+    return replace(smodel, model=smodel.model.scaled(factor))
 
 
 #: Depth offsets of ``--depth-scan`` along the viewing ray, mm (the depth profile's).
@@ -573,7 +587,8 @@ DEPTH_SCAN_MM = DEPTH_PROFILE_MM
 def depth_scan(session_path: str | Path, *, calibration: str | Path | None = None,
                metric: str = RegisterConfig.metric,
                frames: int | None = 10, exposure_ms: float | None = None,
-               offsets_mm: tuple[float, ...] = DEPTH_SCAN_MM, progress: bool = True) -> dict:
+               offsets_mm: tuple[float, ...] = DEPTH_SCAN_MM, progress: bool = True,
+               model_scale: float = 1.0) -> dict:
     """Where each frame's image alone puts depth, with every other DoF right: the metric along the viewing
     ray through the rotation centre at the answer key, the other five DoFs re-optimised at each depth
     (:meth:`fluo_register.optimise.Registrar.depth_profile`; no depth prior).
@@ -596,6 +611,9 @@ def depth_scan(session_path: str | Path, *, calibration: str | Path | None = Non
         Smear the renderings as :func:`evaluate_session` does.
     offsets_mm : tuple of float
         Depth offsets along the ray (mm; positive away from the source).
+    model_scale : float
+        Scan with the bone model this many times as large (:func:`evaluate_session`'s); the scan still
+        starts at the (unscaled) answer key, so the vertex is the depth the scale error costs.
 
     Returns
     -------
@@ -627,7 +645,7 @@ def depth_scan(session_path: str | Path, *, calibration: str | Path | None = Non
     metric_config = frame_metric_config(float(np.mean(session.pixel_spacing_mm)), lab.intrinsics, K)
     answer_key, _ = _truth_for_comparison(session, usable, lab.T_cam_from_mocap, K, points, centre)
     smear = _smear_by_index(lab, K, centre, exposure_ms)
-    smodel = session_model(session, metric)
+    smodel = scaled_session_model(session_model(session, metric), model_scale)
     reg = Registrar(smodel.model, K, RegisterConfig(metric=metric), metric_config=metric_config)
     rows = []
     for i, k in enumerate(usable):
@@ -652,14 +670,14 @@ def depth_scan(session_path: str | Path, *, calibration: str | Path | None = Non
                 "no_minimum": len(rs) - int(v.size)}
 
     return {"session": str(session.root), "metric": metric, "exposure_ms": exposure_ms,
-            "offsets_mm": list(offsets_mm), "frames": rows,
+            "model_scale": float(model_scale), "offsets_mm": list(offsets_mm), "frames": rows,
             "summary": {"all": group(rows), "sharp": group([r for r in rows if not r["smeared"]]),
                         "smeared": group([r for r in rows if r["smeared"]])}}
 
 
 def _depth_scan_table(report: dict) -> str:
     lines = [f"depth scan at the answer key, {report['metric']} (vertex: where the image alone puts depth, mm, "
-             "positive away from the source)", "frame  smear px  vertex mm  costs at " +
+             "positive away from the source)" + _scale_note(report), "frame  smear px  vertex mm  costs at " +
              " ".join(f"{d:+.0f}" for d in report["offsets_mm"])]
     for r in report["frames"]:
         v = "   none" if r["vertex_mm"] is None else f"{r['vertex_mm']:+7.2f}"
@@ -829,8 +847,14 @@ def write_plots(report: dict, rows: list[dict], out_dir: str | Path) -> list[Pat
     return [p1, p2]
 
 
+def _scale_note(report: dict) -> str:
+    s = float(report.get("model_scale", 1.0))
+    return "" if s == 1.0 else f"; the bone model scaled x{s:g} (--model-scale)"
+
+
 def _table(report: dict) -> str:
-    lines = [f"session {report['session']}: {report['frames']} frames, camera from {report['camera']['file']}",
+    lines = [f"session {report['session']}: {report['frames']} frames, camera from {report['camera']['file']}"
+             + _scale_note(report),
              f"{'strategy':<16}{'metric':<7}{'n':>4}{'x':>7}{'y':>7}{'z':>7}{'rx':>7}{'ry':>7}{'rz':>7}"
              f"{'succ':>7}{'strict':>7}{'s/reg':>7}{'evals':>7}{'miss:metric/search':>20}"
              f"{'good':>9}{'check':>10}{'poor':>10}   (mean |error| at the knee: mm, deg; "
@@ -897,6 +921,10 @@ def main(argv: list[str] | None = None) -> int:
                         "the viewing ray with the other five DoFs re-optimised (depths -6..+6 mm), and where the "
                         "image alone puts depth (the parabola's vertex), sharp and smeared frames apart "
                         "(--metrics' first, --frames, --exposure-ms apply)")
+    p.add_argument("--model-scale", type=float, default=1.0, metavar="S",
+                   help="register (or scan) a bone model S times as large about its rotation centre: how far the "
+                        "depth follows a segmentation's scale error (default 1: the model as given; 1.005 is "
+                        "half a percent larger). The answer key stays the truth")
     p.add_argument("--json", action="store_true", help="print the JSON report instead of the table")
     p.add_argument("--out", help="also write the JSON report (with every registration) to this file")
     p.add_argument("--plots", help="write register_errors.png and register_summary.png to this folder")
@@ -915,7 +943,8 @@ def main(argv: list[str] | None = None) -> int:
         try:
             metric = a.metrics.split(",")[0] if a.metrics else RegisterConfig.metric
             report = depth_scan(a.session, calibration=a.calibration, metric=metric,
-                                frames=a.frames or None, exposure_ms=a.exposure_ms, progress=not a.json)
+                                frames=a.frames or None, exposure_ms=a.exposure_ms, progress=not a.json,
+                                model_scale=a.model_scale)
         except ValueError as exc:
             print(f"fluo eval register: error: {exc}", file=sys.stderr)
             return 2
@@ -929,7 +958,7 @@ def main(argv: list[str] | None = None) -> int:
             metrics=tuple(m for m in a.metrics.split(",") if m) if a.metrics else DEFAULT_METRICS,
             frames=a.frames or None, masks=a.masks,
             reference_starts=a.reference_starts, seed=a.seed, progress=not a.json,
-            exposure_ms=a.exposure_ms, reference_depth=a.reference_depth)
+            exposure_ms=a.exposure_ms, reference_depth=a.reference_depth, model_scale=a.model_scale)
     except ValueError as exc:
         print(f"fluo eval register: error: {exc}", file=sys.stderr)
         return 2

@@ -62,6 +62,7 @@ outline, so line searches do not stall on a binary mask's plateaus.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numba
@@ -226,6 +227,39 @@ class RenderModel:
     @property
     def n_voxels(self) -> int:
         return int(self.levels[0].points_mm.shape[0])
+
+    def scaled(self, factor: float) -> RenderModel:
+        """The same bone ``factor`` times as large about its rotation centre (a sensitivity study of the
+        depth to a segmentation's scale error, ``fluo eval register --model-scale``; docs/registration.md,
+        "The bone model's scale is the depth").
+
+        Every cell moves to ``c + factor (p - c)`` and its edges and the bounding box scale with it, the
+        bone's volume (``weights_mm3``) by ``factor**3``; the centre ``c`` and the cut's normal stay. In a
+        pinhole camera the scaled bone at the rotation centre's depth times ``factor`` (along its viewing
+        ray) casts the same image, every path ``factor`` times as long (thesis section 2.2.5: one view
+        fixes depth only up to the model's scale; a test checks the identity).
+
+        Parameters
+        ----------
+        factor : float
+            Linear scale, > 0 (1.005: half a percent larger).
+
+        Returns
+        -------
+        RenderModel
+        """
+        s = float(factor)
+        if not (math.isfinite(s) and s > 0):
+            raise ValueError(f"model scale must be a positive number, got {factor!r}")
+        c = np.asarray(self.centre_mm, dtype=np.float64)
+        levels = tuple(ModelLevel(points_mm=c + s * (lev.points_mm - c), weights_mm3=lev.weights_mm3 * s**3,
+                                  cell_mm=lev.cell_mm * s, factor=lev.factor,
+                                  spacing_mm=None if lev.spacing_mm is None else np.asarray(lev.spacing_mm) * s)
+                       for lev in self.levels)
+        cut = None if self.cut_point_mm is None else c + s * (np.asarray(self.cut_point_mm) - c)
+        source = self.source if s == 1.0 else f"{self.source} scaled x{s:g}"
+        return RenderModel(levels=levels, corners_mm=c + s * (np.asarray(self.corners_mm) - c), centre_mm=c.copy(),
+                           cut_point_mm=cut, cut_normal=self.cut_normal, source=source, shape=self.shape)
 
     def level_for_scale(self, scale: float, *, pixel_mm_at_bone: float, max_cell_px: float = 0.75) -> int:
         """The coarsest level whose cells are at most ``max_cell_px`` rendered pixels wide at the bone.
