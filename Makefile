@@ -15,7 +15,7 @@ RUN_DIR ?= runs/latest
 
 help:
 	@echo "make run       set up, generate a phantom session if needed, run the graph, record MCAP, write a report"
-	@echo "make test      set up and run the default test suite (999 tests, about 12-20 min on 2 cores after the install)"
+	@echo "make test      set up and run the default test suite (1005 tests, about 12-20 min on 2 cores after the install)"
 	@echo "make test-all  also the slow scenarios (marker: slow)"
 	@echo "make bench     benchmarks, JSON results under runs/bench/"
 	@echo "make segment-long  the longer nnU-Net run of docs/segmentation.md (about 80 min on 2 cores: 3815 s + 1075 s in docs/segmentation.md)"

@@ -56,6 +56,25 @@ def test_perturb_round_trips_and_pivots_at_the_centre():
     assert np.allclose(Tt.apply(c) - T0.apply(c), [1.0, 2.0, 3.0], atol=1e-9)
 
 
+def test_search_offset_inverts_the_search_pose_and_holds_tells_the_box(scene):
+    """``Registrar.search_offset`` is the inverse of the search's parametrisation (depth along the ray
+    included), and ``holds`` is true exactly when every DoF lies within the bounds (Normal: 10/40/10 mm,
+    20/10/10 deg): what ``fluo eval register`` counts as a start whose box holds the truth."""
+    model, T_true, _image, _mask = scene
+    reg = Registrar(model, K, RegisterConfig())
+    for xs in ([3.0, -25.0, 4.0, 6.0, -2.0, 5.0], [9.9, 39.0, -9.9, 19.0, 9.5, -9.5], [0.0, 12.0, 0.0, 0, 0, 0]):
+        T = reg._pose(T_true, np.array(xs))
+        np.testing.assert_allclose(reg.search_offset(T, T_true), xs, atol=1e-9)
+        assert reg.holds(T, T_true)
+    for i, b in enumerate(reg.bounds):  # just past each bound
+        xs = np.zeros(6)
+        xs[i] = 1.01 * b
+        assert not reg.holds(reg._pose(T_true, xs), T_true), DOF[i]
+    large = Registrar(model, K, RegisterConfig(bounds="large"))
+    xs = np.array([14.0, 0, 0, 0, 0, 0])
+    assert large.holds(large._pose(T_true, xs), T_true) and not reg.holds(reg._pose(T_true, xs), T_true)
+
+
 def test_tracking_start_carries_the_previous_correction():
     rng = np.random.default_rng(4)
     mk = lambda: RigidTransform.from_rotvec(rng.normal(0, 0.3, 3), rng.normal(0, 50, 3) + np.array([0.0, 1100.0, 0.0]),  # noqa: E731

@@ -52,6 +52,11 @@ def test_the_table_has_every_cell_with_its_counts(evaluated):
             flagged = [r for r in mine if r["quality"] == q]
             assert cell["quality"][q] == len(flagged) and cell["success_by_quality"][q] == sum(
                 r["success"] for r in flagged)
+        held = [r for r in mine if r["truth_in_bounds"]]
+        assert cell["truth_in_bounds"] == len(held)
+        assert cell["success_truth_in_bounds"] == sum(r["success"] for r in held)
+    # a Reference start lies within 6.2 mm / 4.2 deg of the truth, inside the Normal box
+    assert ref["truth_in_bounds"] == 4
     assert (out / "register_errors.png").stat().st_size > 0 and (out / "register_summary.png").stat().st_size > 0
 
 

@@ -315,6 +315,10 @@ def _failure_cause(reg: Registrar, fixed: dict, T_result: RigidTransform, T_true
             "failure_cause": "metric" if result_score <= truth_score else "search"}
 
 
+def _rate(flags: list) -> float | None:
+    return round(float(np.mean(flags)), 4) if flags else None
+
+
 def _cell_summary(rows: list[dict]) -> dict:
     if not rows:
         return {"registrations": 0}
@@ -343,6 +347,11 @@ def _cell_summary(rows: list[dict]) -> dict:
         "success_by_quality": {q: int(sum(bool(r["success"]) for r in rows if r["quality"] == q))
                                for q in ("good", "check", "poor")},
         "on_bound": int(sum(bool(r["on_bound"]) for r in rows)),
+        # the starts whose search box holds the truth, and the successes among them: a start outside its
+        # box cannot succeed within the bounds, whatever the metric and the search
+        "truth_in_bounds": int(sum(bool(r.get("truth_in_bounds")) for r in rows)),
+        "success_truth_in_bounds": int(sum(bool(r["success"]) for r in rows if r.get("truth_in_bounds"))),
+        "success_rate_truth_in_bounds": _rate([r["success"] for r in rows if r.get("truth_in_bounds")]),
         # of the misses: the metric preferred the wrong pose, or the search stopped short of the truth
         "failure_cause": {c: int(sum(r.get("failure_cause") == c for r in rows)) for c in ("metric", "search")},
     }
@@ -482,6 +491,8 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
                "smear_px": fixed["fine"].smear_px} | (extra or {})
         start_err = _errors(T0, answer_key[k], centre)["knee"]
         row["start_error_knee"] = start_err.round(3).tolist()
+        # does the search box about the start hold the truth? (a miss from outside it is the start's)
+        row["truth_in_bounds"] = reg.holds(smodel.to_model(answer_key[k]), smodel.to_model(T0))
         if res.ok:
             e = _errors(res.T_cam_from_bone, answer_key[k], centre)
             row |= {"error_knee": e["knee"].round(4).tolist(), "error_pose6": e["pose6"].round(4).tolist(),
@@ -856,9 +867,9 @@ def _table(report: dict) -> str:
     lines = [f"session {report['session']}: {report['frames']} frames, camera from {report['camera']['file']}"
              + _scale_note(report),
              f"{'strategy':<16}{'metric':<7}{'n':>4}{'x':>7}{'y':>7}{'z':>7}{'rx':>7}{'ry':>7}{'rz':>7}"
-             f"{'succ':>7}{'strict':>7}{'s/reg':>7}{'evals':>7}{'miss:metric/search':>20}"
-             f"{'good':>9}{'check':>10}{'poor':>10}   (mean |error| at the knee: mm, deg; "
-             "per flag: succeeded/flagged)"]
+             f"{'succ':>7}{'strict':>7}{'in box':>8}{'s/reg':>7}{'evals':>7}{'miss:metric/search':>20}"
+             f"{'good':>9}{'check':>10}{'poor':>10}   (mean |error| at the knee: mm, deg; in box: succeeded/"
+             "starts whose search box holds the truth; per flag: succeeded/flagged)"]
     for s, by in report["table"].items():
         for m, c in by.items():
             if not c.get("registrations"):
@@ -866,7 +877,8 @@ def _table(report: dict) -> str:
                 continue
             e = c["mean_abs_error_knee"]
             lines.append(f"{s:<16}{m:<7}{c['registrations']:>4}" + "".join(f"{e[k]:7.2f}" for k in _DOF)
-                         + f"{c['success_rate']:7.2f}{c['strict_rate']:7.2f}{c['s_per_registration']:7.2f}"
+                         + f"{c['success_rate']:7.2f}{c['strict_rate']:7.2f}"
+                         + f"{c['success_truth_in_bounds']:>4}/{c['truth_in_bounds']:<3}{c['s_per_registration']:7.2f}"
                          + f"{c['evals_per_registration']:7.0f}"
                          + f"{c['failure_cause']['metric']:>14}/{c['failure_cause']['search']:<5}"
                          + "".join(f"{c['success_by_quality'][q]:>6}/{c['quality'][q]:<3}"

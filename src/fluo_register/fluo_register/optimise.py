@@ -704,6 +704,36 @@ class Registrar:
                 xs[2] += xs[1] * p0[2] / p0[1]
         return perturb(T0, xs, self.model.centre_mm)
 
+    def search_offset(self, T: RigidTransform, T0: RigidTransform) -> np.ndarray:
+        """Where pose ``T`` lies in the search about start ``T0``: the inverse of the search's own
+        parametrisation (:data:`DOF`: translations along the camera axes with depth along the rotation
+        centre's ray, mm; rotation vector about the model axes, degrees).
+
+        Parameters
+        ----------
+        T, T0 : RigidTransform
+            ``T_cam_from_bone`` in this registrar's model frame: a pose (the truth, for an evaluation) and
+            the start.
+
+        Returns
+        -------
+        ndarray, shape (6,)
+            The search coordinates ``xs`` with ``_pose(T0, xs) = T``; ``|xs| <= bounds`` in every DoF means
+            the box about ``T0`` holds ``T`` (:meth:`holds`).
+        """
+        x = perturbation_of(T, T0, self.model.centre_mm)
+        if self.config.depth_along_ray and x[1] != 0.0:
+            p0 = T0.R @ self.model.centre_mm + T0.t_mm
+            if p0[1] > 0:
+                x[0] -= x[1] * p0[0] / p0[1]
+                x[2] -= x[1] * p0[2] / p0[1]
+        return x
+
+    def holds(self, T: RigidTransform, T0: RigidTransform) -> bool:
+        """Whether the search box about start ``T0`` (``RegisterConfig.bounds``) holds pose ``T``: what an
+        evaluation asks of a start before it counts the start's miss against the registration."""
+        return bool(np.all(np.abs(self.search_offset(T, T0)) <= self.bounds))
+
     def _centre_depth(self, T: RigidTransform) -> float:
         """Camera-y depth of the rotation centre at pose ``T``, mm."""
         return float((T.R @ self.model.centre_mm + T.t_mm)[1])
