@@ -420,6 +420,7 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
     from fluo_common.io.dicom import read_fluoro
     from fluo_init.evaluate import lab_initial_poses
 
+    _check_model_scale(model_scale)
     if reference_depth not in REFERENCE_DEPTHS:
         raise ValueError(f"--reference-depth must be one of {', '.join(REFERENCE_DEPTHS)}; got {reference_depth!r}")
     for s in strategies:
@@ -583,6 +584,11 @@ def evaluate_session(session_path: str | Path, *, calibration: str | Path | None
     return report, rows
 
 
+def _check_model_scale(factor: float) -> None:
+    if not (isinstance(factor, (int, float)) and np.isfinite(factor) and factor > 0):
+        raise ValueError(f"--model-scale: the model scale must be a positive number, got {factor!r}")
+
+
 def scaled_session_model(smodel: SessionModel, factor: float) -> SessionModel:
     """``smodel`` with its bone ``factor`` times as large about the rotation centre
     (:meth:`fluo_register.render.RenderModel.scaled`); itself for 1."""
@@ -638,6 +644,7 @@ def depth_scan(session_path: str | Path, *, calibration: str | Path | None = Non
     from fluo_common.io.dicom import read_fluoro
     from fluo_init.evaluate import lab_initial_poses
 
+    _check_model_scale(model_scale)
     if "sm" in parse_metric(metric):
         raise ValueError(f"--depth-scan needs an image metric, not {metric!r} (sm needs masks)")
     session = load_session(session_path)
