@@ -328,6 +328,7 @@ def _cell_summary(rows: list[dict]) -> dict:
     frames = sorted({r["index"] for r in rows})
     per_frame_ok = [np.mean([r["success"] for r in rows if r["index"] == f]) for f in frames]
     in_view = [r["success"] for r in rows if r.get("knee_in_view") == 1.0]
+    in_box = [r["success"] for r in rows if r.get("truth_in_bounds")]
     return {
         "registrations": len(rows), "frames": len(frames),
         "mean_abs_error_knee": dict(zip(_DOF, np.round(np.mean(np.abs(knee), 0), 3).tolist(), strict=True)),
@@ -337,7 +338,7 @@ def _cell_summary(rows: list[dict]) -> dict:
         "success_rate": round(float(ok.mean()), 4),
         # what a lab keeps: the results whose knee lies whole in the field of view (RegisterConfig's check)
         "knee_in_view": len(in_view),
-        "success_rate_knee_in_view": round(float(np.mean(in_view)), 4) if in_view else None,
+        "success_rate_knee_in_view": _rate(in_view),
         "strict_rate": round(float(np.mean([r["strict"] for r in rows])), 4),
         "frames_all_starts_succeeded": round(float(np.mean([v == 1.0 for v in per_frame_ok])), 4),
         "s_per_registration": round(float(np.mean([r["time_s"] for r in rows])), 3),
@@ -349,9 +350,9 @@ def _cell_summary(rows: list[dict]) -> dict:
         "on_bound": int(sum(bool(r["on_bound"]) for r in rows)),
         # the starts whose search box holds the truth, and the successes among them: a start outside its
         # box cannot succeed within the bounds, whatever the metric and the search
-        "truth_in_bounds": int(sum(bool(r.get("truth_in_bounds")) for r in rows)),
-        "success_truth_in_bounds": int(sum(bool(r["success"]) for r in rows if r.get("truth_in_bounds"))),
-        "success_rate_truth_in_bounds": _rate([r["success"] for r in rows if r.get("truth_in_bounds")]),
+        "truth_in_bounds": len(in_box),
+        "success_truth_in_bounds": int(sum(bool(v) for v in in_box)),
+        "success_rate_truth_in_bounds": _rate(in_box),
         # of the misses: the metric preferred the wrong pose, or the search stopped short of the truth
         "failure_cause": {c: int(sum(r.get("failure_cause") == c for r in rows)) for c in ("metric", "search")},
     }

@@ -696,13 +696,21 @@ class Registrar:
         """The pose at search coordinates ``xs`` (mm, degrees; :data:`DOF`) about ``T0``: with
         ``depth_along_ray`` the depth offset moves the rotation centre along its viewing ray at ``T0`` (the
         in-plane offsets follow by ``d x0 / y0`` and ``d z0 / y0``), else along the camera's y axis."""
-        if self.config.depth_along_ray and xs[1] != 0.0:
-            p0 = T0.R @ self.model.centre_mm + T0.t_mm
-            if p0[1] > 0:
-                xs = np.array(xs, dtype=float)
-                xs[0] += xs[1] * p0[0] / p0[1]
-                xs[2] += xs[1] * p0[2] / p0[1]
+        p0 = self._ray_centre(T0) if xs[1] != 0.0 else None
+        if p0 is not None:
+            xs = np.array(xs, dtype=float)
+            xs[0] += xs[1] * p0[0] / p0[1]
+            xs[2] += xs[1] * p0[2] / p0[1]
         return perturb(T0, xs, self.model.centre_mm)
+
+    def _ray_centre(self, T0: RigidTransform) -> np.ndarray | None:
+        """With ``depth_along_ray``, the rotation centre at ``T0`` in the camera frame, ``(x0, y0, z0)`` mm,
+        whose ray a depth step follows (in-plane by ``x0 / y0`` and ``z0 / y0`` per mm, :meth:`_pose` and its
+        inverse :meth:`search_offset`); None when depth moves along the camera's y axis."""
+        if not self.config.depth_along_ray:
+            return None
+        p0 = T0.R @ self.model.centre_mm + T0.t_mm
+        return p0 if p0[1] > 0 else None
 
     def search_offset(self, T: RigidTransform, T0: RigidTransform) -> np.ndarray:
         """Where pose ``T`` lies in the search about start ``T0``: the inverse of the search's own
@@ -722,11 +730,10 @@ class Registrar:
             the box about ``T0`` holds ``T`` (:meth:`holds`).
         """
         x = perturbation_of(T, T0, self.model.centre_mm)
-        if self.config.depth_along_ray and x[1] != 0.0:
-            p0 = T0.R @ self.model.centre_mm + T0.t_mm
-            if p0[1] > 0:
-                x[0] -= x[1] * p0[0] / p0[1]
-                x[2] -= x[1] * p0[2] / p0[1]
+        p0 = self._ray_centre(T0) if x[1] != 0.0 else None
+        if p0 is not None:
+            x[0] -= x[1] * p0[0] / p0[1]
+            x[2] -= x[1] * p0[2] / p0[1]
         return x
 
     def holds(self, T: RigidTransform, T0: RigidTransform) -> bool:
